@@ -1,0 +1,350 @@
+"""The tree-structured CRF over part poses: exact sum-product, max-product and sampling."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .part import Part
+from .semiring import LogSemiring, MaxSemiring, Semiring, safe_logsumexp
+from .skeleton import Skeleton
+
+__all__ = ["TreeCRF", "CRFOutput"]
+
+logger = logging.getLogger(__name__)
+
+_STATE_DIMS = (1, 2, 3)
+# Canvases at least this many pixels are correlated through the FFT under unary_method="auto".
+_FFT_MIN_CANVAS = 144
+
+
+@dataclass
+class CRFOutput:
+    """Result of :meth:`TreeCRF.forward`.
+
+    Attributes:
+        log_partition: ``(B,)`` log Z(I).
+        marginals: ``(B, K, T, H', W')`` P(l_i | I); each part's map sums to 1.
+        log_marginals: ``(B, K, T, H', W')`` their logs (``-inf`` for unsupported states).
+        unaries: ``(B, K, T, H', W')`` the unary potentials used (filter responses plus any
+            additive unary), so that :meth:`TreeCRF.score_unaries` can reuse them.
+    """
+
+    log_partition: Tensor
+    marginals: Tensor
+    log_marginals: Tensor
+    unaries: Tensor
+
+
+class TreeCRF(nn.Module):
+    """Pictorial structure over a :class:`Skeleton`: ``log P(L | I) = sum phi + sum psi - log Z``.
+
+    Args:
+        skeleton: the part tree.
+        in_channels: ``C`` of the feature maps.
+        num_orientations: ``T``.
+        stride: state-grid step in feature pixels; the grid is ``H' = ceil(H / stride)`` by
+            ``W' = ceil(W / stride)``, state ``(y, x)`` sitting on pixel ``(stride*y, stride*x)``.
+        num_bins, bin_size, angle_bin_size: the pairwise bin grid (see :class:`Part`).
+        part_channels: optionally, for each part the feature channels it reads (a part's filter
+            then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
+        unary_method: ``"direct"`` (conv2d), ``"fft"`` or ``"auto"`` (FFT for large canvases);
+            they agree to rounding.
+
+    Convention:
+        A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
+        in the skeleton. Angles, anchors and bins are described in :class:`Part` and
+        :class:`~torchparse.rotation.FilterRotator`. Every method accepts an optional additive
+        ``unary`` of shape ``(B, K, T, H', W')``, added to the filter responses (``-inf`` forbids
+        a state).
+    """
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        in_channels: int,
+        num_orientations: int = 24,
+        stride: int = 1,
+        num_bins: int | Sequence[int] = 9,
+        bin_size: int | Sequence[int] = 3,
+        angle_bin_size: int = 1,
+        part_channels: Sequence[Sequence[int]] | None = None,
+        unary_method: str = "auto",
+    ) -> None:
+        super().__init__()
+        if not isinstance(skeleton, Skeleton):
+            raise TypeError(f"skeleton must be a torchparse.Skeleton, got {type(skeleton).__name__}")
+        if unary_method not in ("auto", "direct", "fft"):
+            raise ValueError(f"unary_method must be 'auto', 'direct' or 'fft', got {unary_method!r}")
+        if num_orientations < 1:
+            raise ValueError(f"num_orientations must be at least 1, got {num_orientations}")
+        self.skeleton = skeleton
+        self.in_channels = int(in_channels)
+        self.num_orientations = int(num_orientations)
+        self.stride = int(stride)
+        self.unary_method = unary_method
+        channels = self._check_channels(part_channels)
+        self.parts = nn.ModuleList(
+            Part(size, len(ch), num_orientations, stride, num_bins, bin_size, angle_bin_size,
+                 has_parent=parent != -1)
+            for size, ch, parent in zip(skeleton.part_sizes, channels, skeleton.parents)
+        )
+        self.part_channels = channels
+        for i, ch in enumerate(channels):
+            self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
+        self._children = [skeleton.children(i) for i in range(len(skeleton))]
+
+    def _check_channels(self, part_channels: Sequence[Sequence[int]] | None) -> list[tuple[int, ...]]:
+        k = len(self.skeleton)
+        if part_channels is None:
+            return [tuple(range(self.in_channels))] * k
+        if len(part_channels) != k:
+            raise ValueError(f"part_channels needs one channel list per part ({k}), got {len(part_channels)}")
+        out = []
+        for i, ch in enumerate(part_channels):
+            ch = tuple(int(c) for c in ch)
+            if not ch or any(not 0 <= c < self.in_channels for c in ch):
+                raise ValueError(f"part {i} reads channels {ch}: they must be a non-empty subset of "
+                                 f"0..{self.in_channels - 1}")
+            out.append(ch)
+        return out
+
+    @property
+    def num_parts(self) -> int:
+        return len(self.skeleton)
+
+    def grid_size(self, height: int, width: int) -> tuple[int, int]:
+        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels."""
+        return -(-height // self.stride), -(-width // self.stride)
+
+    # -- input checks ------------------------------------------------------------------------------
+
+    def _check_features(self, features: Tensor) -> None:
+        if not isinstance(features, Tensor) or features.dim() != 4:
+            shape = tuple(features.shape) if isinstance(features, Tensor) else type(features).__name__
+            raise ValueError(f"features must be a (B, C, H, W) tensor, got {shape}")
+        if features.shape[1] != self.in_channels:
+            raise ValueError(f"features have {features.shape[1]} channels, the model expects {self.in_channels}")
+        if features.shape[0] == 0 or features.shape[2] == 0 or features.shape[3] == 0:
+            raise ValueError(f"features must be non-empty, got shape {tuple(features.shape)}")
+        dtype = self.parts[0].filter.dtype
+        if features.dtype != dtype:
+            raise ValueError(f"features are {features.dtype} but the model is {dtype}: convert one of them")
+        if features.device != self.parts[0].filter.device:
+            raise ValueError(f"features are on {features.device} but the model is on {self.parts[0].filter.device}")
+        if not bool(torch.isfinite(features).all()):
+            raise ValueError("features contain NaN or infinite values")
+
+    def _check_unary(self, unary: Tensor | None, features: Tensor) -> None:
+        if unary is None:
+            return
+        expected = (features.shape[0], self.num_parts, self.num_orientations, *self.grid_size(*features.shape[2:]))
+        if tuple(unary.shape) != expected:
+            raise ValueError(f"the additive unary must have shape (B, K, T, H', W') = {expected}, "
+                             f"got {tuple(unary.shape)}")
+        if bool(torch.isnan(unary).any()) or bool((unary == float("inf")).any()):
+            raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
+
+    def _check_poses(self, poses: Tensor, batch: int, grid: tuple[int, int]) -> None:
+        if not isinstance(poses, Tensor) or poses.dtype != torch.long:
+            raise ValueError("poses must be a long tensor of shape (B, K, 3) holding (t, y, x)")
+        if tuple(poses.shape) != (batch, self.num_parts, 3):
+            raise ValueError(f"poses must have shape (B, K, 3) = {(batch, self.num_parts, 3)}, got {tuple(poses.shape)}")
+        limits = (self.num_orientations, *grid)
+        for axis, name in enumerate("tyx"):
+            values = poses[..., axis]
+            bad = (values < 0) | (values >= limits[axis])
+            if bool(bad.any()):
+                b, k = (int(v) for v in bad.nonzero()[0])
+                raise ValueError(f"pose {b}, part {k} ({self.skeleton.names[k]!r}) has {name} = "
+                                 f"{int(values[b, k])}, outside 0..{limits[axis] - 1}")
+
+    # -- unary -------------------------------------------------------------------------------------
+
+    def unaries(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
+        """Unary potentials ``phi`` (eq. 3) plus the optional additive ``unary``: ``(B, K, T, H', W')``."""
+        self._check_features(features)
+        self._check_unary(unary, features)
+        use_fft = [self._use_fft(part) for part in self.parts]
+        spectrum = self._feature_spectrum(features) if any(use_fft) else None
+        maps = []
+        for i, part in enumerate(self.parts):
+            if use_fft[i]:
+                maps.append(self._fft_unary(i, *spectrum, features.shape[2:]))
+            else:
+                maps.append(part.unary(self._own_channels(i, features)))
+        phi = torch.stack(maps, 1)
+        return phi if unary is None else phi + unary
+
+    def _use_fft(self, part: Part) -> bool:
+        if self.unary_method != "auto":
+            return self.unary_method == "fft"
+        hc, wc = part.rotator.canvas_size
+        return hc * wc >= _FFT_MIN_CANVAS
+
+    def _fft_pad(self) -> int:
+        return max(part.reach for part in self.parts)
+
+    def _own_channels(self, i: int, x: Tensor) -> Tensor:
+        if self.part_channels[i] == tuple(range(self.in_channels)):
+            return x
+        return x.index_select(1, getattr(self, f"_channels_{i}"))
+
+    def _feature_spectrum(self, features: Tensor) -> tuple[Tensor, tuple[int, int]]:
+        pad = self._fft_pad()
+        size = (_fast_length(features.shape[2] + 2 * pad), _fast_length(features.shape[3] + 2 * pad))
+        return torch.fft.rfft2(F.pad(features, (pad, pad, pad, pad)), s=size), size
+
+    def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
+        part = self.parts[i]
+        own = self._own_channels(i, spectrum)
+        kernel = torch.fft.rfft2(part.filter_bank(), s=size)
+        response = torch.fft.irfft2(torch.einsum("bcpq,tcpq->btpq", own, kernel.conj()), s=size)
+        pad, (ay, ax) = self._fft_pad(), part.rotator.anchor
+        y0, x0 = pad - ay, pad - ax
+        height, width = image_size
+        return response[:, :, y0 : y0 + height : self.stride, x0 : x0 + width : self.stride]
+
+    # -- message passing ---------------------------------------------------------------------------
+
+    def _upward(self, phi: Tensor, semiring: type[Semiring]) -> tuple[list[Tensor], list[Tensor | None]]:
+        """Beliefs ``a_i`` (eq. 5) and messages ``m_i`` to the parent (eq. 4), leaves first."""
+        k = self.num_parts
+        beliefs: list[Tensor] = [phi[:, 0]] * k
+        messages: list[Tensor | None] = [None] * k
+        for i in reversed(self.skeleton.order):
+            belief = phi[:, i]
+            for child in self._children[i]:
+                belief = belief + messages[child]
+            beliefs[i] = belief
+            if self.skeleton.parents[i] != -1:
+                messages[i] = self.parts[i].message_up(semiring, belief)
+        return beliefs, messages
+
+    def _downward(self, phi: Tensor, messages: list[Tensor | None]) -> list[Tensor]:
+        """Unnormalised log-beliefs from outside each part (eq. 6), root first (root: zeros)."""
+        outside: list[Tensor] = [torch.zeros_like(phi[:, 0])] * self.num_parts
+        for i in self.skeleton.order[1:]:
+            j = self.skeleton.parents[i]
+            # Built from the parent's other inputs, not as belief minus message: no cancellation.
+            rest = phi[:, j] + outside[j]
+            for sibling in self._children[j]:
+                if sibling != i:
+                    rest = rest + messages[sibling]
+            outside[i] = self.parts[i].message_down(LogSemiring, rest)
+        return outside
+
+    def forward(self, features: Tensor, unary: Tensor | None = None) -> CRFOutput:
+        """Exact sum-product: log Z and every part's marginal.
+
+        Args:
+            features: ``(B, C, H, W)``.
+            unary: optional additive unary ``(B, K, T, H', W')``.
+
+        Returns:
+            :class:`CRFOutput`; both ``log_partition`` and ``marginals`` are differentiable.
+        """
+        phi = self.unaries(features, unary)
+        beliefs, messages = self._upward(phi, LogSemiring)
+        log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
+        outside = self._downward(phi, messages)
+        full = torch.stack([b + o for b, o in zip(beliefs, outside)], 1)
+        log_marginals = full - safe_logsumexp(full, (2, 3, 4))[:, :, None, None, None]
+        return CRFOutput(log_z, log_marginals.exp(), log_marginals, phi)
+
+    def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
+        """``(B,)`` log Z from the upward pass alone (cheaper than :meth:`forward`)."""
+        return self.log_partition_unaries(self.unaries(features, unary))
+
+    def log_partition_unaries(self, phi: Tensor) -> Tensor:
+        """``(B,)`` log Z given precomputed unaries ``(B, K, T, H', W')``."""
+        beliefs, _ = self._upward(phi, LogSemiring)
+        return LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
+
+    # -- poses -------------------------------------------------------------------------------------
+
+    def score(self, features: Tensor, poses: Tensor, unary: Tensor | None = None) -> Tensor:
+        """Unnormalised log-potential of ``poses`` ``(B, K, 3)``: ``(B,)``, ``-inf`` if unsupported."""
+        return self.score_unaries(self.unaries(features, unary), poses)
+
+    def score_unaries(self, phi: Tensor, poses: Tensor) -> Tensor:
+        """:meth:`score` given precomputed unaries ``(B, K, T, H', W')``."""
+        batch = phi.shape[0]
+        self._check_poses(poses, batch, tuple(phi.shape[-2:]))
+        b = torch.arange(batch, device=phi.device)
+        total = phi.new_zeros(batch)
+        for i, part in enumerate(self.parts):
+            t, y, x = poses[:, i].unbind(-1)
+            total = total + phi[b, i, t, y, x]
+            parent = self.skeleton.parents[i]
+            if parent != -1:
+                total = total + part.pairwise(poses[:, i], poses[:, parent]).to(phi.dtype)
+        return total
+
+    def log_prob(self, features: Tensor, poses: Tensor, unary: Tensor | None = None) -> Tensor:
+        """``log P(poses | I)`` = score - log Z, ``(B,)``."""
+        phi = self.unaries(features, unary)
+        return self.score_unaries(phi, poses) - self.log_partition_unaries(phi)
+
+    @torch.no_grad()
+    def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
+        """The most likely pose by max-product: long ``(B, K, 3)``."""
+        phi = self.unaries(features, unary)
+        beliefs, _ = self._upward(phi, MaxSemiring)
+        root = beliefs[self.skeleton.root]
+        flat = root.flatten(1).argmax(1)
+        return self._descend(beliefs, _unravel(flat, root.shape[1:]), lambda s: s.argmax(1))
+
+    @torch.no_grad()
+    def sample(self, features: Tensor, n: int, unary: Tensor | None = None,
+               generator: torch.Generator | None = None) -> Tensor:
+        """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``."""
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"the number of samples must be a positive int, got {n!r}")
+        phi = self.unaries(features, unary)
+        beliefs, _ = self._upward(phi, LogSemiring)
+        root = beliefs[self.skeleton.root]
+        batch = root.shape[0]
+        probs = torch.softmax(root.flatten(1), 1)
+        flat = torch.multinomial(probs, n, replacement=True, generator=generator).t().reshape(-1)  # (n*B,)
+
+        def draw(scores: Tensor) -> Tensor:
+            return torch.multinomial(torch.softmax(scores, 1), 1, generator=generator).squeeze(1)
+
+        states = self._descend(beliefs, _unravel(flat, root.shape[1:]), draw,
+                               batch=torch.arange(batch, device=root.device).repeat(n))
+        return states.reshape(n, batch, self.num_parts, 3)
+
+    def _descend(self, beliefs: list[Tensor], root_states: Tensor, choose, batch: Tensor | None = None) -> Tensor:
+        """Choose each part's state given its parent's, root first (MAP backtracking or sampling)."""
+        if batch is None:
+            batch = torch.arange(root_states.shape[0], device=root_states.device)
+        states: list[Tensor] = [root_states] * self.num_parts
+        for i in self.skeleton.order[1:]:
+            scores, origin = self.parts[i].conditional(beliefs[i], batch, states[self.skeleton.parents[i]])
+            local = _unravel(choose(scores.flatten(1)), scores.shape[1:])
+            states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
+        return torch.stack(states, 1)
+
+
+def _unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
+    """Flat indices ``(N,)`` into a ``(T, H, W)`` grid -> long ``(N, 3)``."""
+    _, height, width = shape
+    return torch.stack([flat // (height * width), (flat // width) % height, flat % width], -1)
+
+
+def _fast_length(n: int) -> int:
+    """Smallest length >= n whose only prime factors are 2, 3 and 5 (quick for the FFT)."""
+    while True:
+        m = n
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1:
+            return n
+        n += 1
