@@ -29,7 +29,8 @@ class CRFOutput:
 
     Attributes:
         log_partition: ``(B,)`` log Z(I).
-        marginals: ``(B, K, T, H', W')`` P(l_i | I); each part's map sums to 1.
+        marginals: ``(B, K, T, H', W')`` P(l_i | I); each part's map sums to 1 (to 0 for an
+            image where no pose is supported, whose ``log_partition`` is ``-inf``).
         log_marginals: ``(B, K, T, H', W')`` their logs (``-inf`` for unsupported states).
         unaries: ``(B, K, T, H', W')`` the unary potentials used (filter responses plus any
             additive unary), so that :meth:`TreeCRF.score_unaries` can reuse them.
@@ -254,7 +255,10 @@ class TreeCRF(nn.Module):
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
         outside = self._downward(phi, messages)
         full = torch.stack([b + o for b, o in zip(beliefs, outside)], 1)
-        log_marginals = full - safe_logsumexp(full, (2, 3, 4))[:, :, None, None, None]
+        norm = safe_logsumexp(full, (2, 3, 4))[:, :, None, None, None]
+        # An image without any supported pose (log Z = -inf) gets all-zero marginals, not NaN.
+        norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
+        log_marginals = full - norm
         return CRFOutput(log_z, log_marginals.exp(), log_marginals, phi)
 
     def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:

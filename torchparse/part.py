@@ -153,19 +153,24 @@ class Part(nn.Module):
     def message_up(self, semiring: type[Semiring], belief: Tensor) -> Tensor:
         """Message to the parent (eq. 4): ``(B, T, H', W')`` over own states -> over parent states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
+        oy, ox = self._line_offsets()
         out = semiring.correlate(belief, self.angle_kernel(), 1, 0, circular=True)
-        out = semiring.correlate(out, ky, 2, sy)
-        out = semiring.correlate(out, kx, 3, sx)
-        return _translate(out, self.offsets(), 1)
+        out = semiring.correlate(out, ky, 2, sy + oy)
+        return semiring.correlate(out, kx, 3, sx + ox)
 
     def message_down(self, semiring: type[Semiring], outside: Tensor) -> Tensor:
         """Message from the parent (eq. 6): ``(B, T, H', W')`` over parent states -> over own states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
+        oy, ox = self._line_offsets()
+        out = semiring.correlate(outside, kx.flip(0), 3, -(sx + kx.shape[0] - 1) - ox)
+        out = semiring.correlate(out, ky.flip(0), 2, -(sy + ky.shape[0] - 1) - oy)
         w = self.angle_kernel()
-        out = _translate(outside, self.offsets(), -1)
-        out = semiring.correlate(out, kx.flip(0), 3, -(sx + kx.shape[0] - 1))
-        out = semiring.correlate(out, ky.flip(0), 2, -(sy + ky.shape[0] - 1))
         return semiring.correlate(out, torch.roll(w.flip(0), 1), 1, 0, circular=True)
+
+    def _line_offsets(self) -> tuple[Tensor, Tensor]:
+        """Offsets as per-line starts for (B, T, ., .) maps correlated along y or x: two ``(T, 1)``."""
+        offsets = self.offsets()
+        return offsets[:, :1], offsets[:, 1:]
 
     def pairwise(self, states: Tensor, parent_states: Tensor) -> Tensor:
         """``psi`` for long ``(N, 3)`` own and parent states ``(t, y, x)``; ``(N,)``, ``-inf`` off-grid."""
@@ -216,16 +221,3 @@ def _kernel_at(kernel: Tensor, q: Tensor) -> Tensor:
     inside = (q >= 0) & (q < kernel.shape[0])
     value = kernel[q.clamp(0, kernel.shape[0] - 1)]
     return torch.where(inside, value, torch.full_like(value, float("-inf")))
-
-
-def _translate(x: Tensor, offsets: Tensor, sign: int) -> Tensor:
-    """``out[b, t, y, x] = x[b, t, y + sign*oy[t], x + sign*ox[t]]``, ``-inf`` off the grid."""
-    if not bool(offsets.any()):
-        return x
-    _, num_t, height, width = x.shape
-    ys = torch.arange(height, device=x.device)[None, :] + sign * offsets[:, :1]  # (T, H)
-    xs = torch.arange(width, device=x.device)[None, :] + sign * offsets[:, 1:]  # (T, W)
-    inside = ((ys >= 0) & (ys < height))[:, :, None] & ((xs >= 0) & (xs < width))[:, None, :]
-    t = torch.arange(num_t, device=x.device)[:, None, None]
-    moved = x[:, t, ys.clamp(0, height - 1)[:, :, None], xs.clamp(0, width - 1)[:, None, :]]
-    return torch.where(inside, moved, torch.full_like(moved, float("-inf")))

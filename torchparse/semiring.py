@@ -8,6 +8,8 @@ runs in either: ``LogSemiring`` (log-sum-exp: partition function and marginals) 
 ``correlate(x, kernel, dim, start, circular)`` returns ``out`` with
 ``out[..., p, ...] = (+)_q kernel[q] (x) x[..., p + start + q, ...]`` for ``q = 0..L-1``, where
 positions outside ``0..N-1`` hold the semiring zero (``-inf``), or wrap around when ``circular``.
+``start`` is an int, or a long tensor broadcastable to the shape of ``x`` without ``dim`` (one
+start per line: this is how a per-orientation offset is applied).
 """
 
 from __future__ import annotations
@@ -54,12 +56,24 @@ def safe_logsumexp(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     return safe_log(total) + shift.reshape(total.shape)
 
 
-def _extend(x: Tensor, start: int, length: int, circular: bool) -> Tensor:
-    """``x`` along its last dim at positions ``start .. start + length - 1`` (``-inf`` or wrapped outside)."""
+def _extend(x: Tensor, start: int | Tensor, length: int, circular: bool) -> Tensor:
+    """``x`` along its last dim at positions ``start .. start + length - 1`` (``-inf`` or wrapped outside).
+
+    ``start`` is an int or a long tensor broadcastable to ``x.shape[:-1]``, one start per line.
+    """
     n = x.shape[-1]
+    if isinstance(start, Tensor):
+        index = start.unsqueeze(-1) + torch.arange(length, device=x.device)
+        if circular:
+            index = index % n
+        index = index.expand(*x.shape[:-1], length)
+        taken = x.gather(-1, index.clamp(0, n - 1))
+        if circular:
+            return taken
+        inside = (index >= 0) & (index < n)
+        return torch.where(inside, taken, torch.full_like(taken, float("-inf")))
     if circular:
-        index = (torch.arange(length, device=x.device) + start) % n
-        return x.index_select(-1, index)
+        return x.index_select(-1, (torch.arange(length, device=x.device) + start) % n)
     left, right = max(0, -start), max(0, start + length - n)
     padded = F.pad(x, (left, right), value=float("-inf")) if left or right else x
     return padded[..., start + left : start + left + length]
@@ -75,7 +89,7 @@ class Semiring:
         raise NotImplementedError
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int, circular: bool = False) -> Tensor:
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
         raise NotImplementedError
 
 
@@ -95,7 +109,7 @@ class LogSemiring(Semiring):
         return safe_logsumexp(x, dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int, circular: bool = False) -> Tensor:
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
         x = x.movedim(dim, -1)
         n, length = x.shape[-1], kernel.shape[0]
         ext = _extend(x, start, n + length - 1, circular)
@@ -131,7 +145,7 @@ class MaxSemiring(Semiring):
         return x.amax(dim=dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int, circular: bool = False) -> Tensor:
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
         x = x.movedim(dim, -1)
         n, length = x.shape[-1], kernel.shape[0]
         ext = _extend(x, start, n + length - 1, circular)

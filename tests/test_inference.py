@@ -1,0 +1,181 @@
+"""Inference against brute-force enumeration of every pose, on tiny trees."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import DEVICES, brute_force, brute_marginals, make_crf
+
+# tree, T, stride, feature (H, W), num_bins, bin_size, angle_bin_size
+CASES = [
+    ("chain", 1, 1, (3, 3), 3, 1, 1),
+    ("chain", 3, 1, (3, 3), 3, 1, 1),
+    ("chain", 4, 2, (5, 6), 3, 1, 2),
+    ("star", 1, 1, (3, 3), 1, 2, 1),
+    ("star", 3, 2, (4, 3), 3, 1, 3),
+    ("branch", 1, 2, (6, 5), 3, 1, 1),
+    ("branch", 3, 1, (2, 2), 1, 1, 1),
+    ("branch", 4, 1, (2, 2), 3, 1, 1),
+]
+IDS = [f"{c[0]}-T{c[1]}-s{c[2]}-{c[3][0]}x{c[3][1]}-bins{c[4]}x{c[5]}-ab{c[6]}" for c in CASES]
+
+
+def _setup(case, seed=0, device="cpu", dtype=torch.float64, with_unary=False):
+    tree, T, stride, (H, W), nb, bs, ab = case
+    crf = make_crf(tree, T, stride, num_bins=nb, bin_size=bs, angle_bin_size=ab, seed=seed,
+                   device=device, dtype=dtype, mu_scale=0.6)
+    g = torch.Generator().manual_seed(seed + 100)
+    feats = torch.randn(2, 2, H, W, generator=g, dtype=dtype).to(device)
+    unary = None
+    if with_unary:
+        Hs, Ws = crf.grid_size(H, W)
+        unary = torch.randn(2, crf.num_parts, T, Hs, Ws, generator=g, dtype=dtype).to(device)
+        unary[unary < -1.2] = float("-inf")  # forbidden states
+    return crf, feats, unary
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("with_unary", [False, True], ids=["features", "plus-unary"])
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_partition_and_marginals_match_enumeration(case, with_unary, device):
+    crf, feats, unary = _setup(case, device=device, with_unary=with_unary)
+    out = crf(feats, unary)
+    for b in range(2):
+        u = None if unary is None else unary[b : b + 1]
+        poses, scores = brute_force(crf, feats[b : b + 1], u)
+        assert torch.isfinite(scores).any() and not torch.isfinite(scores).all(), "case should have a support limit"
+        logz = torch.logsumexp(scores, 0)
+        torch.testing.assert_close(out.log_partition[b], logz, rtol=1e-10, atol=1e-10)
+        brute = brute_marginals(poses, scores, out.marginals.shape[1:])
+        torch.testing.assert_close(out.marginals[b], brute, rtol=0, atol=1e-10)
+        assert (out.marginals[b][brute == 0] == 0).all(), "an impossible state got mass"
+        torch.testing.assert_close(crf.log_partition(feats[b : b + 1], u)[0], logz, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_map_is_the_best_enumerated_pose(case):
+    crf, feats, unary = _setup(case, seed=1, with_unary=True)
+    best = crf.map(feats, unary)
+    assert best.shape == (2, crf.num_parts, 3) and best.dtype == torch.long
+    for b in range(2):
+        poses, scores = brute_force(crf, feats[b : b + 1], unary[b : b + 1])
+        top = scores.max()
+        got = crf.score(feats[b : b + 1], best[b : b + 1], unary[b : b + 1])[0]
+        torch.testing.assert_close(got, top, rtol=1e-12, atol=1e-12)
+        if (scores > top - 1e-9).sum() == 1:  # unique maximiser: the pose itself must match
+            assert torch.equal(best[b], poses[scores.argmax()])
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_log_prob_normalises_over_the_support(case):
+    crf, feats, unary = _setup(case, seed=2, with_unary=True)
+    poses, scores = brute_force(crf, feats[:1], unary[:1])
+    lp = torch.cat([crf.log_prob(feats[:1].expand(len(c), -1, -1, -1), c, unary[:1].expand(len(c), -1, -1, -1, -1))
+                    for c in poses.split(4096)])
+    torch.testing.assert_close(torch.logsumexp(lp, 0), torch.zeros((), dtype=lp.dtype), atol=1e-10, rtol=0)
+    assert (lp[torch.isfinite(lp)] <= 1e-12).all()
+    assert torch.equal(torch.isfinite(lp), torch.isfinite(scores))
+
+
+def _chi_square_pvalue(counts: torch.Tensor, expected: torch.Tensor) -> float:
+    """Pearson chi-square p-value, cells with expected count < 5 pooled into one."""
+    small = expected < 5
+    obs = torch.cat([counts[~small], counts[small].sum().reshape(1)])
+    exp = torch.cat([expected[~small], expected[small].sum().reshape(1)])
+    keep = exp > 0
+    obs, exp = obs[keep], exp[keep]
+    stat = ((obs - exp) ** 2 / exp).sum()
+    dof = torch.tensor(float(len(obs) - 1), dtype=torch.float64)
+    return float(torch.special.gammaincc(dof / 2, stat / 2))
+
+
+@pytest.mark.parametrize("case", [CASES[1], CASES[2], CASES[4], CASES[6]], ids=[IDS[1], IDS[2], IDS[4], IDS[6]])
+def test_samples_follow_the_joint_distribution(case):
+    crf, feats, unary = _setup(case, seed=3, with_unary=True)
+    n = 30000
+    gen = torch.Generator().manual_seed(1234)
+    samples = crf.sample(feats, n, unary, generator=gen)
+    assert samples.shape == (n, 2, crf.num_parts, 3) and samples.dtype == torch.long
+    for b in range(2):
+        poses, scores = brute_force(crf, feats[b : b + 1], unary[b : b + 1])
+        s = samples[:, b]
+        assert torch.isfinite(crf.score(feats[b : b + 1].expand(n, -1, -1, -1), s,
+                                        unary[b : b + 1].expand(n, -1, -1, -1, -1))).all()
+        # joint cell index of every enumerated pose and every sample
+        _, K, T, H, W = unary.shape
+        radix = torch.tensor([T * H * W] * K).cumprod(0) // (T * H * W)
+        def cell(p):
+            return ((p[..., 0] * H + p[..., 1]) * W + p[..., 2]) @ radix
+        order = torch.argsort(cell(poses))
+        expected = (scores - torch.logsumexp(scores, 0)).exp()[order] * n
+        counts = torch.zeros_like(expected)
+        pos = torch.searchsorted(cell(poses)[order], cell(s))
+        counts.index_add_(0, pos, torch.ones(n, dtype=counts.dtype))
+        assert _chi_square_pvalue(counts, expected) > 1e-3
+
+
+def test_sampling_is_reproducible_with_a_generator():
+    crf, feats, unary = _setup(CASES[2], with_unary=True)
+    a = crf.sample(feats, 50, unary, generator=torch.Generator().manual_seed(7))
+    b = crf.sample(feats, 50, unary, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_downward_marginals_equal_gradient_of_log_partition(case):
+    """The CRF identity d log Z / d unary = marginals, with marginals from the explicit downward pass."""
+    crf, feats, unary = _setup(case, seed=4, with_unary=True)
+    unary = unary.clone().requires_grad_(True)
+    out = crf(feats, unary)
+    (grad,) = torch.autograd.grad(out.log_partition.sum(), unary)
+    torch.testing.assert_close(grad, out.marginals.detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out.marginals.sum((2, 3, 4)), torch.ones(2, crf.num_parts, dtype=grad.dtype))
+
+
+@pytest.mark.parametrize("case", [CASES[2], CASES[4], CASES[5]], ids=[IDS[2], IDS[4], IDS[5]])
+def test_every_part_carries_the_same_partition_function(case):
+    """Unnormalised beliefs of every part sum to Z: catches a mis-scaled downward message."""
+    crf, feats, unary = _setup(case, seed=5, with_unary=True)
+    phi = crf.unaries(feats, unary)
+    beliefs, messages = crf._upward(phi, __import__("torchparse").LogSemiring)
+    outside = crf._downward(phi, messages)
+    log_z = crf.log_partition_unaries(phi)
+    for b, o in zip(beliefs, outside):
+        torch.testing.assert_close(torch.logsumexp((b + o).flatten(1), 1), log_z, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batch_equals_one_image_at_a_time(device):
+    crf, feats, unary = _setup(CASES[4], seed=6, device=device, with_unary=True)
+    out = crf(feats, unary)
+    best = crf.map(feats, unary)
+    for b in range(2):
+        one = crf(feats[b : b + 1], unary[b : b + 1])
+        torch.testing.assert_close(one.log_partition[0], out.log_partition[b], rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(one.marginals[0], out.marginals[b], rtol=1e-13, atol=1e-13)
+        assert torch.equal(crf.map(feats[b : b + 1], unary[b : b + 1])[0], best[b])
+
+
+def test_part_channels_read_only_their_own_features():
+    crf = make_crf("chain", 3, num_bins=3, part_channels=[[0], [1, 2], [2]], C=3)
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(1, 3, 3, 3, generator=g, dtype=torch.float64)
+    assert crf.parts[1].filter.shape[0] == 2
+    out = crf(feats)
+    poses, scores = brute_force(crf, feats)
+    torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-10, atol=1e-10)
+    changed = feats.clone()
+    changed[:, 0] += 5.0  # channel 0 feeds part 0 only
+    phi, phi2 = crf.unaries(feats), crf.unaries(changed)
+    assert not torch.allclose(phi[:, 0], phi2[:, 0])
+    torch.testing.assert_close(phi[:, 1:], phi2[:, 1:])
+
+
+def test_no_supported_pose_gives_minus_inf_and_no_nan():
+    crf = make_crf("chain", 3, num_bins=1, mu_scale=0.0)
+    with torch.no_grad():
+        crf.parts[1].set_mean_offset((10.0, 0.0))  # the child can never be 10 cells away on a 3x3 grid
+    feats = torch.randn(1, 2, 3, 3, dtype=torch.float64)
+    out = crf(feats)
+    assert out.log_partition[0] == float("-inf")
+    assert not out.marginals.isnan().any() and (out.marginals == 0).all()

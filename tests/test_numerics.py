@@ -1,0 +1,105 @@
+"""Extreme potentials, forbidden states, dtypes and the two unary methods."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import DEVICES, brute_force, brute_marginals, make_crf
+
+import torchparse as tp
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("scale", [1e2, 1e3, 1e4])
+def test_float32_extreme_unaries_stay_finite_and_match_float64(scale, device):
+    crf64 = make_crf("branch", 4, 1, num_bins=5, bin_size=1, mu_scale=1.0, seed=1, device=device)
+    crf32 = make_crf("branch", 4, 1, num_bins=5, bin_size=1, mu_scale=1.0, seed=1, device=device,
+                     dtype=torch.float32)
+    g = torch.Generator().manual_seed(11)
+    feats = torch.randn(2, 2, 7, 6, generator=g, dtype=torch.float64)
+    unary = (torch.randn(2, 4, 4, 7, 6, generator=g, dtype=torch.float64) * scale).to(device)
+    feats = feats.to(device)
+    out64 = crf64(feats, unary)
+    unary32 = unary.float().requires_grad_(True)
+    out32 = crf32(feats.float(), unary32)
+    assert torch.isfinite(out32.log_partition).all()
+    assert torch.isfinite(out32.marginals).all()
+    torch.testing.assert_close(out32.marginals.sum((2, 3, 4)), torch.ones(2, 4, device=device), atol=1e-5, rtol=0)
+    torch.testing.assert_close(out32.log_partition.double(), out64.log_partition, rtol=1e-6, atol=1e-3)
+    # Both precisions round differently near ties; away from them the marginals agree.
+    torch.testing.assert_close(out32.marginals.double(), out64.marginals, atol=2e-3, rtol=0)
+    out32.log_partition.sum().backward()
+    assert torch.isfinite(unary32.grad).all()
+    assert all(torch.isfinite(p.grad).all() for p in crf32.parameters() if p.grad is not None)
+    best = crf32.map(feats.float(), unary32.detach())
+    torch.testing.assert_close(crf64.score(feats, best, unary), crf64.score(feats, crf64.map(feats, unary), unary),
+                               rtol=1e-6, atol=scale * 1e-6)
+
+
+def test_large_range_uses_the_exact_path_and_stays_exact():
+    """Values spanning far more than float64's exp range, checked against enumeration."""
+    crf = make_crf("chain", 3, 1, num_bins=3, bin_size=1, mu_scale=0.6, seed=2)
+    g = torch.Generator().manual_seed(2)
+    feats = torch.randn(1, 2, 3, 3, generator=g, dtype=torch.float64)
+    unary = torch.randn(1, 3, 3, 3, 3, generator=g, dtype=torch.float64) * 3e3
+    out = crf(feats, unary)
+    poses, scores = brute_force(crf, feats, unary)
+    torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(out.marginals[0], brute_marginals(poses, scores, out.marginals.shape[1:]),
+                               atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_forbidden_states_give_no_nan_values_or_gradients(dtype, device):
+    crf = make_crf("star", 3, 2, num_bins=3, bin_size=1, mu_scale=0.6, seed=4, dtype=dtype, device=device)
+    g = torch.Generator().manual_seed(4)
+    feats = torch.randn(2, 2, 8, 8, generator=g).to(device=device, dtype=dtype)
+    unary = torch.zeros(2, 4, 3, 4, 4, device=device, dtype=dtype)
+    unary[:, :, :, :2] = float("-inf")  # half of every map forbidden
+    unary[1, 2] = float("-inf")  # image 1: part 2 has no state at all
+    unary.requires_grad_(True)
+    out = crf(feats, unary)
+    assert torch.isfinite(out.log_partition[0]) and out.log_partition[1] == float("-inf")
+    assert not out.marginals.isnan().any() and not out.log_marginals.isnan().any()
+    assert (out.marginals[0][:, :, :2] == 0).all()
+    (out.log_partition[0] + (out.marginals * torch.rand_like(out.marginals)).sum()).backward()
+    assert not unary.grad.isnan().any()
+    for p in crf.parameters():
+        assert not p.grad.isnan().any()
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_fft_and_direct_unaries_agree(stride):
+    sk = tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(9, 5), (6, 4), (3, 3)])
+    g = torch.Generator().manual_seed(stride)
+    crfs = [tp.TreeCRF(sk, in_channels=3, num_orientations=6, stride=stride, unary_method=m).double()
+            for m in ("direct", "fft")]
+    crfs[1].load_state_dict(crfs[0].state_dict())
+    with torch.no_grad():
+        for p in crfs[0].parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+        crfs[1].load_state_dict(crfs[0].state_dict())
+    feats = torch.randn(2, 3, 23, 17, generator=g, dtype=torch.float64)
+    direct, fft = (c.unaries(feats) for c in crfs)
+    assert direct.shape == (2, 3, 6, -(-23 // stride), -(-17 // stride))
+    torch.testing.assert_close(fft, direct, rtol=1e-9, atol=1e-9)
+
+
+def test_float32_and_float64_agree_on_ordinary_inputs():
+    crf64 = make_crf("branch", 3, 2, num_bins=3, bin_size=2, mu_scale=1.0, seed=8)
+    crf32 = make_crf("branch", 3, 2, num_bins=3, bin_size=2, mu_scale=1.0, seed=8, dtype=torch.float32)
+    feats = torch.randn(3, 2, 12, 10, dtype=torch.float64)
+    a, b = crf64(feats), crf32(feats.float())
+    torch.testing.assert_close(b.log_partition.double(), a.log_partition, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b.marginals.double(), a.marginals, rtol=0, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    crf = make_crf("branch", 4, 2, num_bins=3, bin_size=1, mu_scale=1.0, seed=9)
+    feats = torch.randn(2, 2, 10, 10, dtype=torch.float64)
+    cpu = crf(feats)
+    gpu = crf.cuda()(feats.cuda())
+    torch.testing.assert_close(gpu.log_partition.cpu(), cpu.log_partition)
+    torch.testing.assert_close(gpu.marginals.cpu(), cpu.marginals)
