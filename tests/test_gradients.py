@@ -22,7 +22,7 @@ def _inputs(case, seed=0):
 def _functional(crf, names):
     """f(*params) -> (log Z, weighted marginals) with the named parameters substituted."""
     def run(feats, weights, *values):
-        params = dict(zip(names, values))
+        params = dict(zip(names, values, strict=True))
         out = torch.func.functional_call(crf, params, (feats,))
         return out.log_partition, (out.marginals * weights).sum((1, 2, 3, 4))
     return run
@@ -64,7 +64,7 @@ def test_alpha_gradient_is_expected_bin_count():
     (grad,) = torch.autograd.grad(crf.log_partition(feats).sum(), part.alpha_y)
     poses, scores = brute_force(crf, feats)
     prob = (scores - torch.logsumexp(scores, 0)).exp()
-    (ky, sy), _ = part.spatial_kernels()
+    (_ky, sy), _ = part.spatial_kernels()
     oy = part.offsets()[poses[:, 1, 0], 0]
     q = poses[:, 2, 1] - poses[:, 1, 1] - oy - sy
     ok = torch.isfinite(scores)

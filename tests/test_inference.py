@@ -104,7 +104,7 @@ def test_samples_follow_the_joint_distribution(case):
         # joint cell index of every enumerated pose and every sample
         _, K, T, H, W = unary.shape
         radix = torch.tensor([T * H * W] * K).cumprod(0) // (T * H * W)
-        def cell(p):
+        def cell(p, H=H, W=W, radix=radix):
             return ((p[..., 0] * H + p[..., 1]) * W + p[..., 2]) @ radix
         order = torch.argsort(cell(poses))
         expected = (scores - torch.logsumexp(scores, 0)).exp()[order] * n
@@ -140,7 +140,7 @@ def test_every_part_carries_the_same_partition_function(case):
     beliefs, messages = crf._upward(phi, __import__("torchparse").LogSemiring)
     outside = crf._downward(phi, messages)
     log_z = crf.log_partition_unaries(phi)
-    for b, o in zip(beliefs, outside):
+    for b, o in zip(beliefs, outside, strict=True):
         torch.testing.assert_close(torch.logsumexp((b + o).flatten(1), 1), log_z, rtol=1e-12, atol=1e-12)
 
 
@@ -162,7 +162,7 @@ def test_part_channels_read_only_their_own_features():
     feats = torch.randn(1, 3, 3, 3, generator=g, dtype=torch.float64)
     assert crf.parts[1].filter.shape[0] == 2
     out = crf(feats)
-    poses, scores = brute_force(crf, feats)
+    _poses, scores = brute_force(crf, feats)
     torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-10, atol=1e-10)
     changed = feats.clone()
     changed[:, 0] += 5.0  # channel 0 feeds part 0 only

@@ -11,9 +11,9 @@ from .semiring import LogSemiring, MaxSemiring
 from .skeleton import HUMAN10_NAMES, Skeleton
 
 __all__ = [
+    "HUMAN10_NAMES",
     "CRFOutput",
     "FilterRotator",
-    "HUMAN10_NAMES",
     "LogSemiring",
     "MaxSemiring",
     "Part",

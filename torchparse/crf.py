@@ -14,7 +14,7 @@ from .part import Part
 from .semiring import LogSemiring, MaxSemiring, Semiring, safe_logsumexp
 from .skeleton import Skeleton
 
-__all__ = ["TreeCRF", "CRFOutput"]
+__all__ = ["CRFOutput", "TreeCRF"]
 
 logger = logging.getLogger(__name__)
 
@@ -91,9 +91,8 @@ class TreeCRF(nn.Module):
         self.unary_method = unary_method
         channels = self._check_channels(part_channels)
         self.parts = nn.ModuleList(
-            Part(size, len(ch), num_orientations, stride, num_bins, bin_size, angle_bin_size,
-                 has_parent=parent != -1)
-            for size, ch, parent in zip(skeleton.part_sizes, channels, skeleton.parents)
+            Part(size, len(ch), num_orientations, stride, num_bins, bin_size, angle_bin_size, has_parent=parent != -1)
+            for size, ch, parent in zip(skeleton.part_sizes, channels, skeleton.parents, strict=True)
         )
         self.part_channels = channels
         for i, ch in enumerate(channels):
@@ -110,8 +109,9 @@ class TreeCRF(nn.Module):
         for i, ch in enumerate(part_channels):
             ch = tuple(int(c) for c in ch)
             if not ch or any(not 0 <= c < self.in_channels for c in ch):
-                raise ValueError(f"part {i} reads channels {ch}: they must be a non-empty subset of "
-                                 f"0..{self.in_channels - 1}")
+                raise ValueError(
+                    f"part {i} reads channels {ch}: they must be a non-empty subset of 0..{self.in_channels - 1}"
+                )
             out.append(ch)
         return out
 
@@ -146,8 +146,9 @@ class TreeCRF(nn.Module):
             return
         expected = (features.shape[0], self.num_parts, self.num_orientations, *self.grid_size(*features.shape[2:]))
         if tuple(unary.shape) != expected:
-            raise ValueError(f"the additive unary must have shape (B, K, T, H', W') = {expected}, "
-                             f"got {tuple(unary.shape)}")
+            raise ValueError(
+                f"the additive unary must have shape (B, K, T, H', W') = {expected}, got {tuple(unary.shape)}"
+            )
         if bool(torch.isnan(unary).any()) or bool((unary == float("inf")).any()):
             raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
 
@@ -155,15 +156,18 @@ class TreeCRF(nn.Module):
         if not isinstance(poses, Tensor) or poses.dtype != torch.long:
             raise ValueError("poses must be a long tensor of shape (B, K, 3) holding (t, y, x)")
         if tuple(poses.shape) != (batch, self.num_parts, 3):
-            raise ValueError(f"poses must have shape (B, K, 3) = {(batch, self.num_parts, 3)}, got {tuple(poses.shape)}")
+            expected = (batch, self.num_parts, 3)
+            raise ValueError(f"poses must have shape (B, K, 3) = {expected}, got {tuple(poses.shape)}")
         limits = (self.num_orientations, *grid)
         for axis, name in enumerate("tyx"):
             values = poses[..., axis]
             bad = (values < 0) | (values >= limits[axis])
             if bool(bad.any()):
                 b, k = (int(v) for v in bad.nonzero()[0])
-                raise ValueError(f"pose {b}, part {k} ({self.skeleton.names[k]!r}) has {name} = "
-                                 f"{int(values[b, k])}, outside 0..{limits[axis] - 1}")
+                raise ValueError(
+                    f"pose {b}, part {k} ({self.skeleton.names[k]!r}) has {name} = "
+                    f"{int(values[b, k])}, outside 0..{limits[axis] - 1}"
+                )
 
     # -- unary -------------------------------------------------------------------------------------
 
@@ -254,7 +258,7 @@ class TreeCRF(nn.Module):
         beliefs, messages = self._upward(phi, LogSemiring)
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
         outside = self._downward(phi, messages)
-        full = torch.stack([b + o for b, o in zip(beliefs, outside)], 1)
+        full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
         norm = safe_logsumexp(full, (2, 3, 4))[:, :, None, None, None]
         # An image without any supported pose (log Z = -inf) gets all-zero marginals, not NaN.
         norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
@@ -305,8 +309,9 @@ class TreeCRF(nn.Module):
         return self._descend(beliefs, _unravel(flat, root.shape[1:]), lambda s: s.argmax(1))
 
     @torch.no_grad()
-    def sample(self, features: Tensor, n: int, unary: Tensor | None = None,
-               generator: torch.Generator | None = None) -> Tensor:
+    def sample(
+        self, features: Tensor, n: int, unary: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``."""
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
@@ -320,8 +325,9 @@ class TreeCRF(nn.Module):
         def draw(scores: Tensor) -> Tensor:
             return torch.multinomial(torch.softmax(scores, 1), 1, generator=generator).squeeze(1)
 
-        states = self._descend(beliefs, _unravel(flat, root.shape[1:]), draw,
-                               batch=torch.arange(batch, device=root.device).repeat(n))
+        states = self._descend(
+            beliefs, _unravel(flat, root.shape[1:]), draw, batch=torch.arange(batch, device=root.device).repeat(n)
+        )
         return states.reshape(n, batch, self.num_parts, 3)
 
     def _descend(self, beliefs: list[Tensor], root_states: Tensor, choose, batch: Tensor | None = None) -> Tensor:

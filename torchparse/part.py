@@ -139,8 +139,10 @@ class Part(nn.Module):
     def spatial_kernels(self) -> tuple[tuple[Tensor, int], tuple[Tensor, int]]:
         """Per-cell kernels along y and x with their first deviation: ``((k_y, start_y), (k_x, start_x))``."""
         out = []
-        for alpha, n, b in ((self.alpha_y, self.num_bins[0], self.bin_size[0]),
-                            (self.alpha_x, self.num_bins[1], self.bin_size[1])):
+        for alpha, n, b in (
+            (self.alpha_y, self.num_bins[0], self.bin_size[0]),
+            (self.alpha_x, self.num_bins[1], self.bin_size[1]),
+        ):
             out.append((alpha.repeat_interleave(b), -(n // 2) * b - b // 2))
         return out[0], out[1]
 
@@ -153,24 +155,18 @@ class Part(nn.Module):
     def message_up(self, semiring: type[Semiring], belief: Tensor) -> Tensor:
         """Message to the parent (eq. 4): ``(B, T, H', W')`` over own states -> over parent states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
-        oy, ox = self._line_offsets()
-        out = semiring.correlate(belief, self.angle_kernel(), 1, 0, circular=True)
-        out = semiring.correlate(out, ky, 2, sy + oy)
-        return semiring.correlate(out, kx, 3, sx + ox)
+        offsets = self.offsets()
+        out = semiring.circulant(belief, self.angle_kernel())
+        out = semiring.correlate(out, ky, 2, sy + offsets[:, 0])
+        return semiring.correlate(out, kx, 3, sx + offsets[:, 1])
 
     def message_down(self, semiring: type[Semiring], outside: Tensor) -> Tensor:
         """Message from the parent (eq. 6): ``(B, T, H', W')`` over parent states -> over own states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
-        oy, ox = self._line_offsets()
-        out = semiring.correlate(outside, kx.flip(0), 3, -(sx + kx.shape[0] - 1) - ox)
-        out = semiring.correlate(out, ky.flip(0), 2, -(sy + ky.shape[0] - 1) - oy)
-        w = self.angle_kernel()
-        return semiring.correlate(out, torch.roll(w.flip(0), 1), 1, 0, circular=True)
-
-    def _line_offsets(self) -> tuple[Tensor, Tensor]:
-        """Offsets as per-line starts for (B, T, ., .) maps correlated along y or x: two ``(T, 1)``."""
         offsets = self.offsets()
-        return offsets[:, :1], offsets[:, 1:]
+        out = semiring.correlate(outside, kx.flip(0), 3, -(sx + kx.shape[0] - 1) - offsets[:, 1])
+        out = semiring.correlate(out, ky.flip(0), 2, -(sy + ky.shape[0] - 1) - offsets[:, 0])
+        return semiring.circulant(out, torch.roll(self.angle_kernel().flip(0), 1))
 
     def pairwise(self, states: Tensor, parent_states: Tensor) -> Tensor:
         """``psi`` for long ``(N, 3)`` own and parent states ``(t, y, x)``; ``(N,)``, ``-inf`` off-grid."""

@@ -70,8 +70,9 @@ class FilterRotator(nn.Module):
 
 
 def _splat_map(h: int, w: int, num_orientations: int) -> tuple[Tensor, Tensor, Tensor, tuple[int, int, int, int]]:
-    rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
-                                indexing="ij")
+    rows, cols = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
+    )
     along, across = rows.reshape(-1), cols.reshape(-1) - (w // 2)
     points_xy = torch.stack([across, along], 0)  # (2, h*w) as (x, y) column vectors
     degrees = torch.rad2deg(orientation_angles(num_orientations))

@@ -1,15 +1,15 @@
-"""The two semirings of tree message passing, over tensors of log-values.
+"""The two semirings of tree message passing, over ``(B, T, H, W)`` maps of log-values.
 
-Both provide ``sum`` (the semiring sum over dimensions) and ``correlate`` (a 1-D semiring
-correlation along one dimension). Message passing in :mod:`torchparse.crf` is written once and
-runs in either: ``LogSemiring`` (log-sum-exp: partition function and marginals) or
-``MaxSemiring`` (max: the most likely pose).
+Both provide ``sum`` (the semiring sum over dimensions), ``correlate`` (a 1-D semiring
+correlation along ``y`` or ``x``) and ``circulant`` (a circular one along the orientations).
+Message passing in :mod:`torchparse.crf` is written once and runs in either: ``LogSemiring``
+(log-sum-exp: partition function and marginals) or ``MaxSemiring`` (max: the most likely pose).
 
-``correlate(x, kernel, dim, start, circular)`` returns ``out`` with
-``out[..., p, ...] = (+)_q kernel[q] (x) x[..., p + start + q, ...]`` for ``q = 0..L-1``, where
-positions outside ``0..N-1`` hold the semiring zero (``-inf``), or wrap around when ``circular``.
-``start`` is an int, or a long tensor broadcastable to the shape of ``x`` without ``dim`` (one
-start per line: this is how a per-orientation offset is applied).
+``correlate(x, kernel, dim, start)`` for ``dim`` 2 (y) or 3 (x) returns
+``out[b, t, ..p..] = (+)_q kernel[q] (x) x[b, t, ..p + start[t] + q..]`` for ``q = 0..L-1``,
+positions off the grid holding the semiring zero ``-inf``; ``start`` is an int or a long ``(T,)``
+tensor (a per-orientation offset). ``circulant(x, w)`` returns
+``out[b, j] = (+)_d w[d] (x) x[b, (j + d) mod T]``.
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["LogSemiring", "MaxSemiring", "Semiring", "safe_log", "safe_logsumexp"]
+
+# Lines longer than this are correlated in blocks, so that the cost stays linear in their length.
+_WHOLE_LINE = 128
+_MIN_BLOCK = 64
 
 
 class _SafeLog(torch.autograd.Function):
@@ -56,27 +60,32 @@ def safe_logsumexp(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     return safe_log(total) + shift.reshape(total.shape)
 
 
-def _extend(x: Tensor, start: int | Tensor, length: int, circular: bool) -> Tensor:
-    """``x`` along its last dim at positions ``start .. start + length - 1`` (``-inf`` or wrapped outside).
-
-    ``start`` is an int or a long tensor broadcastable to ``x.shape[:-1]``, one start per line.
-    """
-    n = x.shape[-1]
+def _starts(start: int | Tensor, num_t: int, device: torch.device) -> Tensor:
     if isinstance(start, Tensor):
-        index = start.unsqueeze(-1) + torch.arange(length, device=x.device)
-        if circular:
-            index = index % n
-        index = index.expand(*x.shape[:-1], length)
-        taken = x.gather(-1, index.clamp(0, n - 1))
-        if circular:
-            return taken
-        inside = (index >= 0) & (index < n)
-        return torch.where(inside, taken, torch.full_like(taken, float("-inf")))
-    if circular:
-        return x.index_select(-1, (torch.arange(length, device=x.device) + start) % n)
+        return start.reshape(-1).to(device=device, dtype=torch.long).expand(num_t)
+    return torch.full((num_t,), int(start), dtype=torch.long, device=device)
+
+
+def _extend(x: Tensor, dim: int, start: int, length: int) -> Tensor:
+    """``x`` along ``dim`` at positions ``start .. start + length - 1``, ``-inf`` off the grid."""
+    n = x.shape[dim]
     left, right = max(0, -start), max(0, start + length - n)
-    padded = F.pad(x, (left, right), value=float("-inf")) if left or right else x
-    return padded[..., start + left : start + left + length]
+    if left or right:
+        pad = [0, 0] * (x.dim() - 1 - dim) + [left, right]
+        x = F.pad(x, pad, value=float("-inf"))
+    return x.narrow(dim, start + left, length)
+
+
+def _aligned(x: Tensor, dim: int, starts: Tensor, length: int) -> Tensor:
+    """Per orientation ``t``: ``x`` along ``dim`` from ``starts[t]``, ``length`` long, ``-inf`` off the grid."""
+    low = int(starts.min())
+    ext = _extend(x, dim, low, length + int(starts.max()) - low)
+    shape = [1, -1, 1, 1]
+    shape[dim] = length
+    index = (starts - low).view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
+    sizes = list(ext.shape)
+    sizes[dim] = length
+    return ext.gather(dim, index.expand(sizes))
 
 
 class Semiring:
@@ -89,17 +98,21 @@ class Semiring:
         raise NotImplementedError
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        raise NotImplementedError
+
+    @staticmethod
+    def circulant(x: Tensor, w: Tensor) -> Tensor:
         raise NotImplementedError
 
 
 class LogSemiring(Semiring):
     """Log-sum-exp semiring, exact in floating point whatever the range of the inputs.
 
-    The correlation runs in the exponential domain (one ``conv1d``) after subtracting the maximum
-    of each line; outputs whose sum came out too small to be accurate, which happens only when a
-    line spans more than about 60 nats (float32) or 700 nats (float64), are recomputed exactly by
-    a log-sum-exp over their window.
+    Correlations run in the exponential domain, as banded matrix products, after subtracting the
+    maximum of each line; outputs whose sum came out too small to be accurate (possible only where
+    a line spans more than about 60 nats in float32, 700 in float64) are recomputed exactly by a
+    log-sum-exp over their window.
     """
 
     name = "log"
@@ -109,30 +122,84 @@ class LogSemiring(Semiring):
         return safe_logsumexp(x, dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
-        x = x.movedim(dim, -1)
-        n, length = x.shape[-1], kernel.shape[0]
-        ext = _extend(x, start, n + length - 1, circular)
-        shift = _finite_shift(ext, -1)
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        dim = dim % 4
+        if dim not in (2, 3):
+            raise ValueError(f"correlate runs along y (2) or x (3), got dim {dim}")
+        n, length = x.shape[dim], kernel.shape[0]
+        starts = _starts(start, x.shape[1], x.device)
+        low, span = int(starts.min()), int(starts.max() - starts.min())
+        block = n if n <= _WHOLE_LINE else max(_MIN_BLOCK, span + length - 1)
+        blocks = -(-n // block)
+        window = block + span + length - 1
+        ext = _extend(x, dim, low, (blocks - 1) * block + window)
+        shift = _finite_shift(ext, dim)
         kmax = _finite_shift(kernel, 0)
-        lines = torch.exp(ext - shift).reshape(-1, 1, n + length - 1)
-        weight = torch.exp(kernel - kmax).to(lines.dtype).view(1, 1, length)
-        total = F.conv1d(lines, weight).reshape(x.shape)
+        band = _band(torch.exp(kernel - kmax).to(x.dtype), starts - low, block, window)  # (T, block, window)
+        pieces = torch.exp(ext - shift).unfold(dim, window, block)  # window as the last dim
+        if dim == 2:  # (B, T, blocks, W, window) -> (B, T, blocks * block, W)
+            total = (pieces @ band.transpose(1, 2)[None, :, None]).transpose(3, 4).flatten(2, 3)
+        else:  # (B, T, H, blocks, window) -> (B, T, H, blocks * block)
+            total = (pieces @ band.transpose(1, 2)[None, :, None]).flatten(3, 4)
+        total = total.narrow(dim, 0, n)
         out = safe_log(total) + shift + kmax
         info = torch.finfo(x.dtype)
         inaccurate = total.detach() < length * info.tiny / info.eps
         if bool(inaccurate.any()):
-            out = out.masked_scatter(inaccurate, _exact_windows(ext, kernel, inaccurate, n))
-        return out.movedim(-1, dim)
+            out = _exact_correlate(out, inaccurate, ext, kernel, dim, starts - low)
+        return out
+
+    @staticmethod
+    def circulant(x: Tensor, w: Tensor) -> Tensor:
+        num_t = x.shape[1]
+        shift = _finite_shift(x, 1)
+        wmax = _finite_shift(w, 0)
+        matrix = torch.exp(w - wmax)[_circulant_index(num_t, x.device)].to(x.dtype)  # [j, i] = w[(i - j) mod T]
+        total = (matrix @ torch.exp(x - shift).flatten(2)).view(x.shape)
+        out = safe_log(total) + shift + wmax
+        info = torch.finfo(x.dtype)
+        inaccurate = total.detach() < num_t * info.tiny / info.eps
+        if bool(inaccurate.any()):
+            b, j, y, xx = inaccurate.nonzero().unbind(1)
+            windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
+            exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
+            out = out.index_put((b, j, y, xx), exact)
+        return out
 
 
-def _exact_windows(ext: Tensor, kernel: Tensor, mask: Tensor, n: int) -> Tensor:
-    """Log-sum-exp of ``kernel + window`` at the masked output positions, in mask order."""
-    windows = ext.unfold(-1, kernel.shape[0], 1)[mask] + kernel
-    best = windows.detach().amax(-1)
+def _circulant_index(num_t: int, device: torch.device) -> Tensor:
+    t = torch.arange(num_t, device=device)
+    return (t[None, :] - t[:, None]) % num_t
+
+
+def _band(kernel: Tensor, offsets: Tensor, rows: int, cols: int) -> Tensor:
+    """``band[t, p, r] = kernel[r - p - offsets[t]]`` (0 outside the kernel), ``(T, rows, cols)``."""
+    device = kernel.device
+    q = torch.arange(cols, device=device)[None, None, :] - torch.arange(rows, device=device)[None, :, None]
+    q = q - offsets[:, None, None]
+    inside = (q >= 0) & (q < kernel.shape[0])
+    return torch.where(
+        inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros((), dtype=kernel.dtype, device=device)
+    )
+
+
+def _logsumexp_rows(rows: Tensor) -> Tensor:
+    """``logsumexp`` over the last dim, ``-inf`` with zero gradient for rows that are all ``-inf``."""
+    best = rows.detach().amax(-1)
     supported = torch.isfinite(best)
-    windows = torch.where(supported.unsqueeze(-1), windows, torch.zeros_like(windows))
-    return torch.where(supported, torch.logsumexp(windows, -1), torch.full_like(best, float("-inf")))
+    rows = torch.where(supported.unsqueeze(-1), rows, torch.zeros_like(rows))
+    return torch.where(supported, torch.logsumexp(rows, -1), torch.full_like(best, float("-inf")))
+
+
+def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim: int, offsets: Tensor) -> Tensor:
+    """Replace the masked outputs of a correlation by an exact log-sum-exp over their windows."""
+    b, t, y, x = mask.nonzero().unbind(1)
+    q = torch.arange(kernel.shape[0], device=ext.device)
+    if dim == 2:
+        windows = ext[b[:, None], t[:, None], (y + offsets[t])[:, None] + q, x[:, None]]
+    else:
+        windows = ext[b[:, None], t[:, None], y[:, None], (x + offsets[t])[:, None] + q]
+    return out.index_put((b, t, y, x), _logsumexp_rows(windows + kernel))
 
 
 class MaxSemiring(Semiring):
@@ -145,11 +212,18 @@ class MaxSemiring(Semiring):
         return x.amax(dim=dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor, circular: bool = False) -> Tensor:
-        x = x.movedim(dim, -1)
-        n, length = x.shape[-1], kernel.shape[0]
-        ext = _extend(x, start, n + length - 1, circular)
-        out = ext[..., 0:n] + kernel[0]
-        for q in range(1, length):  # a loop over kernel taps, each a whole-tensor op
-            out = torch.maximum(out, ext[..., q : q + n] + kernel[q])
-        return out.movedim(-1, dim)
+    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        dim = dim % 4
+        n, length = x.shape[dim], kernel.shape[0]
+        ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), n + length - 1)
+        out = ext.narrow(dim, 0, n) + kernel[0]
+        for q in range(1, length):  # a loop over kernel taps, each a whole-map operation
+            out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
+        return out
+
+    @staticmethod
+    def circulant(x: Tensor, w: Tensor) -> Tensor:
+        out = x + w[0]
+        for d in range(1, x.shape[1]):
+            out = torch.maximum(out, torch.roll(x, -d, 1) + w[d])
+        return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-__all__ = ["Skeleton", "HUMAN10_NAMES"]
+__all__ = ["HUMAN10_NAMES", "Skeleton"]
 
 HUMAN10_NAMES = (
     "torso",
@@ -61,7 +61,7 @@ class Skeleton:
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ValueError(f"part names must be unique; repeated: {duplicates}")
-        for i, (name, size) in enumerate(zip(names, sizes)):
+        for i, (name, size) in enumerate(zip(names, sizes, strict=True)):
             if len(size) != 2 or min(size) <= 0:
                 raise ValueError(f"part {i} ({name!r}) needs a size (h, w) of two positive integers, got {size}")
         roots = [i for i, p in enumerate(parents) if p == -1]
@@ -155,8 +155,12 @@ class Skeleton:
 
     @classmethod
     def from_dict(cls, data: dict) -> Skeleton:
-        return cls(data["names"], data["parents"], [tuple(s) for s in data["part_sizes"]],
-                   [tuple(p) for p in data.get("symmetric_pairs", ())])
+        return cls(
+            data["names"],
+            data["parents"],
+            [tuple(s) for s in data["part_sizes"]],
+            [tuple(p) for p in data.get("symmetric_pairs", ())],
+        )
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Skeleton) and self.to_dict() == other.to_dict()
@@ -172,8 +176,18 @@ class Skeleton:
         with sizes measured on training data.
         """
         if part_sizes is None:
-            part_sizes = [(50, 30), (24, 18), (28, 12), (26, 10), (28, 12), (26, 10),
-                          (36, 16), (36, 12), (36, 16), (36, 12)]
+            part_sizes = [
+                (50, 30),
+                (24, 18),
+                (28, 12),
+                (26, 10),
+                (28, 12),
+                (26, 10),
+                (36, 16),
+                (36, 12),
+                (36, 16),
+                (36, 12),
+            ]
         parents = [-1, 0, 0, 2, 0, 4, 0, 6, 0, 8]
         pairs = [(2, 4), (3, 5), (6, 8), (7, 9)]
         return cls(HUMAN10_NAMES, parents, part_sizes, pairs)

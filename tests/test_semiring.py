@@ -1,0 +1,75 @@
+"""The semiring primitives against a direct reference, including long (blocked) lines."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchparse.semiring import LogSemiring, MaxSemiring, safe_logsumexp
+
+
+def _reference_correlate(x, kernel, dim, starts, reduce):
+    """out[b, t, p] = reduce_q kernel[q] + x[b, t, p + starts[t] + q] along dim, by explicit gathering."""
+    xm = x.movedim(dim, -1)
+    n, length = xm.shape[-1], kernel.shape[0]
+    pos = torch.arange(n)[:, None] + torch.arange(length)[None, :]  # (n, L)
+    pos = pos[None] + starts.view(-1, 1, 1)  # (T, n, L)
+    inside = (pos >= 0) & (pos < n)
+    out = torch.empty_like(xm)
+    for ti in range(x.shape[1]):
+        w = xm[:, ti][..., pos[ti].clamp(0, n - 1)]  # (B, other, n, L)
+        w = torch.where(inside[ti], w + kernel, torch.tensor(float("-inf"), dtype=x.dtype))
+        out[:, ti] = reduce(w)
+    return out.movedim(-1, dim)
+
+
+def _lse(w):
+    m = w.amax(-1, keepdim=True)
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    return (w - m).exp().sum(-1).log() + m.squeeze(-1)
+
+
+@pytest.mark.parametrize("shape,dim", [((2, 3, 300, 4), 2), ((2, 3, 5, 290), 3), ((1, 2, 7, 9), 2), ((1, 2, 7, 9), 3)])
+@pytest.mark.parametrize("scale", [1.0, 400.0])
+def test_correlate_matches_reference(shape, dim, scale):
+    g = torch.Generator().manual_seed(shape[dim])
+    x = torch.randn(shape, generator=g, dtype=torch.float64) * scale
+    x[torch.rand(shape, generator=g) < 0.2] = float("-inf")
+    kernel = torch.randn(11, generator=g, dtype=torch.float64)
+    kernel[3] = float("-inf")
+    starts = torch.tensor([-5, 0, 37][: shape[1]])
+    got = LogSemiring.correlate(x, kernel, dim, starts)
+    want = _reference_correlate(x, kernel, dim, starts, _lse)
+    assert torch.equal(torch.isinf(got), torch.isinf(want))
+    torch.testing.assert_close(got[torch.isfinite(want)], want[torch.isfinite(want)], rtol=1e-12, atol=1e-9)
+    got_max = MaxSemiring.correlate(x, kernel, dim, starts)
+    assert torch.equal(got_max, _reference_correlate(x, kernel, dim, starts, lambda w: w.amax(-1)))
+
+
+@pytest.mark.parametrize("scale", [1.0, 2000.0])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_circulant_matches_reference(scale, dtype):
+    g = torch.Generator().manual_seed(1)
+    x = (torch.randn(2, 6, 4, 5, generator=g, dtype=torch.float64) * scale)
+    x[torch.rand(x.shape, generator=g) < 0.3] = float("-inf")
+    w = torch.randn(6, generator=g, dtype=torch.float64)
+    t = torch.arange(6)
+    rolled = torch.stack([x[:, (j + t) % 6] + w.view(1, -1, 1, 1) for j in range(6)], 1)  # (B, j, d, H, W)
+    want = safe_logsumexp(rolled, 2)
+    got = LogSemiring.circulant(x.to(dtype), w.to(dtype)).double()
+    assert torch.equal(torch.isinf(got), torch.isinf(want))
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    finite = torch.isfinite(want)
+    torch.testing.assert_close(got[finite], want[finite], rtol=tol, atol=tol * scale)
+    assert torch.equal(MaxSemiring.circulant(x, w), rolled.amax(2))
+
+
+def test_correlate_gradient_has_no_nan_on_empty_windows():
+    x = torch.full((1, 2, 6, 3), float("-inf"), dtype=torch.float64)
+    x[0, 0, 0, 0] = 0.0
+    x.requires_grad_(True)
+    kernel = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    out = LogSemiring.correlate(x, kernel, 2, 0)
+    safe_logsumexp(out, (1, 2, 3)).sum().backward()
+    assert not x.grad.isnan().any() and not kernel.grad.isnan().any()
+    assert x.grad[0, 0, 0, 0] == 1.0
