@@ -40,9 +40,11 @@ class Part(nn.Module):
         expected offset of this part's anchor from its parent's, in feature-map pixels, for a
         parent at ``theta = 0``; for a parent at orientation ``t'`` it is rotated by ``theta_t'``
         (kornia's rotation) and divided by the stride, and each coordinate is rounded to the
-        nearest grid cell, halves away from zero, giving ``(oy[t'], ox[t'])``.
+        nearest grid cell, halves away from zero (after snapping to 1e-6 of a cell, so that
+        values within 5e-7 below a half count as halves), giving ``(oy[t'], ox[t'])``.
         Spatial bins: ``n`` bins (odd) of ``b`` cells; bin ``k`` in ``-(n//2) .. n//2`` holds the
-        deviations ``k*b - b//2 .. k*b - b//2 + b - 1``. Angular bins: ``T / b_theta`` bins of
+        deviations ``k*b - b//2 .. k*b - b//2 + b - 1``; its weight is ``alpha[k + n//2]``.
+        Angular bins: ``T / b_theta`` bins of
         ``b_theta`` orientation steps, bin ``k`` holding relative orientations ``d`` with
         ``((d + b_theta//2) mod T) // b_theta == k``; so bin 0 is centred on ``d = 0``
         when ``b_theta`` is odd.

@@ -24,9 +24,12 @@ class FilterRotator(nn.Module):
 
     Each filter pixel is rotated about the anchor and splatted bilinearly onto the canvas, so the
     bank is linear in the filter, differentiable, and every rotation keeps the filter's sum exactly
-    (the splat weights of a pixel add up to one and none fall off the canvas). The canvas is the
-    smallest rectangle that holds all ``T`` rotations. The splat map (target cell, source pixel,
-    weight) is built once, with kornia's rotation matrices, and cached as buffers.
+    (the splat weights of a pixel add up to one and none fall off the canvas). Rotated positions
+    are snapped to a 1e-6 pixel grid so that quarter turns land exactly on pixels, and splat
+    weights of 1e-6 or less are dropped with the pixel's other weights renormalised (so the bank
+    can differ from an unsnapped splat by about 1e-6 of a filter value). The canvas is the smallest
+    rectangle that holds all ``T`` rotations. The splat map (target cell, source pixel, weight) is
+    built once, with kornia's rotation matrices, and cached as buffers.
 
     Convention:
         Filter row ``r`` runs along the part, away from the anchor; column ``c`` across it. The

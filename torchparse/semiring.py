@@ -78,8 +78,10 @@ def _extend(x: Tensor, dim: int, start: int, length: int) -> Tensor:
 
 def _aligned(x: Tensor, dim: int, starts: Tensor, length: int) -> Tensor:
     """Per orientation ``t``: ``x`` along ``dim`` from ``starts[t]``, ``length`` long, ``-inf`` off the grid."""
-    low = int(starts.min())
-    ext = _extend(x, dim, low, length + int(starts.max()) - low)
+    low, high = int(starts.min()), int(starts.max())
+    if low == high:
+        return _extend(x, dim, low, length)
+    ext = _extend(x, dim, low, length + high - low)
     shape = [1, -1, 1, 1]
     shape[dim] = length
     index = (starts - low).view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
@@ -109,10 +111,11 @@ class Semiring:
 class LogSemiring(Semiring):
     """Log-sum-exp semiring, exact in floating point whatever the range of the inputs.
 
-    Correlations run in the exponential domain, as banded matrix products, after subtracting the
-    maximum of each line; outputs whose sum came out too small to be accurate (possible only where
-    a line spans more than about 60 nats in float32, 700 in float64) are recomputed exactly by a
-    log-sum-exp over their window.
+    Correlations run in the exponential domain, as banded matrix products (in blocks for long
+    lines, so the cost stays linear in their length), after subtracting the maximum of each line.
+    Outputs whose sum came out too small to be accurate (possible only where a line spans more
+    than about 60 nats in float32, 700 in float64) are recomputed exactly by a log-sum-exp over
+    their window, unless the window holds no finite value (then the output is exactly ``-inf``).
     """
 
     name = "log"
@@ -123,30 +126,23 @@ class LogSemiring(Semiring):
 
     @staticmethod
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
-        dim = dim % 4
-        if dim not in (2, 3):
-            raise ValueError(f"correlate runs along y (2) or x (3), got dim {dim}")
+        dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
-        starts = _starts(start, x.shape[1], x.device)
-        low, span = int(starts.min()), int(starts.max() - starts.min())
-        block = n if n <= _WHOLE_LINE else max(_MIN_BLOCK, span + length - 1)
+        block = n if n <= _WHOLE_LINE else max(_MIN_BLOCK, length - 1)
         blocks = -(-n // block)
-        window = block + span + length - 1
-        ext = _extend(x, dim, low, (blocks - 1) * block + window)
+        window = block + length - 1
+        ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), (blocks - 1) * block + window)
         shift = _finite_shift(ext, dim)
         kmax = _finite_shift(kernel, 0)
-        band = _band(torch.exp(kernel - kmax).to(x.dtype), starts - low, block, window)  # (T, block, window)
-        pieces = torch.exp(ext - shift).unfold(dim, window, block)  # window as the last dim
-        if dim == 2:  # (B, T, blocks, W, window) -> (B, T, blocks * block, W)
-            total = (pieces @ band.transpose(1, 2)[None, :, None]).transpose(3, 4).flatten(2, 3)
-        else:  # (B, T, H, blocks, window) -> (B, T, H, blocks * block)
-            total = (pieces @ band.transpose(1, 2)[None, :, None]).flatten(3, 4)
-        total = total.narrow(dim, 0, n)
+        band = _band(torch.exp(kernel - kmax).to(x.dtype), block, window)  # (block, window)
+        total = _banded_product(torch.exp(ext - shift), band, dim, block, blocks).narrow(dim, 0, n)
         out = safe_log(total) + shift + kmax
         info = torch.finfo(x.dtype)
         inaccurate = total.detach() < length * info.tiny / info.eps
         if bool(inaccurate.any()):
-            out = _exact_correlate(out, inaccurate, ext, kernel, dim, starts - low)
+            inaccurate &= _supported_windows(ext, dim, n, length)
+            if bool(inaccurate.any()):
+                out = _exact_correlate(out, inaccurate, ext, kernel, dim)
         return out
 
     @staticmethod
@@ -172,15 +168,38 @@ def _circulant_index(num_t: int, device: torch.device) -> Tensor:
     return (t[None, :] - t[:, None]) % num_t
 
 
-def _band(kernel: Tensor, offsets: Tensor, rows: int, cols: int) -> Tensor:
-    """``band[t, p, r] = kernel[r - p - offsets[t]]`` (0 outside the kernel), ``(T, rows, cols)``."""
-    device = kernel.device
-    q = torch.arange(cols, device=device)[None, None, :] - torch.arange(rows, device=device)[None, :, None]
-    q = q - offsets[:, None, None]
+def _check_dim(dim: int) -> int:
+    dim = dim % 4
+    if dim not in (2, 3):
+        raise ValueError(f"correlate runs along y (2) or x (3) of a (B, T, H, W) map, got dim {dim}")
+    return dim
+
+
+def _band(kernel: Tensor, rows: int, cols: int) -> Tensor:
+    """``band[p, r] = kernel[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
+    q = torch.arange(cols, device=kernel.device)[None, :] - torch.arange(rows, device=kernel.device)[:, None]
     inside = (q >= 0) & (q < kernel.shape[0])
-    return torch.where(
-        inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros((), dtype=kernel.dtype, device=device)
-    )
+    return torch.where(inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros_like(kernel[:1]))
+
+
+def _banded_product(e: Tensor, band: Tensor, dim: int, block: int, blocks: int) -> Tensor:
+    """``out[.., p, ..] = sum_r band[p % block, r] e[.., (p // block) * block + r, ..]`` along ``dim``."""
+    if blocks == 1:
+        return band @ e if dim == 2 else e @ band.t()
+    window = band.shape[1]
+    pieces = e.unfold(dim, window, block)  # blocks at dim, each window as the last dim
+    product = pieces.reshape(-1, window) @ band.t()
+    b, t = e.shape[:2]
+    if dim == 3:
+        return product.view(b, t, e.shape[2], blocks * block)
+    return product.view(b, t, blocks, e.shape[3], block).transpose(3, 4).reshape(b, t, blocks * block, e.shape[3])
+
+
+def _supported_windows(ext: Tensor, dim: int, n: int, length: int) -> Tensor:
+    """Whether each output's window holds a finite value (integer window counts, exact)."""
+    finite = torch.isfinite(ext.narrow(dim, 0, n + length - 1)).to(torch.int32).cumsum(dim)
+    finite = F.pad(finite, [0, 0, 1, 0] if dim == 2 else [1, 0])
+    return (finite.narrow(dim, length, n) - finite.narrow(dim, 0, n)) > 0
 
 
 def _logsumexp_rows(rows: Tensor) -> Tensor:
@@ -191,14 +210,14 @@ def _logsumexp_rows(rows: Tensor) -> Tensor:
     return torch.where(supported, torch.logsumexp(rows, -1), torch.full_like(best, float("-inf")))
 
 
-def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim: int, offsets: Tensor) -> Tensor:
+def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
     """Replace the masked outputs of a correlation by an exact log-sum-exp over their windows."""
     b, t, y, x = mask.nonzero().unbind(1)
     q = torch.arange(kernel.shape[0], device=ext.device)
     if dim == 2:
-        windows = ext[b[:, None], t[:, None], (y + offsets[t])[:, None] + q, x[:, None]]
+        windows = ext[b[:, None], t[:, None], y[:, None] + q, x[:, None]]
     else:
-        windows = ext[b[:, None], t[:, None], y[:, None], (x + offsets[t])[:, None] + q]
+        windows = ext[b[:, None], t[:, None], y[:, None], x[:, None] + q]
     return out.index_put((b, t, y, x), _logsumexp_rows(windows + kernel))
 
 
@@ -213,7 +232,7 @@ class MaxSemiring(Semiring):
 
     @staticmethod
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
-        dim = dim % 4
+        dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
         ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
