@@ -179,3 +179,6 @@ def test_no_supported_pose_gives_minus_inf_and_no_nan():
     out = crf(feats)
     assert out.log_partition[0] == float("-inf")
     assert not out.marginals.isnan().any() and (out.marginals == 0).all()
+    assert crf.score(feats, crf.map(feats))[0] == float("-inf")
+    with pytest.raises(ValueError, match="no pose is supported"):
+        crf.sample(feats, 3)

@@ -301,7 +301,10 @@ class TreeCRF(nn.Module):
 
     @torch.no_grad()
     def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
-        """The most likely pose by max-product: long ``(B, K, 3)``."""
+        """The most likely pose by max-product: long ``(B, K, 3)``.
+
+        For an image where no pose is supported (log Z = -inf) the pose returned scores ``-inf``.
+        """
         phi = self.unaries(features, unary)
         beliefs, _ = self._upward(phi, MaxSemiring)
         root = beliefs[self.skeleton.root]
@@ -319,6 +322,12 @@ class TreeCRF(nn.Module):
         beliefs, _ = self._upward(phi, LogSemiring)
         root = beliefs[self.skeleton.root]
         batch = root.shape[0]
+        impossible = ~torch.isfinite(root.flatten(1).amax(1))
+        if bool(impossible.any()):
+            raise ValueError(
+                f"cannot sample images {impossible.nonzero().flatten().tolist()}: no pose is supported "
+                "(log Z = -inf); check the mean offsets, bins and any -inf unary"
+            )
         probs = torch.softmax(root.flatten(1), 1)
         flat = torch.multinomial(probs, n, replacement=True, generator=generator).t().reshape(-1)  # (n*B,)
 
