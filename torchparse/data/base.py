@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Example", "JointDataset", "PARSE_JOINTS", "PARSE_MIRROR"]
+__all__ = ["PARSE_JOINTS", "PARSE_MIRROR", "Example", "JointDataset"]
 
 # Joint order of PARSE and LSP (0-based); "right" is the person's right.
 PARSE_JOINTS = (
