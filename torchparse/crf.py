@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -51,7 +52,9 @@ class TreeCRF(nn.Module):
         num_orientations: ``T``.
         stride: state-grid step in feature pixels; the grid is ``H' = ceil(H / stride)`` by
             ``W' = ceil(W / stride)``, state ``(y, x)`` sitting on pixel ``(stride*y, stride*x)``.
-        num_bins, bin_size, angle_bin_size: the pairwise bin grid (see :class:`Part`).
+        num_bins, bin_size: the pairwise bin grid (see :class:`Part`): an int, a pair ``(y, x)``,
+            or a list with one of those per part (the root's entry is ignored).
+        angle_bin_size: orientation steps per angular bin.
         part_channels: optionally, for each part the feature channels it reads (a part's filter
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
         unary_method: ``"direct"`` (conv2d), ``"fft"`` or ``"auto"`` (FFT for large canvases);
@@ -90,9 +93,12 @@ class TreeCRF(nn.Module):
         self.stride = int(stride)
         self.unary_method = unary_method
         channels = self._check_channels(part_channels)
+        bins, cells = _per_part(num_bins, len(skeleton), "num_bins"), _per_part(bin_size, len(skeleton), "bin_size")
         self.parts = nn.ModuleList(
-            Part(size, len(ch), num_orientations, stride, num_bins, bin_size, angle_bin_size, has_parent=parent != -1)
-            for size, ch, parent in zip(skeleton.part_sizes, channels, skeleton.parents, strict=True)
+            Part(size, len(ch), num_orientations, stride, nb, bs, angle_bin_size, has_parent=parent != -1)
+            for size, ch, parent, nb, bs in zip(
+                skeleton.part_sizes, channels, skeleton.parents, bins, cells, strict=True
+            )
         )
         self.part_channels = channels
         for i, ch in enumerate(channels):
@@ -201,19 +207,27 @@ class TreeCRF(nn.Module):
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
     def _feature_spectrum(self, features: Tensor) -> tuple[Tensor, tuple[int, int]]:
-        pad = self._fft_pad()
-        size = (_fast_length(features.shape[2] + 2 * pad), _fast_length(features.shape[3] + 2 * pad))
-        return torch.fft.rfft2(F.pad(features, (pad, pad, pad, pad)), s=size), size
+        """Spectrum of the padded features with its ``s x s`` aliases split out: ``(B, C, s*s, P/s, Q/s)``."""
+        pad, step = self._fft_pad(), self.stride
+        # multiples of the stride, so that the strided output can be read off a folded spectrum
+        size = tuple(step * _fast_length(-(-(n + 2 * pad) // step)) for n in features.shape[2:])
+        return _split_aliases(torch.fft.fft2(F.pad(features, (pad, pad, pad, pad)), s=size), step), size
 
     def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
-        part = self.parts[i]
-        own = self._own_channels(i, spectrum)
-        kernel = torch.fft.rfft2(part.filter_bank(), s=size)
-        response = torch.fft.irfft2(torch.einsum("bcpq,tcpq->btpq", own, kernel.conj()), s=size)
+        """Correlation by FFT, evaluated only on the state grid.
+
+        The response at pixel ``(y0 + s*y, x0 + s*x)`` is the circular correlation shifted by
+        ``(y0, x0)`` (a phase ramp folded into the filter's spectrum) and decimated by the stride
+        ``s``: decimation sums the ``s x s`` aliased blocks of the spectrum (a contraction over
+        aliases and channels), so the inverse transform is ``s^2`` times smaller.
+        """
+        part, step = self.parts[i], self.stride
         pad, (ay, ax) = self._fft_pad(), part.rotator.anchor
-        y0, x0 = pad - ay, pad - ax
-        height, width = image_size
-        return response[:, :, y0 : y0 + height : self.stride, x0 : x0 + width : self.stride]
+        kernel = torch.fft.fft2(part.filter_bank(), s=size).conj() * _phase_ramp(size, pad - ay, pad - ax, spectrum)
+        folded = _complex_contract(self._own_channels(i, spectrum), _split_aliases(kernel, step))
+        response = torch.fft.ifft2(folded).real / (step * step)
+        height, width = self.grid_size(*image_size)
+        return response[:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
@@ -297,7 +311,11 @@ class TreeCRF(nn.Module):
     def log_prob(self, features: Tensor, poses: Tensor, unary: Tensor | None = None) -> Tensor:
         """``log P(poses | I)`` = score - log Z, ``(B,)``."""
         phi = self.unaries(features, unary)
-        return self.score_unaries(phi, poses) - self.log_partition_unaries(phi)
+        log_z = self.log_partition_unaries(phi)
+        # Where nothing is supported (log Z = -inf) every pose has probability 0, not nan.
+        return torch.where(
+            torch.isfinite(log_z), self.score_unaries(phi, poses) - log_z, torch.full_like(log_z, -math.inf)
+        )
 
     @torch.no_grad()
     def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
@@ -351,10 +369,50 @@ class TreeCRF(nn.Module):
         return torch.stack(states, 1)
 
 
+def _per_part(value, k: int, what: str) -> list:
+    """An int, a pair, or one of those per part -> a list of ``k`` entries."""
+    if isinstance(value, int) or (len(value) == 2 and all(isinstance(v, int) for v in value)):
+        return [value] * k
+    if len(value) != k:
+        raise ValueError(f"{what} must be an int, a pair (y, x) or one per part ({k}); got {len(value)} entries")
+    return list(value)
+
+
 def _unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
     """Flat indices ``(N,)`` into a ``(T, H, W)`` grid -> long ``(N, 3)``."""
     _, height, width = shape
     return torch.stack([flat // (height * width), (flat // width) % height, flat % width], -1)
+
+
+def _split_aliases(spectrum: Tensor, step: int) -> Tensor:
+    """``(N, C, P, Q)`` -> ``(N, C, step*step, P/step, Q/step)``: frequency ``(m*P/s + p, n*Q/s + q)``
+    goes to alias ``m*s + n`` at ``(p, q)``."""
+    n, c, p, q = spectrum.shape
+    split = spectrum.view(n, c, step, p // step, step, q // step).permute(0, 1, 2, 4, 3, 5)
+    return split.reshape(n, c, step * step, p // step, q // step)
+
+
+def _complex_contract(x: Tensor, y: Tensor) -> Tensor:
+    """``einsum("bcapq,tcapq->btpq")`` of complex tensors as one real batched product (complex
+    batched matmul on the CPU runs matrix by matrix)."""
+    b, t = x.shape[0], y.shape[0]
+    p, q = x.shape[-2:]
+    xr, xi = x.real.reshape(b, -1, p * q), x.imag.reshape(b, -1, p * q)
+    yr, yi = y.real.reshape(t, -1, p * q), y.imag.reshape(t, -1, p * q)
+    left = torch.cat([xr, xi], 1).permute(2, 0, 1)  # (pq, B, 2A)
+    right = torch.cat([torch.cat([yr, -yi], 1), torch.cat([yi, yr], 1)], 0).permute(2, 1, 0)  # (pq, 2A, 2T)
+    out = torch.bmm(left.contiguous(), right.contiguous()).permute(1, 2, 0).reshape(b, 2, t, p, q)
+    return torch.complex(out[:, 0], out[:, 1])
+
+
+def _phase_ramp(size: tuple[int, int], shift_y: int, shift_x: int, like: Tensor) -> Tensor:
+    """Spectrum of a shift: multiplying by it turns ``c[n]`` into ``c[n + shift]``, ``(P, Q)`` complex."""
+    angle = [
+        2 * math.pi * torch.fft.fftfreq(n, device=like.device, dtype=torch.float64) * shift
+        for n, shift in zip(size, (shift_y, shift_x), strict=True)
+    ]
+    ramp = torch.polar(torch.ones((), dtype=torch.float64, device=like.device), angle[0][:, None] + angle[1][None, :])
+    return ramp.to(like.dtype)
 
 
 def _fast_length(n: int) -> int:

@@ -130,13 +130,7 @@ class Part(nn.Module):
 
     def offsets(self) -> Tensor:
         """Expected anchor offset from the parent per parent orientation, long ``(T, 2)`` as (oy, ox)."""
-        degrees = torch.rad2deg(orientation_angles(self.num_orientations)).to(self.mu.device)
-        rotation = angle_to_rotation_matrix(degrees)  # acts on (x, y)
-        mu_xy = torch.stack([self.mu[1], self.mu[0]]).to(torch.float64)
-        moved = (rotation @ mu_xy) / self.stride  # (T, 2) as (x, y)
-        moved = torch.round(moved * 1e6) / 1e6  # so that cos(90 deg) ~ 6e-17 cannot tip a half
-        rounded = torch.sign(moved) * torch.floor(moved.abs() + 0.5)
-        return rounded.flip(-1).long()
+        return rotated_offsets(self.mu, self.num_orientations, self.stride)
 
     def spatial_kernels(self) -> tuple[tuple[Tensor, int], tuple[Tensor, int]]:
         """Per-cell kernels along y and x with their first deviation: ``((k_y, start_y), (k_x, start_x))``."""
@@ -213,6 +207,19 @@ class Part(nn.Module):
         a = belief[batch[:, None, None, None], t[None, :, None, None], ys[:, None, :, None], xs[:, None, None, :]]
         scores = a + wt[:, :, None, None] + wy[:, None, :, None] + wx[:, None, None, :]
         return scores, torch.stack([origin_y, origin_x], -1)
+
+
+def rotated_offsets(mu: Tensor, num_orientations: int, stride: int) -> Tensor:
+    """``mu = (dy, dx)`` pixels rotated by every orientation, in grid cells rounded half away from
+    zero: long ``(T, 2)`` as ``(oy, ox)`` (see :class:`Part` for the convention)."""
+    mu = torch.as_tensor(mu)
+    degrees = torch.rad2deg(orientation_angles(num_orientations)).to(mu.device)
+    rotation = angle_to_rotation_matrix(degrees)  # acts on (x, y)
+    mu_xy = torch.stack([mu[1], mu[0]]).to(torch.float64)
+    moved = (rotation @ mu_xy) / stride  # (T, 2) as (x, y)
+    moved = torch.round(moved * 1e6) / 1e6  # so that cos(90 deg) ~ 6e-17 cannot tip a half
+    rounded = torch.sign(moved) * torch.floor(moved.abs() + 0.5)
+    return rounded.flip(-1).long()
 
 
 def _kernel_at(kernel: Tensor, q: Tensor) -> Tensor:

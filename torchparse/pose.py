@@ -12,10 +12,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from .data.base import PARSE_JOINTS, PARSE_MIRROR
+from .part import rotated_offsets
 
-__all__ = ["PartSpec", "PartTree"]
+__all__ = ["PartGeometry", "PartSpec", "PartTree", "decode_poses", "encode_poses", "fit_geometry", "part_poses"]
 
 
 @dataclass(frozen=True)
@@ -185,3 +187,166 @@ def angle_of(direction_xy: np.ndarray) -> np.ndarray:
     """Angle in radians of a direction ``(dx, dy)`` in torchparse's convention (0 = +y, CCW as displayed)."""
     direction_xy = np.asarray(direction_xy, dtype=np.float64)
     return np.mod(np.arctan2(direction_xy[..., 0], direction_xy[..., 1]), 2 * math.pi)
+
+
+def direction_of(angle: np.ndarray) -> np.ndarray:
+    """Unit direction ``(dx, dy)`` of angles (radians) in torchparse's convention: ``(..., 2)``."""
+    angle = np.asarray(angle, dtype=np.float64)
+    return np.stack([np.sin(angle), np.cos(angle)], -1)
+
+
+@dataclass
+class PartGeometry:
+    """Sizes and spatial layout of the parts, measured on training poses (the paper's Fig. 5).
+
+    Attributes:
+        lengths: ``K`` mean part lengths (pixels, proximal to distal end).
+        widths: ``K`` part widths (pixels, odd).
+        mean_offsets: ``K`` pairs ``(dy, dx)``: the mean offset of a part's anchor from its parent's
+            anchor in the parent's frame (parent at angle 0); ``(0, 0)`` for the root.
+        num_bins: ``K`` pairs ``(ny, nx)`` of odd bin counts covering the training deviations.
+        bin_size: cells per spatial bin.
+    """
+
+    lengths: list[float]
+    widths: list[int]
+    mean_offsets: list[tuple[float, float]]
+    num_bins: list[tuple[int, int]]
+    bin_size: int
+
+    @property
+    def part_sizes(self) -> list[tuple[int, int]]:
+        """Filter sizes ``(h, w)``: rows from the anchor to the distal end, and the width."""
+        return [(max(1, round(length) + 1), w) for length, w in zip(self.lengths, self.widths, strict=True)]
+
+    def to_dict(self) -> dict:
+        return {
+            "lengths": list(self.lengths),
+            "widths": list(self.widths),
+            "mean_offsets": [list(m) for m in self.mean_offsets],
+            "num_bins": [list(b) for b in self.num_bins],
+            "bin_size": self.bin_size,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PartGeometry:
+        return cls(
+            [float(v) for v in data["lengths"]],
+            [int(v) for v in data["widths"]],
+            [tuple(float(v) for v in m) for m in data["mean_offsets"]],
+            [tuple(int(v) for v in b) for b in data["num_bins"]],
+            int(data["bin_size"]),
+        )
+
+
+def part_poses(tree: PartTree, joints: np.ndarray, labelled: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """Continuous part poses from keypoints.
+
+    Args:
+        joints: ``(N, J, 2)`` keypoints ``(x, y)``; labelled: ``(N, J)`` bool.
+
+    Returns:
+        ``anchors`` ``(N, K, 2)`` as ``(x, y)``, ``angles`` ``(N, K)`` radians, ``lengths``
+        ``(N, K)`` and ``known`` ``(N, K)`` (both ends labelled).
+    """
+    ends, known = tree.part_ends(joints, labelled)
+    delta = ends[..., 1, :] - ends[..., 0, :]
+    return ends[..., 0, :], angle_of(delta), np.linalg.norm(delta, axis=-1), known
+
+
+def fit_geometry(
+    tree: PartTree,
+    joints: np.ndarray,
+    labelled: np.ndarray | None,
+    num_orientations: int,
+    stride: int,
+    bin_size: int = 1,
+    margin_bins: int = 1,
+) -> PartGeometry:
+    """Measure part lengths, widths, mean offsets and bin extents on training keypoints.
+
+    The bin grid of each part is centred on its mean offset and extends over every training
+    deviation (after discretisation to the state grid) plus ``margin_bins`` bins on each side.
+
+    Args:
+        joints: ``(N, J, 2)`` training keypoints; labelled: ``(N, J)`` bool or ``None``.
+    """
+    anchors, angles, lengths, known = part_poses(tree, joints, labelled)
+    k = len(tree)
+    if not known.any(0).all():
+        missing = [tree.names[i] for i in np.flatnonzero(~known.any(0))]
+        raise ValueError(f"no training example labels parts {missing}")
+    mean_length = [float(lengths[known[:, i], i].mean()) for i in range(k)]
+    widths = [int(2 * max(0, round(tree.parts[i].width_ratio * mean_length[i] / 2)) + 1) for i in range(k)]
+    offsets: list[tuple[float, float]] = []
+    bins: list[tuple[int, int]] = []
+    t_index = np.round(angles / (2 * math.pi / num_orientations)).astype(int) % num_orientations
+    grid = np.floor(anchors / stride + 0.5).astype(int)  # (N, K, 2) as (x, y) cells
+    for i, j in enumerate(tree.parents):
+        if j < 0:
+            offsets.append((0.0, 0.0))
+            bins.append((1, 1))
+            continue
+        both = known[:, i] & known[:, j]
+        if not both.any():
+            raise ValueError(f"no training example labels both part {tree.names[i]!r} and its parent")
+        d = anchors[both, i] - anchors[both, j]  # (n, 2) as (x, y)
+        c, s = np.cos(angles[both, j]), np.sin(angles[both, j])
+        # into the parent's frame: the inverse of kornia's rotation used by Part.offsets
+        mu = (float(np.mean(s * d[:, 0] + c * d[:, 1])), float(np.mean(c * d[:, 0] - s * d[:, 1])))
+        offsets.append(mu)
+        expected = rotated_offsets(torch.tensor(mu), num_orientations, stride).numpy()[t_index[both, j]]  # (oy, ox)
+        dev_y = grid[both, i, 1] - grid[both, j, 1] - expected[:, 0]
+        dev_x = grid[both, i, 0] - grid[both, j, 0] - expected[:, 1]
+        bins.append((_bins_covering(dev_y, bin_size, margin_bins), _bins_covering(dev_x, bin_size, margin_bins)))
+    return PartGeometry(mean_length, widths, offsets, bins, bin_size)
+
+
+def _bins_covering(deviations: np.ndarray, bin_size: int, margin: int) -> int:
+    """Odd number of ``bin_size`` bins centred on 0 whose range holds every deviation."""
+    low, high = int(deviations.min()), int(deviations.max())
+    half = max(
+        math.ceil((high - (bin_size - 1 - bin_size // 2)) / bin_size),
+        math.ceil((-low - bin_size // 2) / bin_size),
+        0,
+    )
+    return 2 * (half + margin) + 1
+
+
+def encode_poses(
+    tree: PartTree,
+    joints: np.ndarray,
+    labelled: np.ndarray | None,
+    num_orientations: int,
+    stride: int,
+    grid_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints to discrete part poses on the state grid.
+
+    Orientation: nearest of the ``T`` angles; anchor: nearest grid cell (halves away from zero),
+    clamped into ``grid_size = (H', W')`` when given.
+
+    Returns:
+        ``poses`` int64 ``(N, K, 3)`` as ``(t, y, x)`` (zeros for unknown parts) and ``known``
+        ``(N, K)``.
+    """
+    anchors, angles, _, known = part_poses(tree, joints, labelled)
+    t = np.round(np.nan_to_num(angles) / (2 * math.pi / num_orientations)).astype(np.int64) % num_orientations
+    cells = np.floor(np.nan_to_num(anchors) / stride + 0.5).astype(np.int64)
+    if grid_size is not None:
+        cells[..., 1] = cells[..., 1].clip(0, grid_size[0] - 1)
+        cells[..., 0] = cells[..., 0].clip(0, grid_size[1] - 1)
+    poses = np.stack([t, cells[..., 1], cells[..., 0]], -1)
+    return np.where(known[..., None], poses, 0), known
+
+
+def decode_poses(
+    tree: PartTree, poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int
+) -> np.ndarray:
+    """Discrete part poses ``(N, K, 3)`` to keypoints ``(N, J, 2)`` (``nan`` for keypoints no part
+    end is): each part runs ``lengths[i]`` pixels from its anchor along its orientation."""
+    poses = np.asarray(poses)
+    anchor = np.stack([poses[..., 2], poses[..., 1]], -1).astype(np.float64) * stride  # (x, y)
+    direction = direction_of(poses[..., 0] * (2 * math.pi / num_orientations))
+    distal = anchor + direction * np.asarray(lengths, dtype=np.float64)[:, None]
+    return tree.joints_from_ends(np.stack([anchor, distal], -2))

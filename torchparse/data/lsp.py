@@ -1,0 +1,96 @@
+"""Leeds Sports Pose (LSP): people in sports images with 14 labelled joints."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
+from .matfile import load_mat
+from .parse import check_index, read_rgb
+
+__all__ = ["LSPDataset"]
+
+# Standard protocol: train on images 1..1000, test on 1001..2000 (1-based, inclusive).
+_SPLITS = {"train": (1, 1000), "test": (1001, 2000), "all": (1, 2000)}
+
+
+class LSPDataset(JointDataset):
+    """LSP images with their 14 joints, in the order of :data:`PARSE_JOINTS`.
+
+    ``joints.mat`` holds ``joints`` of shape ``(3, 14, N)``: ``(x, y, flag)``, joint, image, 1-based;
+    flag 1 marks an occluded joint. Joints come back 0-based, all labelled, visible where the
+    flag is 0. Only images with labels are used: the split's images beyond ``N`` are not there
+    (the LSP training half has ``N = 1000``, so its ``"test"`` split is empty, which is an error).
+
+    Args:
+        root: the LSP folder (``images/im0001.jpg`` .. and ``joints.mat``).
+        split: ``"train"`` (images 1..1000), ``"test"`` (1001..2000) or ``"all"`` (those present).
+
+    Attributes:
+        indices: 0-based image numbers of this split (``im0001.jpg`` is 0).
+        names: their file names.
+
+    Raises:
+        FileNotFoundError: naming the missing folder, label file or image.
+        ValueError: for an unknown split, a split with no labelled images here, or bad labels.
+    """
+
+    joint_names = PARSE_JOINTS
+    mirror_map = PARSE_MIRROR
+
+    def __init__(self, root: str | os.PathLike, split: str = "train") -> None:
+        if split not in _SPLITS:
+            raise ValueError(f"unknown LSP split {split!r}; expected one of {sorted(_SPLITS)}")
+        self.root = Path(root)
+        self.split = split
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"LSP folder not found: {self.root}")
+        labels = self.root / "joints.mat"
+        if not labels.is_file():
+            raise FileNotFoundError(f"LSP labels not found: {labels} (is {self.root} the LSP folder?)")
+        joints = load_mat(labels).get("joints")
+        if isinstance(joints, np.ndarray) and joints.ndim == 3 and joints.shape[:2] == (14, 3):
+            joints = joints.transpose(1, 0, 2)  # LSP-extended's (14, 3, N) layout
+        if not isinstance(joints, np.ndarray) or joints.ndim != 3 or joints.shape[:2] != (3, 14):
+            shape = getattr(joints, "shape", None)
+            raise ValueError(f"{labels}: expected a variable 'joints' of shape (3, 14, N), got {shape}")
+        n_labelled = joints.shape[2]
+        first, last = _SPLITS[split]
+        self.indices = list(range(first - 1, min(last, n_labelled)))
+        if not self.indices:
+            raise ValueError(
+                f"LSP split {split!r} (images {first}..{last}) has no images here: {labels} labels only "
+                f"images 1..{n_labelled} (this looks like a partial copy of LSP, e.g. its training half)"
+            )
+        self.names = [f"im{i + 1:04d}.jpg" for i in self.indices]
+        image_dir = self.root / "images"
+        missing = [n for n in self.names if not (image_dir / n).is_file()]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} LSP image(s) of split {split!r} not found, first: {image_dir / missing[0]}"
+            )
+        self._image_dir = image_dir
+        arr = np.asarray(joints, dtype=np.float64).transpose(2, 1, 0)  # (N, 14, 3)
+        flags = arr[:, :, 2]
+        if not np.isin(flags, (0, 1)).all():
+            raise ValueError(f"{labels}: occlusion flags must be 0 or 1, found {np.unique(flags).tolist()}")
+        self._joints = np.ascontiguousarray(arr[:, :, :2]) - 1.0
+        self._visible = flags == 0
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, index: int) -> Example:
+        i = check_index(index, len(self))
+        k = self.indices[i]
+        return Example(
+            image=read_rgb(self._image_dir / self.names[i]),
+            joints=self._joints[k].copy(),
+            visible=self._visible[k].copy(),
+            labelled=np.ones(len(self.joint_names), dtype=bool),
+            name=self.names[i],
+            meta={"index": k},
+        )

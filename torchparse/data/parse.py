@@ -1,0 +1,109 @@
+"""Ramanan's PARSE data set: 305 people images with 14 labelled joints."""
+
+from __future__ import annotations
+
+import operator
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
+from .matfile import load_mat
+
+__all__ = ["ParseDataset", "read_rgb"]
+
+# Standard protocol: train on images 1..100, test on 101..305 (1-based, inclusive).
+_SPLITS = {"train": (1, 100), "test": (101, 305), "all": (1, 305)}
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file as ``(H, W, 3)`` uint8 RGB.
+
+    Raises:
+        FileNotFoundError: if the file is missing or cannot be decoded.
+    """
+    path = os.fspath(path)
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        what = "cannot be decoded as an image" if os.path.isfile(path) else "not found"
+        raise FileNotFoundError(f"image {what}: {path}")
+    return np.ascontiguousarray(image[:, :, ::-1])
+
+
+def check_index(index: int, length: int) -> int:
+    """``index`` as a non-negative int below ``length`` (negative ones count from the end)."""
+    i = operator.index(index)
+    if i < 0:
+        i += length
+    if not 0 <= i < length:
+        raise IndexError(f"index {index} out of range for a data set of {length} examples")
+    return i
+
+
+class ParseDataset(JointDataset):
+    """The PARSE images with their 14 joints (order :data:`PARSE_JOINTS`, person's left/right).
+
+    Index ``i`` of ``labels.mat``'s ``ptsAll`` is joint ``i`` of :data:`PARSE_JOINTS` (PARSE's own
+    ``segmentTypes`` names the same joints by the image's side). Joints come back 0-based (MATLAB's
+    ``(x, y)`` minus one), all visible and labelled.
+
+    Args:
+        root: the PARSE folder (``im0001.jpg`` .. ``im0305.jpg`` and ``labels.mat``).
+        split: ``"train"`` (images 1..100), ``"test"`` (101..305) or ``"all"``.
+
+    Attributes:
+        indices: 0-based image numbers of this split (``im0001.jpg`` is 0).
+        names: their file names.
+
+    Raises:
+        FileNotFoundError: naming the missing folder, label file or image.
+        ValueError: for an unknown split or labels of an unexpected shape.
+    """
+
+    joint_names = PARSE_JOINTS
+    mirror_map = PARSE_MIRROR
+
+    def __init__(self, root: str | os.PathLike, split: str = "train") -> None:
+        if split not in _SPLITS:
+            raise ValueError(f"unknown PARSE split {split!r}; expected one of {sorted(_SPLITS)}")
+        self.root = Path(root)
+        self.split = split
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"PARSE folder not found: {self.root}")
+        labels = self.root / "labels.mat"
+        if not labels.is_file():
+            raise FileNotFoundError(f"PARSE labels not found: {labels} (is {self.root} the PARSE folder?)")
+        pts = load_mat(labels).get("ptsAll")
+        if not isinstance(pts, np.ndarray) or pts.ndim != 3 or pts.shape[:2] != (14, 2):
+            shape = getattr(pts, "shape", None)
+            raise ValueError(f"{labels}: expected a variable 'ptsAll' of shape (14, 2, N), got {shape}")
+        first, last = _SPLITS[split]
+        if pts.shape[2] < last:
+            raise ValueError(f"{labels}: ptsAll labels {pts.shape[2]} images, split {split!r} needs {first}..{last}")
+        self.indices = list(range(first - 1, last))
+        self.names = [f"im{i + 1:04d}.jpg" for i in self.indices]
+        missing = [n for n in self.names if not (self.root / n).is_file()]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} PARSE image(s) of split {split!r} not found, first: {self.root / missing[0]}"
+            )
+        # (14, 2, N) -> (N, 14, 2), 1-based -> 0-based
+        self._joints = np.ascontiguousarray(pts.transpose(2, 0, 1), dtype=np.float64) - 1.0
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, index: int) -> Example:
+        i = check_index(index, len(self))
+        k = self.indices[i]
+        J = len(self.joint_names)
+        return Example(
+            image=read_rgb(self.root / self.names[i]),
+            joints=self._joints[k].copy(),
+            visible=np.ones(J, dtype=bool),
+            labelled=np.ones(J, dtype=bool),
+            name=self.names[i],
+            meta={"index": k},
+        )

@@ -1,0 +1,123 @@
+"""Horizontal mirroring of examples and data sets, and mirror maps from joint names."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+import numpy as np
+
+from .base import Example, JointDataset
+from .parse import check_index
+
+__all__ = ["MIRROR_SUFFIX", "MirroredDataset", "mirror_example", "mirror_map_from_names"]
+
+MIRROR_SUFFIX = "#mirror"
+
+_SIDE_SWAP = {"left": "right", "right": "left", "l": "r", "r": "l"}
+
+
+def _swap_token(token: str) -> str:
+    other = _SIDE_SWAP.get(token.lower())
+    if other is None:
+        return token
+    if token.isupper():
+        return other.upper()
+    return other.capitalize() if token[0].isupper() else other
+
+
+def mirror_map_from_names(names: Sequence[str]) -> tuple[int, ...]:
+    """The joint permutation of a horizontal flip, from left/right in the joint names.
+
+    A name's whole words (separated by ``_`` or spaces) ``left``/``right`` (and ``l``/``r``, any
+    case) are swapped: ``left_front_paw`` <-> ``right_front_paw``, ``l_eye`` <-> ``r_eye``. Names
+    without a side map to themselves.
+
+    Raises:
+        ValueError: if names repeat, or a sided name's partner is not among the names.
+    """
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ValueError(f"joint names repeat: {names}")
+    where = {n: j for j, n in enumerate(names)}
+    out = []
+    for name in names:
+        parts = re.split(r"([_ ]+)", name)
+        partner = "".join(p if k % 2 else _swap_token(p) for k, p in enumerate(parts))
+        if partner not in where:
+            raise ValueError(f"joint {name!r} has a side but its mirror partner {partner!r} is not among {names}")
+        out.append(where[partner])
+    return tuple(out)
+
+
+def _check_mirror_map(mirror_map: Sequence[int], J: int) -> np.ndarray:
+    perm = np.asarray(mirror_map, dtype=np.int64)
+    if perm.shape != (J,) or sorted(perm.tolist()) != list(range(J)):
+        raise ValueError(f"mirror_map must be a permutation of 0..{J - 1}, got {list(mirror_map)}")
+    return perm
+
+
+def mirror_example(example: Example, mirror_map: Sequence[int]) -> Example:
+    """The example flipped left-right.
+
+    The image is flipped horizontally, ``x -> (W - 1) - x`` (0-based pixel centres), and joints,
+    ``visible`` and ``labelled`` are permuted so that the new joint ``j`` is the old joint
+    ``mirror_map[j]`` (a left wrist becomes the mirrored right wrist). The name gets
+    :data:`MIRROR_SUFFIX` and ``meta["mirrored"]`` is True; mirroring a mirrored example removes
+    both again, so mirroring twice gives back the original.
+
+    Raises:
+        ValueError: if ``mirror_map`` is not a permutation of the example's joints.
+    """
+    J = len(example.joints)
+    perm = _check_mirror_map(mirror_map, J)
+    W = example.image.shape[1]
+    joints = np.array(example.joints, dtype=np.float64)[perm]
+    joints[:, 0] = (W - 1) - joints[:, 0]
+    meta = dict(example.meta)
+    mirrored = not meta.get("mirrored", False)
+    name = example.name
+    if mirrored:
+        name = name + MIRROR_SUFFIX
+    elif name.endswith(MIRROR_SUFFIX):
+        name = name[: -len(MIRROR_SUFFIX)]
+    if mirrored:
+        meta["mirrored"] = True
+    else:
+        meta.pop("mirrored", None)
+    return Example(
+        image=np.ascontiguousarray(example.image[:, ::-1]),
+        joints=joints,
+        visible=np.asarray(example.visible, dtype=bool)[perm],
+        labelled=np.asarray(example.labelled, dtype=bool)[perm],
+        name=name,
+        meta=meta,
+    )
+
+
+class MirroredDataset(JointDataset):
+    """A data set followed by its mirror images: ``len = 2 * len(dataset)``.
+
+    Index ``i < len(dataset)`` is ``dataset[i]``; index ``len(dataset) + i`` is its mirror.
+
+    Args:
+        dataset: any :class:`JointDataset` (or indexable, sized thing of examples).
+        mirror_map: the flip's joint permutation; the data set's ``mirror_map`` by default.
+    """
+
+    def __init__(self, dataset: JointDataset, mirror_map: Sequence[int] | None = None) -> None:
+        self.dataset = dataset
+        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
+        self.mirror_map = tuple(int(j) for j in (dataset.mirror_map if mirror_map is None else mirror_map))
+        if not self.mirror_map:
+            raise ValueError("MirroredDataset needs a mirror_map: the data set has none, so pass one")
+        if self.joint_names:
+            _check_mirror_map(self.mirror_map, len(self.joint_names))
+
+    def __len__(self) -> int:
+        return 2 * len(self.dataset)
+
+    def __getitem__(self, index: int) -> Example:
+        n = len(self.dataset)
+        i = check_index(index, 2 * n)
+        return self.dataset[i] if i < n else mirror_example(self.dataset[i - n], self.mirror_map)

@@ -1,0 +1,274 @@
+"""CRF parameter estimation (the paper's "Learning"): minimise the mean of -log P(L_gt | I).
+
+``prepare`` turns labelled examples into feature maps once; ``train`` fits a :class:`PoseModel`
+with torch.optim on minibatches, seeded and reproducible, checkpointing atomically after every
+epoch; ``evaluate`` reports the paper's score, strict PCP and PCK.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .data.base import Example
+from .model import PoseModel
+
+__all__ = ["Prepared", "TrainConfig", "batches", "evaluate", "load_checkpoint", "prepare", "save_checkpoint", "train"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Prepared:
+    """Examples with their features computed once: all lists of the same length ``N``.
+
+    Attributes:
+        features: ``N`` tensors ``(C, h, w)``.
+        joints: ``(N, J, 2)`` float64 keypoints; labelled: ``(N, J)`` bool.
+        names: image names.
+    """
+
+    features: list[Tensor]
+    joints: np.ndarray
+    labelled: np.ndarray
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.features)
+
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        return [tuple(f.shape[-2:]) for f in self.features]
+
+
+def prepare(examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor]) -> Prepared:
+    """Compute features ``(C, h, w)`` of every example's image with ``featurize``."""
+    feats = [featurize(e.image) for e in examples]
+    joints = np.stack([e.joints for e in examples]) if examples else np.zeros((0, 0, 2))
+    labelled = np.stack([e.labelled for e in examples]) if examples else np.zeros((0, 0), bool)
+    return Prepared(feats, joints, labelled, [e.name for e in examples])
+
+
+def pad_batch(features: Sequence[Tensor]) -> Tensor:
+    """Stack ``(C, h, w)`` maps into ``(B, C, H, W)``, zero-padding bottom and right."""
+    height = max(f.shape[-2] for f in features)
+    width = max(f.shape[-1] for f in features)
+    return torch.stack([F.pad(f, (0, width - f.shape[-1], 0, height - f.shape[-2])) for f in features])
+
+
+def batches(data: Prepared, batch_size: int, order: Sequence[int] | None = None) -> Iterator[list[int]]:
+    """Index lists of consecutive minibatches over ``order`` (default: data order)."""
+    order = list(range(len(data))) if order is None else list(order)
+    for start in range(0, len(order), batch_size):
+        yield order[start : start + batch_size]
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (model sizes live in the model's own config)."""
+
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 0.05
+    weight_decay: float = 1e-4
+    optimizer: str = "adam"
+    seed: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
+    if config.optimizer == "adam":
+        return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, momentum=0.9)
+    raise ValueError(f"optimizer must be 'adam' or 'sgd', got {config.optimizer!r}")
+
+
+def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[Tensor, Tensor, Tensor, list]:
+    sizes = [data.sizes[i] for i in index]
+    feats = pad_batch([data.features[i] for i in index]).to(model._device, model._dtype)
+    poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
+    return feats, poses, known, sizes
+
+
+def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64) -> None:
+    """Raise :class:`~torchparse.model.UnsupportedPoseError` for the first training pose the model cannot hold."""
+    for index in batches(data, batch_size):
+        _, poses, known, _sizes = _batch_inputs(model, data, index)
+        if not bool(known.all()):
+            b, k = (int(v) for v in (~known).nonzero()[0])
+            raise ValueError(
+                f"image {data.names[index[b]]}: part {model.tree.names[k]!r} is not labelled; "
+                "training needs every part labelled"
+            )
+        model.check_supported(poses, [data.names[i] for i in index])
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> None:
+    """Write ``payload`` with ``torch.save`` atomically: a temporary file, then a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[PoseModel, dict]:
+    """Load a model saved by :func:`train`; returns ``(model, checkpoint dict)``."""
+    checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    if "model_config" not in checkpoint:
+        raise ValueError(f"{path} is not a torchparse checkpoint (no 'model_config')")
+    model = PoseModel.from_config(checkpoint["model_config"])
+    model.load_state_dict(checkpoint["state_dict"])
+    return model, checkpoint
+
+
+class _StopRequested:
+    """Turns Ctrl-C into a flag checked between steps, so the epoch's state can be saved."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> _StopRequested:
+        def handler(signum, frame):
+            if self.requested:  # a second Ctrl-C stops at once
+                raise KeyboardInterrupt
+            self.requested = True
+            logger.warning("interrupt: stopping after this step and saving the checkpoint")
+
+        try:
+            self._previous = signal.signal(signal.SIGINT, handler)
+        except ValueError:  # not the main thread
+            self._previous = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def train(
+    model: PoseModel,
+    data: Prepared,
+    config: TrainConfig,
+    checkpoint: str | Path | None = None,
+    resume: dict | None = None,
+    progress: Callable | None = None,
+    extra_payload: dict | None = None,
+) -> list[float]:
+    """Fit the model's CRF parameters by minimising the mean of -log P(L_gt | I).
+
+    Args:
+        model: the model to train (its geometry already fitted).
+        data: prepared training examples; every part of every pose must be labelled and supported.
+        config: optimisation settings.
+        checkpoint: where to save ``model.pt`` after every epoch (atomically).
+        resume: a loaded checkpoint dict to continue from (its epoch, optimiser state and history).
+        progress: optional wrapper of the batch iterator (e.g. a tqdm factory) taking
+            ``(iterable, total, description)`` and returning an iterable with ``set_postfix``.
+        extra_payload: plain data stored in every checkpoint (e.g. the data set's name).
+
+    Returns:
+        The mean training loss of every epoch (including those before a resume).
+
+    Raises:
+        UnsupportedPoseError, ValueError: before any step, for a pose the model cannot hold.
+        FloatingPointError: when a loss turns NaN or infinite, naming the step; the last
+            checkpoint is kept.
+    """
+    check_training_poses(model, data)
+    optimizer = _optimizer(model, config)
+    history: list[float] = []
+    start_epoch = 0
+    if resume is not None:
+        optimizer.load_state_dict(resume["optimizer"])
+        history = list(resume.get("history", []))
+        start_epoch = int(resume["epoch"])
+    step = start_epoch * math.ceil(len(data) / config.batch_size)
+    with _StopRequested() as stop:
+        for epoch in range(start_epoch, config.epochs):
+            order = torch.randperm(len(data), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch))
+            chunks = list(batches(data, config.batch_size, order.tolist()))
+            iterator = (
+                chunks if progress is None else progress(chunks, len(chunks), f"epoch {epoch + 1}/{config.epochs}")
+            )
+            total, count = 0.0, 0
+            for index in iterator:
+                feats, poses, _, sizes = _batch_inputs(model, data, index)
+                loss = model.nll(feats, poses, sizes).mean()
+                if not bool(torch.isfinite(loss)):
+                    raise FloatingPointError(
+                        f"loss became {loss.item()} at step {step} (epoch {epoch + 1}); the last checkpoint is kept"
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                total += loss.item() * len(index)
+                count += len(index)
+                if hasattr(iterator, "set_postfix"):
+                    iterator.set_postfix(loss=f"{loss.item():.3f}")
+                if stop.requested:
+                    break
+            if stop.requested:
+                logger.warning("stopped during epoch %d; the checkpoint keeps the last finished epoch", epoch + 1)
+                break
+            history.append(total / max(count, 1))
+            logger.info("epoch %d: mean -log P(L_gt | I) = %.4f", epoch + 1, history[-1])
+            if checkpoint is not None:
+                save_checkpoint(
+                    checkpoint,
+                    {
+                        "model_config": model.config(),
+                        "state_dict": model.state_dict(),
+                        "skeleton": model.crf.skeleton.to_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "epoch": epoch + 1,
+                        "history": history,
+                        "train_config": _plain(config),
+                        **(extra_payload or {}),
+                    },
+                )
+    return history
+
+
+def _plain(config: TrainConfig) -> dict:
+    return asdict(config)
+
+
+@torch.no_grad()
+def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
+    """MAP keypoints and ``log P(L_gt | I)`` of every example.
+
+    Returns:
+        ``{"joints": (N, J, 2) predicted keypoints, "log_prob": (N,) with -inf for ground-truth
+        poses outside the model's support (and nan where a part is not labelled)}``.
+    """
+    predicted, log_probs = [], []
+    for index in batches(data, batch_size):
+        feats, poses, known, sizes = _batch_inputs(model, data, index)
+        best = model.predict(feats, sizes)
+        predicted.append(model.decode(best))
+        lp = -model.nll(feats, poses, sizes)
+        lp = torch.where(known.all(1), lp, torch.full_like(lp, float("nan")))
+        log_probs.append(lp.cpu().numpy())
+    return {"joints": np.concatenate(predicted), "log_prob": np.concatenate(log_probs)}

@@ -1,0 +1,345 @@
+"""Pose-estimation scores: strict PCP over sticks, PCK, and the paper's perplexity-style score.
+
+Poses are ``(x, y)`` keypoints in pixels, in any consistent coordinate frame (prediction and
+ground truth in the same one). Every function takes NumPy arrays or torch tensors (moved to the
+CPU and read as float64) and returns NumPy arrays or plain Python numbers.
+
+Each per-item score comes back as two boolean arrays of the same shape, ``correct`` and
+``valid``: ``valid`` says whether the item could be scored at all (its ground truth is labelled)
+and ``correct`` is False wherever ``valid`` is. Percentages are then ``correct.sum() / valid.sum()``
+over whatever the caller groups by; :func:`summarize_pcp` and :func:`summarize_pck` do that per
+stick / joint and overall.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .data.base import PARSE_JOINTS
+from .pose import PartTree
+
+__all__ = [
+    "PARSE_STICKS",
+    "Stick",
+    "pck",
+    "perplexity_score",
+    "sticks_from_part_tree",
+    "strict_pcp",
+    "summarize_pck",
+    "summarize_pcp",
+]
+
+logger = logging.getLogger(__name__)
+
+ArrayLike = np.ndarray | torch.Tensor | Sequence
+
+
+@dataclass(frozen=True)
+class Stick:
+    """A stick (limb segment) between two ends, each the mean of one or more joints.
+
+    Attributes:
+        name: stick name.
+        a: joint indices averaged for end ``a`` (the proximal end for the built-in sticks).
+        b: joint indices averaged for end ``b``.
+    """
+
+    name: str
+    a: tuple[int, ...]
+    b: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if not self.a or not self.b:
+            raise ValueError(f"stick {self.name!r} needs at least one joint at each end, got a={self.a}, b={self.b}")
+        if any(int(j) != j or j < 0 for j in (*self.a, *self.b)):
+            raise ValueError(f"stick {self.name!r} has joint indices that are not non-negative integers")
+
+
+def _j(name: str) -> int:
+    return PARSE_JOINTS.index(name)
+
+
+def _limb(side: str, segment: str, a: str, b: str) -> Stick:
+    return Stick(f"{side}_{segment}", (_j(f"{side}_{a}"),), (_j(f"{side}_{b}"),))
+
+
+# The ten sticks of strict PCP over the 14 PARSE / LSP joints, in the order of the 10-part human
+# (``HUMAN10_NAMES``). The torso runs from the shoulder midpoint to the hip midpoint (the PCP
+# convention; the part tree's torso starts at the neck instead).
+PARSE_STICKS: tuple[Stick, ...] = (
+    Stick("torso", (_j("left_shoulder"), _j("right_shoulder")), (_j("left_hip"), _j("right_hip"))),
+    Stick("head", (_j("neck"),), (_j("head_top"),)),
+    _limb("left", "upper_arm", "shoulder", "elbow"),
+    _limb("left", "lower_arm", "elbow", "wrist"),
+    _limb("right", "upper_arm", "shoulder", "elbow"),
+    _limb("right", "lower_arm", "elbow", "wrist"),
+    _limb("left", "upper_leg", "hip", "knee"),
+    _limb("left", "lower_leg", "knee", "ankle"),
+    _limb("right", "upper_leg", "hip", "knee"),
+    _limb("right", "lower_leg", "knee", "ankle"),
+)
+
+
+def sticks_from_part_tree(tree: PartTree) -> tuple[Stick, ...]:
+    """One stick per part of ``tree``, from its proximal end (``a``) to its distal end (``b``).
+
+    For objects without a standard stick set (e.g. horses). Note that for
+    :meth:`PartTree.human10` this differs from :data:`PARSE_STICKS` in the torso, which the part
+    tree starts at the neck.
+
+    Args:
+        tree: the part tree; joint indices refer to ``tree.keypoints``.
+
+    Returns:
+        ``K`` sticks in the tree's part order, named like the parts.
+    """
+    index = {name: j for j, name in enumerate(tree.keypoints)}
+    return tuple(
+        Stick(p.name, tuple(index[k] for k in p.proximal), tuple(index[k] for k in p.distal)) for p in tree.parts
+    )
+
+
+# -- input handling ---------------------------------------------------------------------------------
+
+
+def _as_float(x: ArrayLike, what: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().to(torch.float64).numpy()
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"{what} must be a numeric array or tensor, got {type(x).__name__}") from error
+
+
+def _as_bool(x: ArrayLike, what: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    if x.dtype != np.bool_:
+        raise TypeError(f"{what} must be a boolean array or tensor, got dtype {x.dtype}")
+    return x
+
+
+def _poses(pred: ArrayLike, gt: ArrayLike, labelled: ArrayLike | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked ``pred``, ``gt`` ``(N, J, 2)`` and ``known`` ``(N, J)`` (labelled and finite in gt)."""
+    pred, gt = _as_float(pred, "pred"), _as_float(gt, "gt")
+    if gt.ndim != 3 or gt.shape[-1] != 2:
+        raise ValueError(f"gt must have shape (N, J, 2) holding (x, y), got {gt.shape}")
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred and gt must have the same shape (N, J, 2), got {pred.shape} and {gt.shape}")
+    known = np.isfinite(gt).all(-1)
+    if labelled is not None:
+        labelled = _as_bool(labelled, "labelled")
+        if labelled.shape != gt.shape[:2]:
+            raise ValueError(f"labelled must have shape (N, J) = {gt.shape[:2]}, got {labelled.shape}")
+        known &= labelled
+    return pred, gt, known
+
+
+def _check_sticks(sticks: Sequence[Stick], num_joints: int) -> None:
+    if len(sticks) == 0:
+        raise ValueError("sticks must not be empty")
+    for s in sticks:
+        if not isinstance(s, Stick):
+            raise TypeError(f"sticks must be Stick objects, got {type(s).__name__}")
+        bad = [j for j in (*s.a, *s.b) if j >= num_joints]
+        if bad:
+            raise ValueError(f"stick {s.name!r} uses joints {bad}, but the poses have only {num_joints} joints")
+
+
+# -- PCP ----------------------------------------------------------------------------------------------
+
+
+def strict_pcp(
+    pred: ArrayLike,
+    gt: ArrayLike,
+    sticks: Sequence[Stick] = PARSE_STICKS,
+    labelled: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Strict PCP (percentage of correct parts), per image and stick.
+
+    A stick is correct when BOTH predicted ends lie within ``0.5 x`` the ground-truth stick length
+    of the corresponding ground-truth ends (distance ``<=`` the threshold): predicted end ``a``
+    is compared with true end ``a`` and predicted ``b`` with true ``b``; a prediction with its ends
+    swapped is not forgiven. An end made of several joints (the torso's shoulder and hip
+    midpoints) is their mean, in the prediction and the ground truth alike.
+
+    Args:
+        pred: ``(N, J, 2)`` predicted joints ``(x, y)``; a non-finite predicted end counts as wrong.
+        gt: ``(N, J, 2)`` ground-truth joints ``(x, y)``; ``nan`` marks an unlabelled joint.
+        sticks: the ``S`` sticks (default: the ten PARSE / LSP sticks).
+        labelled: optional ``(N, J)`` bool, False for unlabelled ground-truth joints (in addition
+            to ``nan`` coordinates). Occluded but labelled joints should stay True.
+
+    Returns:
+        ``correct`` and ``valid``, both ``(N, S)`` bool. ``valid`` is False for sticks with an
+        unlabelled ground-truth joint at either end; such sticks are never ``correct``. Per-stick
+        and overall scores are ``correct.sum() / valid.sum()`` over the images (and sticks), as
+        :func:`summarize_pcp` computes.
+
+    Raises:
+        ValueError: for inconsistent shapes or sticks that name joints beyond ``J``.
+        TypeError: for non-numeric poses or a non-boolean ``labelled``.
+    """
+    pred, gt, known = _poses(pred, gt, labelled)
+    _check_sticks(sticks, gt.shape[1])
+    a_idx = [list(s.a) for s in sticks]
+    b_idx = [list(s.b) for s in sticks]
+
+    def ends(points: np.ndarray, idx: list[list[int]]) -> np.ndarray:  # (N, S, 2)
+        return np.stack([points[:, i, :].mean(1) for i in idx], 1)
+
+    valid = np.stack([known[:, a + b].all(1) for a, b in zip(a_idx, b_idx, strict=True)], 1)
+    gt_a, gt_b = ends(gt, a_idx), ends(gt, b_idx)
+    pred_a, pred_b = ends(pred, a_idx), ends(pred, b_idx)
+    with np.errstate(invalid="ignore"):
+        threshold = 0.5 * np.linalg.norm(gt_b - gt_a, axis=-1)
+        hit_a = np.linalg.norm(pred_a - gt_a, axis=-1) <= threshold
+        hit_b = np.linalg.norm(pred_b - gt_b, axis=-1) <= threshold
+    correct = hit_a & hit_b & valid
+    return correct, valid
+
+
+def _summarize(correct: ArrayLike, valid: ArrayLike, names: Sequence[str], what: str) -> dict[str, float]:
+    correct, valid = _as_bool(correct, "correct"), _as_bool(valid, "valid")
+    if correct.ndim != 2 or correct.shape != valid.shape:
+        raise ValueError(f"correct and valid must both have shape (N, {what}), got {correct.shape} and {valid.shape}")
+    if len(names) != correct.shape[1]:
+        raise ValueError(f"names must have one entry per column ({correct.shape[1]}), got {len(names)}")
+    if "overall" in names or len(set(names)) != len(names):
+        raise ValueError(f"names must be unique and must not be 'overall', got {list(names)}")
+    if bool((correct & ~valid).any()):
+        raise ValueError("correct is True where valid is False: pass the pair returned by the metric")
+    hits, counts = correct.sum(0), valid.sum(0)
+    out = {n: (100.0 * float(h) / float(c) if c else math.nan) for n, h, c in zip(names, hits, counts, strict=True)}
+    total = int(counts.sum())
+    out["overall"] = 100.0 * float(hits.sum()) / total if total else math.nan
+    empty = [n for n, c in zip(names, counts, strict=True) if not c]
+    if empty:
+        logger.warning("no labelled ground truth for %s: their scores are nan", empty)
+    return out
+
+
+def _names(names: Sequence[str] | Sequence[Stick]) -> list[str]:
+    return [n.name if isinstance(n, Stick) else str(n) for n in names]
+
+
+def summarize_pcp(
+    correct: ArrayLike, valid: ArrayLike, names: Sequence[str] | Sequence[Stick] = PARSE_STICKS
+) -> dict[str, float]:
+    """Per-stick and overall PCP in percent from :func:`strict_pcp`'s ``(correct, valid)``.
+
+    Args:
+        correct: ``(N, S)`` bool.
+        valid: ``(N, S)`` bool.
+        names: ``S`` stick names, or the sticks themselves (default: the PARSE sticks).
+
+    Returns:
+        ``{name: percent}`` per stick, where ``percent = 100 * correct / valid`` counted over the
+        images in which that stick is labelled, plus ``"overall"``: all correct sticks over all
+        valid sticks pooled (this equals the mean of the per-stick values when every stick is
+        labelled in every image). A stick with no valid instance scores ``nan`` (and is logged).
+    """
+    return _summarize(correct, valid, _names(names), "S")
+
+
+# -- PCK ----------------------------------------------------------------------------------------------
+
+
+def pck(
+    pred: ArrayLike, gt: ArrayLike, labelled: ArrayLike | None = None, alpha: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """PCK: a joint is correct within ``alpha x max(height, width)`` of its ground truth.
+
+    The box is the tight axis-aligned box around the labelled ground-truth joints of that image
+    (its height is ``max y - min y``, no pixel added); a distance equal to the threshold counts
+    as correct. An image with a single labelled joint has a box of size 0, so only an exact hit
+    counts.
+
+    Args:
+        pred: ``(N, J, 2)`` predicted joints ``(x, y)``; non-finite predictions count as wrong.
+        gt: ``(N, J, 2)`` ground-truth joints ``(x, y)``; ``nan`` marks an unlabelled joint.
+        labelled: optional ``(N, J)`` bool, False for unlabelled ground-truth joints.
+        alpha: the fraction of the box size, positive.
+
+    Returns:
+        ``correct`` and ``valid``, both ``(N, J)`` bool; ``valid`` is False for unlabelled joints,
+        which are never ``correct``. Summarize with :func:`summarize_pck`.
+    """
+    if not alpha > 0:
+        raise ValueError(f"alpha must be positive, got {alpha}")
+    pred, gt, known = _poses(pred, gt, labelled)
+    lo = np.where(known[..., None], gt, np.inf).min(1)  # (N, 2)
+    hi = np.where(known[..., None], gt, -np.inf).max(1)
+    size = np.where(known.any(1), (hi - lo).max(-1), np.nan)  # (N,), nan for images with nothing labelled
+    with np.errstate(invalid="ignore"):
+        correct = np.linalg.norm(pred - gt, axis=-1) <= alpha * size[:, None]
+    return correct & known, known
+
+
+def summarize_pck(correct: ArrayLike, valid: ArrayLike, names: Sequence[str] = PARSE_JOINTS) -> dict[str, float]:
+    """Per-joint and overall PCK in percent from :func:`pck`'s ``(correct, valid)``.
+
+    Args:
+        correct: ``(N, J)`` bool.
+        valid: ``(N, J)`` bool.
+        names: ``J`` joint names (default: the 14 PARSE joints).
+
+    Returns:
+        ``{name: percent}`` per joint over the images where it is labelled, and ``"overall"``
+        pooled over all valid joints; ``nan`` where nothing is valid.
+    """
+    return _summarize(correct, valid, _names(names), "J")
+
+
+# -- the paper's score --------------------------------------------------------------------------------
+
+
+def perplexity_score(log_probs: ArrayLike) -> dict[str, float | int]:
+    """The paper's score: the mean over images of ``-log P(L_gt | I)`` (lower is better).
+
+    Ramanan (2006) scores a model by the negative log probability of each test image's
+    ground-truth pose under the model's posterior, averaged over the test set (a perplexity up
+    to a log scale). A ground-truth pose the model cannot represent at all (``log_prob = -inf``:
+    off the state grid, outside the pairwise bins, or an image with no supported pose) would make
+    that mean infinite; such images are left out of the mean and counted separately under
+    ``"num_unsupported"``, so the mean alone flatters a model that rules out many true poses:
+    always report both.
+
+    Args:
+        log_probs: ``(N,)`` natural-log ``log P(L_gt | I)`` per image, e.g. from
+            ``TreeCRF.log_prob``; ``-inf`` marks an unsupported ground truth.
+
+    Returns:
+        ``{"mean_neg_log_prob": float, "num_images": N, "num_scored": int,
+        "num_unsupported": int}``; the mean is over the scored (finite) images, ``nan`` when
+        there are none.
+
+    Raises:
+        ValueError: for a shape other than ``(N,)``, or ``nan`` / ``+inf`` values (not an
+            unsupported pose; but note that ``TreeCRF.log_prob`` currently gives ``nan`` for an
+            image where no pose at all is supported, ``log Z = -inf``: set those to ``-inf``).
+    """
+    lp = _as_float(log_probs, "log_probs")
+    if lp.ndim != 1:
+        raise ValueError(f"log_probs must have shape (N,), got {lp.shape}")
+    if bool(np.isnan(lp).any()) or bool((lp == np.inf).any()):
+        raise ValueError(
+            "log_probs contain nan or +inf; only -inf (unsupported pose) is allowed. A nan can come from "
+            "score - log Z = -inf - (-inf) on an image with no supported pose at all: map those to -inf"
+        )
+    finite = np.isfinite(lp)
+    scored = int(finite.sum())
+    unsupported = len(lp) - scored
+    if unsupported:
+        logger.info("%d of %d ground-truth poses are unsupported (log_prob = -inf)", unsupported, len(lp))
+    if bool((lp[finite] > 1e-6).any()):
+        logger.warning("some log_probs are positive (up to %.3g): not log probabilities?", float(lp[finite].max()))
+    mean = float(-lp[finite].mean()) if scored else math.nan
+    return {"mean_neg_log_prob": mean, "num_images": len(lp), "num_scored": scored, "num_unsupported": unsupported}
