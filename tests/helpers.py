@@ -18,13 +18,33 @@ TREES = {
 }
 
 
-def make_crf(tree: str, T: int, stride: int = 1, C: int = 2, num_bins=3, bin_size=1, angle_bin_size=1,
-             seed: int = 0, mu_scale: float = 1.0, dtype=torch.float64, device="cpu", **kwargs) -> tp.TreeCRF:
+def make_crf(
+    tree: str,
+    T: int,
+    stride: int = 1,
+    C: int = 2,
+    num_bins=3,
+    bin_size=1,
+    angle_bin_size=1,
+    seed: int = 0,
+    mu_scale: float = 1.0,
+    dtype=torch.float64,
+    device="cpu",
+    **kwargs,
+) -> tp.TreeCRF:
     """A TreeCRF with random filters, alphas and (non-zero) mean offsets."""
     parents, sizes = TREES[tree]
     sk = tp.Skeleton([f"p{i}" for i in range(len(parents))], parents, sizes)
-    crf = tp.TreeCRF(sk, in_channels=C, num_orientations=T, stride=stride, num_bins=num_bins,
-                     bin_size=bin_size, angle_bin_size=angle_bin_size, **kwargs)
+    crf = tp.TreeCRF(
+        sk,
+        in_channels=C,
+        num_orientations=T,
+        stride=stride,
+        num_bins=num_bins,
+        bin_size=bin_size,
+        angle_bin_size=angle_bin_size,
+        **kwargs,
+    )
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in crf.parameters():
@@ -50,8 +70,9 @@ def _brute_force(crf, features, unary):
     phi = crf.unaries(features, unary)
     _, K, T, H, W = phi.shape
     poses = enumerate_poses(K, T, H, W).to(phi.device)
-    scores = torch.cat([crf.score_unaries(phi.expand(len(chunk), -1, -1, -1, -1), chunk)
-                        for chunk in poses.split(4096)])
+    scores = torch.cat(
+        [crf.score_unaries(phi.expand(len(chunk), -1, -1, -1, -1), chunk) for chunk in poses.split(4096)]
+    )
     return poses, scores
 
 

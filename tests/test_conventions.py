@@ -200,29 +200,13 @@ HAND_FILTER = [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]
 # T = 4, canvas 5 x 5 with the anchor at (2, 2), worked out by hand from (dy, dx) = (r cos - u sin, r sin + u cos).
 HAND_BANK_T4 = [
     # t = 0: pointing down (+y), as stored
-    [[0, 0, 0, 0, 0],
-     [0, 0, 0, 0, 0],
-     [0, 1, 2, 0, 0],
-     [0, 3, 4, 0, 0],
-     [0, 5, 6, 0, 0]],
+    [[0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0, 1, 2, 0, 0], [0, 3, 4, 0, 0], [0, 5, 6, 0, 0]],
     # t = 1 (90 deg): pointing right (+x); the left column (u = -1) swings below (+y)
-    [[0, 0, 0, 0, 0],
-     [0, 0, 0, 0, 0],
-     [0, 0, 2, 4, 6],
-     [0, 0, 1, 3, 5],
-     [0, 0, 0, 0, 0]],
+    [[0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0, 0, 2, 4, 6], [0, 0, 1, 3, 5], [0, 0, 0, 0, 0]],
     # t = 2 (180 deg): pointing up (-y), mirrored both ways
-    [[0, 0, 6, 5, 0],
-     [0, 0, 4, 3, 0],
-     [0, 0, 2, 1, 0],
-     [0, 0, 0, 0, 0],
-     [0, 0, 0, 0, 0]],
+    [[0, 0, 6, 5, 0], [0, 0, 4, 3, 0], [0, 0, 2, 1, 0], [0, 0, 0, 0, 0], [0, 0, 0, 0, 0]],
     # t = 3 (270 deg): pointing left (-x)
-    [[0, 0, 0, 0, 0],
-     [5, 3, 1, 0, 0],
-     [6, 4, 2, 0, 0],
-     [0, 0, 0, 0, 0],
-     [0, 0, 0, 0, 0]],
+    [[0, 0, 0, 0, 0], [5, 3, 1, 0, 0], [6, 4, 2, 0, 0], [0, 0, 0, 0, 0], [0, 0, 0, 0, 0]],
 ]
 
 
@@ -293,8 +277,9 @@ def test_rotator_preserves_mass(size):
     filt = torch.randn(3, *size, dtype=F64, generator=g) + 0.5
     for num_t in range(1, 49):
         bank = FilterRotator(size, num_t)(filt)
-        torch.testing.assert_close(bank.sum((2, 3)), filt.sum((1, 2)).expand(num_t, -1), rtol=1e-12, atol=1e-12,
-                                   msg=f"T={num_t}")
+        torch.testing.assert_close(
+            bank.sum((2, 3)), filt.sum((1, 2)).expand(num_t, -1), rtol=1e-12, atol=1e-12, msg=f"T={num_t}"
+        )
 
 
 @pytest.mark.parametrize("size", [(1, 1), (3, 1), (1, 4), (4, 2), (3, 3)])
@@ -356,8 +341,12 @@ def test_rotator_linear_and_gradcheck(size, num_t):
         ((1, 0), 6, 1, [(1, 0), (1, 1), (-1, 1), (-1, 0), (-1, -1), (1, -1)]),  # cos 60 = 0.5 exactly
         ((2, 0), 8, 1, [(2, 0), (1, 1), (0, 2), (-1, 1), (-2, 0), (-1, -1), (0, -2), (1, -1)]),
         ((2.5, -0.5), 2, 1, [(3, -1), (-3, 1)]),
-        ((3, 0), 12, 1, [(3, 0), (3, 2), (2, 3), (0, 3), (-2, 3), (-3, 2),
-                         (-3, 0), (-3, -2), (-2, -3), (0, -3), (2, -3), (3, -2)]),
+        (
+            (3, 0),
+            12,
+            1,
+            [(3, 0), (3, 2), (2, 3), (0, 3), (-2, 3), (-3, 2), (-3, 0), (-3, -2), (-2, -3), (0, -3), (2, -3), (3, -2)],
+        ),
     ],
 )
 def test_offsets_hand_computed(mu, num_t, stride, expected):
@@ -456,8 +445,9 @@ def test_pairwise_matches_reference(num_t, stride, num_bins, bin_size, b_theta, 
 # 4. TreeCRF.score and inference against the reference
 # ------------------------------------------------------------------------------------------------
 
-TREE4 = dict(names=["torso", "head", "arm", "forearm"], parents=[-1, 0, 0, 2],
-             part_sizes=[(3, 2), (2, 3), (3, 1), (2, 2)])
+TREE4 = dict(
+    names=["torso", "head", "arm", "forearm"], parents=[-1, 0, 0, 2], part_sizes=[(3, 2), (2, 3), (3, 1), (2, 2)]
+)
 MUS4 = [None, (-2, 0), (1, 2), (3, 1)]
 
 
@@ -525,9 +515,14 @@ def test_direct_and_fft_unaries_agree(stride, image):
     mus = [None, (3, 0), (2, 1)]
     g = torch.Generator().manual_seed(11)
     feats = torch.randn(2, 3, *image, dtype=F64, generator=g)
-    poses = torch.stack([torch.randint(0, 6, (2, 3), generator=g),
-                         torch.randint(0, -(-image[0] // stride), (2, 3), generator=g),
-                         torch.randint(0, -(-image[1] // stride), (2, 3), generator=g)], -1)
+    poses = torch.stack(
+        [
+            torch.randint(0, 6, (2, 3), generator=g),
+            torch.randint(0, -(-image[0] // stride), (2, 3), generator=g),
+            torch.randint(0, -(-image[1] // stride), (2, 3), generator=g),
+        ],
+        -1,
+    )
     out = {}
     for method in ("direct", "fft"):
         crf = TreeCRF(sk, 3, 6, stride, 7, 2, unary_method=method).double()
@@ -541,10 +536,13 @@ CHAIN3 = dict(names=["root", "mid", "tip"], parents=[-1, 0, 1], part_sizes=[(2, 
 
 
 @pytest.mark.parametrize("method", ["direct", "fft"])
-@pytest.mark.parametrize(("stride", "image", "num_bins", "bin_size", "b_theta", "mus"), [
-    (1, (4, 4), 3, 2, 1, [None, (1, 1), (2, 0)]),
-    (2, (7, 8), (3, 5), (1, 2), 2, [None, (3, -1), (-2, 2)]),
-])
+@pytest.mark.parametrize(
+    ("stride", "image", "num_bins", "bin_size", "b_theta", "mus"),
+    [
+        (1, (4, 4), 3, 2, 1, [None, (1, 1), (2, 0)]),
+        (2, (7, 8), (3, 5), (1, 2), 2, [None, (3, -1), (-2, 2)]),
+    ],
+)
 def test_inference_matches_brute_force(stride, image, num_bins, bin_size, b_theta, mus, method):
     """log Z, marginals and MAP of a 3-part chain against enumeration of every pose with the reference."""
     num_t = 4
@@ -560,8 +558,9 @@ def test_inference_matches_brute_force(stride, image, num_bins, bin_size, b_thet
     extra[torch.rand(extra.shape, generator=g) < 0.2] = -math.inf
     phi = phi + extra[0]
     states = states_of(num_t, gh, gw)
-    refs = [None] + [RefPair(crf.parts[i], mus[i], num_t, stride, _pairs(num_bins), _pairs(bin_size), b_theta)
-                     for i in (1, 2)]
+    refs = [None] + [
+        RefPair(crf.parts[i], mus[i], num_t, stride, _pairs(num_bins), _pairs(bin_size), b_theta) for i in (1, 2)
+    ]
     psi1 = torch.tensor([[refs[1].psi(c, p) for p in states] for c in states], dtype=F64)  # [mid, root]
     psi2 = torch.tensor([[refs[2].psi(c, p) for p in states] for c in states], dtype=F64)  # [tip, mid]
     u = phi.reshape(3, -1)
@@ -662,13 +661,16 @@ def test_good_poses_accepted(small_crf):
     assert crf.score(feats, good_poses()).shape == (2,)
 
 
-@pytest.mark.parametrize(("axis", "value", "match"), [
-    (0, 4, r"has t = 4, outside 0\.\.3"),
-    (0, -1, r"has t = -1, outside 0\.\.3"),
-    (1, 4, r"has y = 4, outside 0\.\.3"),
-    (2, -2, r"has x = -2, outside 0\.\.3"),
-    (2, 4, r"has x = 4, outside 0\.\.3"),
-])
+@pytest.mark.parametrize(
+    ("axis", "value", "match"),
+    [
+        (0, 4, r"has t = 4, outside 0\.\.3"),
+        (0, -1, r"has t = -1, outside 0\.\.3"),
+        (1, 4, r"has y = 4, outside 0\.\.3"),
+        (2, -2, r"has x = -2, outside 0\.\.3"),
+        (2, 4, r"has x = 4, outside 0\.\.3"),
+    ],
+)
 def test_poses_out_of_range(small_crf, axis, value, match):
     crf, feats = small_crf
     poses = good_poses()
@@ -678,13 +680,16 @@ def test_poses_out_of_range(small_crf, axis, value, match):
     assert "pose 1, part 2 ('tip')" in str(info.value)
 
 
-@pytest.mark.parametrize("poses", [
-    good_poses()[:, :, :2],
-    good_poses()[:1],
-    good_poses()[:, :2],
-    good_poses().reshape(2, 9),
-    good_poses()[None],
-])
+@pytest.mark.parametrize(
+    "poses",
+    [
+        good_poses()[:, :, :2],
+        good_poses()[:1],
+        good_poses()[:, :2],
+        good_poses().reshape(2, 9),
+        good_poses()[None],
+    ],
+)
 def test_poses_wrong_shape(small_crf, poses):
     crf, feats = small_crf
     with pytest.raises(ValueError, match=r"poses must have shape \(B, K, 3\)"):
@@ -745,31 +750,37 @@ def test_additive_unary_nan(small_crf):
         crf.score(feats, good_poses(), extra)
 
 
-@pytest.mark.parametrize(("names", "parents", "sizes", "match"), [
-    (["a", "b"], [-1, -1], [(2, 2), (2, 2)], r"exactly one root .*found 2"),
-    (["a", "b"], [1, 0], [(2, 2), (2, 2)], r"exactly one root .*found 0"),
-    (["a", "b", "c"], [-1, 2, 1], [(2, 2)] * 3, r"\['b', 'c'\].*cycle"),
-    (["a", "b", "c", "d"], [-1, 0, 3, 2], [(2, 2)] * 4, r"\['c', 'd'\].*cycle"),
-    (["a", "b", "a"], [-1, 0, 0], [(2, 2)] * 3, r"unique.*\['a'\]"),
-    (["a", "b"], [-1, 0], [(2, 2), (0, 3)], r"part 1 \('b'\).*positive"),
-    (["a", "b"], [-1, 0], [(2, -1), (2, 3)], r"part 0 \('a'\).*positive"),
-    (["a", "b"], [-1, 1], [(2, 2), (2, 2)], "own parent"),
-    (["a", "b"], [-1, 5], [(2, 2), (2, 2)], r"parent 5, outside 0\.\.1"),
-    (["a", "b"], [-1], [(2, 2), (2, 2)], "one entry per part"),
-])
+@pytest.mark.parametrize(
+    ("names", "parents", "sizes", "match"),
+    [
+        (["a", "b"], [-1, -1], [(2, 2), (2, 2)], r"exactly one root .*found 2"),
+        (["a", "b"], [1, 0], [(2, 2), (2, 2)], r"exactly one root .*found 0"),
+        (["a", "b", "c"], [-1, 2, 1], [(2, 2)] * 3, r"\['b', 'c'\].*cycle"),
+        (["a", "b", "c", "d"], [-1, 0, 3, 2], [(2, 2)] * 4, r"\['c', 'd'\].*cycle"),
+        (["a", "b", "a"], [-1, 0, 0], [(2, 2)] * 3, r"unique.*\['a'\]"),
+        (["a", "b"], [-1, 0], [(2, 2), (0, 3)], r"part 1 \('b'\).*positive"),
+        (["a", "b"], [-1, 0], [(2, -1), (2, 3)], r"part 0 \('a'\).*positive"),
+        (["a", "b"], [-1, 1], [(2, 2), (2, 2)], "own parent"),
+        (["a", "b"], [-1, 5], [(2, 2), (2, 2)], r"parent 5, outside 0\.\.1"),
+        (["a", "b"], [-1], [(2, 2), (2, 2)], "one entry per part"),
+    ],
+)
 def test_bad_skeleton(names, parents, sizes, match):
     with pytest.raises(ValueError, match=match):
         Skeleton(names, parents, sizes)
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    (dict(num_bins=4), "odd"),
-    (dict(num_bins=(3, 2)), "odd"),
-    (dict(num_bins=0), "odd"),
-    (dict(angle_bin_size=3), r"angle_bin_size \(3\) must divide num_orientations \(4\)"),
-    (dict(angle_bin_size=0), "must divide"),
-    (dict(bin_size=0), "bin_size must be positive"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(num_bins=4), "odd"),
+        (dict(num_bins=(3, 2)), "odd"),
+        (dict(num_bins=0), "odd"),
+        (dict(angle_bin_size=3), r"angle_bin_size \(3\) must divide num_orientations \(4\)"),
+        (dict(angle_bin_size=0), "must divide"),
+        (dict(bin_size=0), "bin_size must be positive"),
+    ],
+)
 def test_bad_part(kwargs, match):
     with pytest.raises(ValueError, match=match):
         Part((3, 2), 1, 4, **kwargs)

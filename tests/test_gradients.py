@@ -21,10 +21,12 @@ def _inputs(case, seed=0):
 
 def _functional(crf, names):
     """f(*params) -> (log Z, weighted marginals) with the named parameters substituted."""
+
     def run(feats, weights, *values):
         params = dict(zip(names, values, strict=True))
         out = torch.func.functional_call(crf, params, (feats,))
         return out.log_partition, (out.marginals * weights).sum((1, 2, 3, 4))
+
     return run
 
 

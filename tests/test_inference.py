@@ -22,8 +22,18 @@ IDS = [f"{c[0]}-T{c[1]}-s{c[2]}-{c[3][0]}x{c[3][1]}-bins{c[4]}x{c[5]}-ab{c[6]}" 
 
 def _setup(case, seed=0, device="cpu", dtype=torch.float64, with_unary=False):
     tree, T, stride, (H, W), nb, bs, ab = case
-    crf = make_crf(tree, T, stride, num_bins=nb, bin_size=bs, angle_bin_size=ab, seed=seed,
-                   device=device, dtype=dtype, mu_scale=0.6)
+    crf = make_crf(
+        tree,
+        T,
+        stride,
+        num_bins=nb,
+        bin_size=bs,
+        angle_bin_size=ab,
+        seed=seed,
+        device=device,
+        dtype=dtype,
+        mu_scale=0.6,
+    )
     g = torch.Generator().manual_seed(seed + 100)
     feats = torch.randn(2, 2, H, W, generator=g, dtype=dtype).to(device)
     unary = None
@@ -70,8 +80,12 @@ def test_map_is_the_best_enumerated_pose(case):
 def test_log_prob_normalises_over_the_support(case):
     crf, feats, unary = _setup(case, seed=2, with_unary=True)
     poses, scores = brute_force(crf, feats[:1], unary[:1])
-    lp = torch.cat([crf.log_prob(feats[:1].expand(len(c), -1, -1, -1), c, unary[:1].expand(len(c), -1, -1, -1, -1))
-                    for c in poses.split(4096)])
+    lp = torch.cat(
+        [
+            crf.log_prob(feats[:1].expand(len(c), -1, -1, -1), c, unary[:1].expand(len(c), -1, -1, -1, -1))
+            for c in poses.split(4096)
+        ]
+    )
     torch.testing.assert_close(torch.logsumexp(lp, 0), torch.zeros((), dtype=lp.dtype), atol=1e-10, rtol=0)
     assert (lp[torch.isfinite(lp)] <= 1e-12).all()
     assert torch.equal(torch.isfinite(lp), torch.isfinite(scores))
@@ -99,13 +113,16 @@ def test_samples_follow_the_joint_distribution(case):
     for b in range(2):
         poses, scores = brute_force(crf, feats[b : b + 1], unary[b : b + 1])
         s = samples[:, b]
-        assert torch.isfinite(crf.score(feats[b : b + 1].expand(n, -1, -1, -1), s,
-                                        unary[b : b + 1].expand(n, -1, -1, -1, -1))).all()
+        assert torch.isfinite(
+            crf.score(feats[b : b + 1].expand(n, -1, -1, -1), s, unary[b : b + 1].expand(n, -1, -1, -1, -1))
+        ).all()
         # joint cell index of every enumerated pose and every sample
         _, K, T, H, W = unary.shape
         radix = torch.tensor([T * H * W] * K).cumprod(0) // (T * H * W)
+
         def cell(p, H=H, W=W, radix=radix):
             return ((p[..., 0] * H + p[..., 1]) * W + p[..., 2]) @ radix
+
         order = torch.argsort(cell(poses))
         expected = (scores - torch.logsumexp(scores, 0)).exp()[order] * n
         counts = torch.zeros_like(expected)

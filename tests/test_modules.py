@@ -18,8 +18,17 @@ def test_human10_is_the_papers_model():
     assert sk.parents[3] == sk.index("left_upper_arm") and sk.parents[9] == sk.index("right_upper_leg")
     perm = sk.mirror_permutation
     assert [sk.names[perm[i]] for i in range(10)] == [
-        "torso", "head", "right_upper_arm", "right_lower_arm", "left_upper_arm", "left_lower_arm",
-        "right_upper_leg", "right_lower_leg", "left_upper_leg", "left_lower_leg"]
+        "torso",
+        "head",
+        "right_upper_arm",
+        "right_lower_arm",
+        "left_upper_arm",
+        "left_lower_arm",
+        "right_upper_leg",
+        "right_lower_leg",
+        "left_upper_leg",
+        "left_lower_leg",
+    ]
     assert sorted(sk.order) == list(range(10))
     for i in sk.order[1:]:
         assert sk.order.index(sk.parents[i]) < sk.order.index(i)
@@ -32,10 +41,15 @@ def test_skeleton_round_trips_and_compares():
     assert sk != tp.Skeleton(["a", "b", "c"], [-1, 0, 1], [(3, 2), (2, 2), (2, 2)])
 
 
-@pytest.mark.parametrize("pairs, match", [
-    ([("b", "b")], "own mirror"), ([("b", "c"), ("c", "a")], "more than one"), ([("b", "zz")], "no part named"),
-    ([(0, 7)], "outside"),
-])
+@pytest.mark.parametrize(
+    "pairs, match",
+    [
+        ([("b", "b")], "own mirror"),
+        ([("b", "c"), ("c", "a")], "more than one"),
+        ([("b", "zz")], "no part named"),
+        ([(0, 7)], "outside"),
+    ],
+)
 def test_bad_symmetric_pairs(pairs, match):
     with pytest.raises(ValueError, match=match):
         tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(1, 1)] * 3, symmetric_pairs=pairs)
@@ -70,8 +84,17 @@ def test_human_model_end_to_end_on_a_realistic_map():
     with torch.no_grad():
         for p in crf.parameters():
             p.normal_(0, 0.3)
-        for i, mu in {1: (0, 0), 2: (0, -12), 3: (28, 0), 4: (0, 12), 5: (28, 0), 6: (50, -8), 7: (36, 0),
-                      8: (50, 8), 9: (36, 0)}.items():
+        for i, mu in {
+            1: (0, 0),
+            2: (0, -12),
+            3: (28, 0),
+            4: (0, 12),
+            5: (28, 0),
+            6: (50, -8),
+            7: (36, 0),
+            8: (50, 8),
+            9: (36, 0),
+        }.items():
             crf.parts[i].set_mean_offset(mu)
     feats = (torch.rand(2, 1, 120, 100) > 0.85).float()
     out = crf(feats)

@@ -13,8 +13,7 @@ import torchparse as tp
 @pytest.mark.parametrize("scale", [1e2, 1e3, 1e4])
 def test_float32_extreme_unaries_stay_finite_and_match_float64(scale, device):
     crf64 = make_crf("branch", 4, 1, num_bins=5, bin_size=1, mu_scale=1.0, seed=1, device=device)
-    crf32 = make_crf("branch", 4, 1, num_bins=5, bin_size=1, mu_scale=1.0, seed=1, device=device,
-                     dtype=torch.float32)
+    crf32 = make_crf("branch", 4, 1, num_bins=5, bin_size=1, mu_scale=1.0, seed=1, device=device, dtype=torch.float32)
     g = torch.Generator().manual_seed(11)
     feats = torch.randn(2, 2, 7, 6, generator=g, dtype=torch.float64)
     unary = (torch.randn(2, 4, 4, 7, 6, generator=g, dtype=torch.float64) * scale).to(device)
@@ -32,8 +31,12 @@ def test_float32_extreme_unaries_stay_finite_and_match_float64(scale, device):
     assert torch.isfinite(unary32.grad).all()
     assert all(torch.isfinite(p.grad).all() for p in crf32.parameters() if p.grad is not None)
     best = crf32.map(feats.float(), unary32.detach())
-    torch.testing.assert_close(crf64.score(feats, best, unary), crf64.score(feats, crf64.map(feats, unary), unary),
-                               rtol=1e-6, atol=scale * 1e-6)
+    torch.testing.assert_close(
+        crf64.score(feats, best, unary),
+        crf64.score(feats, crf64.map(feats, unary), unary),
+        rtol=1e-6,
+        atol=scale * 1e-6,
+    )
 
 
 def test_large_range_uses_the_exact_path_and_stays_exact():
@@ -45,8 +48,9 @@ def test_large_range_uses_the_exact_path_and_stays_exact():
     out = crf(feats, unary)
     poses, scores = brute_force(crf, feats, unary)
     torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-12, atol=1e-9)
-    torch.testing.assert_close(out.marginals[0], brute_marginals(poses, scores, out.marginals.shape[1:]),
-                               atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        out.marginals[0], brute_marginals(poses, scores, out.marginals.shape[1:]), atol=1e-9, rtol=0
+    )
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -73,8 +77,10 @@ def test_forbidden_states_give_no_nan_values_or_gradients(dtype, device):
 def test_fft_and_direct_unaries_agree(stride):
     sk = tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(9, 5), (6, 4), (3, 3)])
     g = torch.Generator().manual_seed(stride)
-    crfs = [tp.TreeCRF(sk, in_channels=3, num_orientations=6, stride=stride, unary_method=m).double()
-            for m in ("direct", "fft")]
+    crfs = [
+        tp.TreeCRF(sk, in_channels=3, num_orientations=6, stride=stride, unary_method=m).double()
+        for m in ("direct", "fft")
+    ]
     crfs[1].load_state_dict(crfs[0].state_dict())
     with torch.no_grad():
         for p in crfs[0].parameters():

@@ -50,7 +50,7 @@ def test_correlate_matches_reference(shape, dim, scale):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_circulant_matches_reference(scale, dtype):
     g = torch.Generator().manual_seed(1)
-    x = (torch.randn(2, 6, 4, 5, generator=g, dtype=torch.float64) * scale)
+    x = torch.randn(2, 6, 4, 5, generator=g, dtype=torch.float64) * scale
     x[torch.rand(x.shape, generator=g) < 0.3] = float("-inf")
     w = torch.randn(6, generator=g, dtype=torch.float64)
     t = torch.arange(6)

@@ -78,10 +78,10 @@ def batches(data: Prepared, batch_size: int, order: Sequence[int] | None = None)
 class TrainConfig:
     """Optimisation settings (model sizes live in the model's own config)."""
 
-    epochs: int = 10
+    epochs: int = 6
     batch_size: int = 8
-    lr: float = 0.05
-    weight_decay: float = 1e-4
+    lr: float = 0.02
+    weight_decay: float = 1e-3
     optimizer: str = "adam"
     seed: int = 0
     extra: dict = field(default_factory=dict)
@@ -206,8 +206,7 @@ def train(
     step = start_epoch * math.ceil(len(data) / config.batch_size)
     with _StopRequested() as stop:
         for epoch in range(start_epoch, config.epochs):
-            order = torch.randperm(len(data), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch))
-            chunks = list(batches(data, config.batch_size, order.tolist()))
+            chunks = _epoch_batches(data, config.batch_size, config.seed * 1000 + epoch)
             iterator = (
                 chunks if progress is None else progress(chunks, len(chunks), f"epoch {epoch + 1}/{config.epochs}")
             )
@@ -227,6 +226,7 @@ def train(
                 count += len(index)
                 if hasattr(iterator, "set_postfix"):
                     iterator.set_postfix(loss=f"{loss.item():.3f}")
+                logger.debug("epoch %d step %d: loss %.4f", epoch + 1, step, loss.item())
                 if stop.requested:
                     break
             if stop.requested:
@@ -249,6 +249,19 @@ def train(
                     },
                 )
     return history
+
+
+def _epoch_batches(data: Prepared, batch_size: int, seed: int, pool: int = 8) -> list[list[int]]:
+    """A seeded shuffle into minibatches of similar image sizes (less padding): shuffle, sort each
+    pool of ``pool`` batches by image area, cut it into batches, and shuffle the batches."""
+    generator = torch.Generator().manual_seed(seed)
+    order = torch.randperm(len(data), generator=generator).tolist()
+    sizes = data.sizes
+    out: list[list[int]] = []
+    for start in range(0, len(order), batch_size * pool):
+        group = sorted(order[start : start + batch_size * pool], key=lambda i: sizes[i][0] * sizes[i][1])
+        out.extend(group[k : k + batch_size] for k in range(0, len(group), batch_size))
+    return [out[i] for i in torch.randperm(len(out), generator=generator).tolist()]
 
 
 def _plain(config: TrainConfig) -> dict:

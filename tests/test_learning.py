@@ -1,0 +1,173 @@
+"""Pose coding, geometry fitting, CRF training, checkpoints and the two scripts."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchparse.cli import eval_main, train_main
+from torchparse.data import SyntheticFigures
+from torchparse.features import edge_map
+from torchparse.learn import TrainConfig, evaluate, load_checkpoint, prepare, train
+from torchparse.metrics import strict_pcp
+from torchparse.model import PoseModel, UnsupportedPoseError
+from torchparse.pose import PartTree, decode_poses, encode_poses, fit_geometry
+
+FIGURES = {"image_size": (96, 80), "clutter": 10, "size": (0.75, 0.85), "textures": ("flat", "noise")}
+
+
+@pytest.fixture(scope="module")
+def tree():
+    return PartTree.human10()
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    train_set = prepare(list(SyntheticFigures(64, seed=1, **FIGURES)), edge_map)
+    test_set = prepare(list(SyntheticFigures(40, seed=2, **FIGURES)), edge_map)
+    return train_set, test_set
+
+
+@pytest.mark.parametrize("T, stride", [(12, 1), (24, 2), (8, 3)])
+def test_poses_to_joints_to_poses_is_exact(T, stride):
+    """With no keypoint shared between part ends, decoding then encoding is the identity."""
+    from torchparse.pose import PartSpec
+
+    two = PartTree(
+        ["a0", "a1", "b0", "b1"],
+        [PartSpec("p", None, ("a0",), ("a1",)), PartSpec("q", "p", ("b0",), ("b1",))],
+        [0, 1, 2, 3],
+    )
+    rng = np.random.default_rng(T)
+    poses = np.stack([rng.integers(0, T, (200, 2)), rng.integers(0, 60, (200, 2)), rng.integers(0, 60, (200, 2))], -1)
+    joints = decode_poses(two, poses, [17.3, 9.6], T, stride)
+    again, known = encode_poses(two, joints, None, T, stride)
+    assert known.all() and np.array_equal(again, poses)
+    # and the angle convention: orientation t points along (sin, cos) of 2 pi t / T from the anchor
+    t = poses[:, 0, 0]
+    direction = (joints[:, 1] - joints[:, 0]) / 17.3
+    assert np.allclose(direction, np.stack([np.sin(2 * math.pi * t / T), np.cos(2 * math.pi * t / T)], -1))
+
+
+def test_joints_to_poses_and_back_is_close(tree):
+    data = SyntheticFigures(30, seed=5, image_size=(160, 128))
+    joints = np.stack([e.joints for e in data])
+    geometry = fit_geometry(tree, joints, None, 48, 1)
+    poses, known = encode_poses(tree, joints, None, 48, 1)
+    assert known.all()
+    back = decode_poses(tree, poses, geometry.lengths, 48, 1)
+    err = np.linalg.norm(back - joints, axis=-1)
+    # anchors are exact to half a cell; far ends move with the angle step and the length jitter
+    assert np.median(err) < 3.0, np.median(err)
+    assert err[:, [8, 9, 12]].max() <= 0.75  # shoulders and the neck are anchors
+
+
+def test_geometry_holds_every_training_pose_and_learns_offsets(tree):
+    data = SyntheticFigures(40, seed=3, image_size=(160, 128))
+    joints = np.stack([e.joints for e in data])
+    for T, stride, bin_size in [(12, 2, 1), (24, 4, 2)]:
+        geometry = fit_geometry(tree, joints, None, T, stride, bin_size, margin_bins=0)
+        model = PoseModel(tree, geometry, T, stride)
+        poses, _ = model.encode(joints, None, [(160, 128)] * len(joints))
+        model.check_supported(poses)  # raises if any training pose falls outside the bins
+        assert all(n % 2 == 1 for pair in geometry.num_bins for n in pair)
+    # a lower arm hangs from the end of its upper arm: mean offset = (upper arm length, 0)
+    up = tree.names.index("left_upper_arm")
+    low = tree.names.index("left_lower_arm")
+    assert abs(geometry.mean_offsets[low][0] - geometry.lengths[up]) < 1.0
+    assert abs(geometry.mean_offsets[low][1]) < 1.0
+
+
+def test_an_unsupported_training_pose_is_a_clear_error(tree, synthetic):
+    train_set, _ = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 8, 4, margin_bins=0)
+    model = PoseModel(tree, geometry, 8, 4)
+    joints = train_set.joints.copy()
+    joints[3, tree.keypoints.index("left_wrist")] += (60.0, 0.0)  # an arm stretched far beyond any training arm
+    joints[3, tree.keypoints.index("left_wrist"), 0] = min(joints[3, 11, 0], 79)
+    train_set.joints[3, :, :] = joints[3]
+    train_set.joints[3, tree.keypoints.index("left_elbow")] = (0.0, 0.0)
+    try:
+        with pytest.raises(UnsupportedPoseError, match=r"image synthetic_1_00003.png: part 'left_(upper|lower)_arm'"):
+            train(model, train_set, TrainConfig(epochs=1))
+    finally:
+        train_set.joints[:] = prepare(list(SyntheticFigures(64, seed=1, **FIGURES)), edge_map).joints
+
+
+def _pcp(model, data):
+    result = evaluate(model, data)
+    correct, valid = strict_pcp(result["joints"], data.joints)
+    return correct.sum() / valid.sum(), result
+
+
+def test_training_beats_an_untrained_model(tree, synthetic):
+    train_set, test_set = synthetic
+    torch.manual_seed(0)
+    geometry = fit_geometry(tree, train_set.joints, None, 12, 2)
+    model = PoseModel(tree, geometry, 12, 2)
+    before, result0 = _pcp(model, test_set)
+    history = train(model, train_set, TrainConfig(epochs=4, batch_size=8, lr=0.02, weight_decay=1e-3))
+    after, result = _pcp(model, test_set)
+    assert history[-1] < history[0]
+    assert after > before + 0.1, (before, after)
+    supported = np.isfinite(result["log_prob"])
+    assert (-result["log_prob"][supported]).mean() < (-result0["log_prob"][supported]).mean()
+
+
+def test_training_is_reproducible(tree, synthetic):
+    train_set, _ = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 6, 4)
+    models = [PoseModel(tree, geometry, 6, 4) for _ in range(2)]
+    for m in models:
+        train(m, train_set, TrainConfig(epochs=1, batch_size=16, seed=3))
+    for a, b in zip(models[0].parameters(), models[1].parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_checkpoint_round_trip(tree, synthetic, tmp_path):
+    train_set, test_set = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 6, 4)
+    model = PoseModel(tree, geometry, 6, 4)
+    path = tmp_path / "model.pt"
+    train(model, train_set, TrainConfig(epochs=1, batch_size=16), checkpoint=path)
+    raw = torch.load(path, weights_only=True)
+    assert raw["epoch"] == 1 and "skeleton" in raw and "train_config" in raw
+    loaded, _ = load_checkpoint(path)
+    for (na, a), (nb, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert na == nb and torch.equal(a, b)
+    assert np.array_equal(evaluate(model, test_set)["joints"], evaluate(loaded, test_set)["joints"])
+
+
+def test_scripts_train_then_eval(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = [
+        "--out",
+        str(out),
+        "--epochs",
+        "1",
+        "--train-images",
+        "16",
+        "--test-images",
+        "6",
+        "--image-size",
+        "80",
+        "64",
+        "--orientations",
+        "6",
+        "--batch-size",
+        "8",
+    ]
+    assert train_main(args) == 0
+    printed = capsys.readouterr().out
+    assert "strict PCP" in printed and "PCK@0.1" in printed and "mean -log P(L_gt | I)" in printed
+    assert (out / "model.pt").exists() and (out / "filters.png").exists()
+    predictions = tmp_path / "pred.json"
+    assert eval_main(["--checkpoint", str(out / "model.pt"), "--predictions", str(predictions)]) == 0
+    entries = json.loads(predictions.read_text())
+    assert len(entries) == 6 and entries[0]["image"].startswith("synthetic_")
+    assert np.array(entries[0]["joints"]).shape == (14, 2)
+    assert "overall" in capsys.readouterr().out

@@ -1,0 +1,21 @@
+"""``python -m torchparse train|eval ...``"""
+
+import sys
+
+from .cli import eval_main, train_main
+
+COMMANDS = {"train": train_main, "eval": eval_main}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in COMMANDS:
+        print(
+            f"usage: python -m torchparse {{{'|'.join(COMMANDS)}}} [options]   (--help after a command for its options)"
+        )
+        return 2
+    return COMMANDS[argv[0]](argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
