@@ -5,7 +5,9 @@ modules: exact sum-product inference (log Z and marginals), max-product (MAP) an
 """
 
 from .crf import CRFOutput, TreeCRF
+from .model import PoseModel, UnsupportedPoseError
 from .part import Part
+from .pose import PartGeometry, PartSpec, PartTree, fit_geometry
 from .rotation import FilterRotator, orientation_angles
 from .semiring import LogSemiring, MaxSemiring
 from .skeleton import HUMAN10_NAMES, Skeleton
@@ -17,8 +19,14 @@ __all__ = [
     "LogSemiring",
     "MaxSemiring",
     "Part",
+    "PartGeometry",
+    "PartSpec",
+    "PartTree",
+    "PoseModel",
     "Skeleton",
     "TreeCRF",
+    "UnsupportedPoseError",
+    "fit_geometry",
     "orientation_angles",
 ]
 

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data.base import PARSE_JOINTS, PARSE_MIRROR
 from .part import rotated_offsets
 
 __all__ = ["PartGeometry", "PartSpec", "PartTree", "decode_poses", "encode_poses", "fit_geometry", "part_poses"]
@@ -159,6 +158,8 @@ class PartTree:
     @classmethod
     def human10(cls) -> PartTree:
         """The paper's 10-part human over the 14 PARSE/LSP joints (part order of ``Skeleton.human10``)."""
+        from .data.base import PARSE_JOINTS, PARSE_MIRROR  # here: the data package imports this module
+
 
         def side(s: str) -> list[PartSpec]:
             return [
