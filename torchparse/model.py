@@ -176,14 +176,16 @@ class PoseModel(nn.Module):
         self, features: Tensor, poses: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None
     ) -> Tensor:
         """``-log P(L_gt | I)`` per image, ``(B,)``."""
-        support = self.support(sizes, tuple(features.shape[-2:]))
-        extra = support if unary is None else (unary if support is None else unary + support)
-        phi = self.crf.unaries(features, extra)
+        phi = self.crf.unaries(features, self._with_support(unary, sizes, features))
         return self.crf.log_partition_unaries(phi) - self.crf.score_unaries(phi, poses)
 
     @torch.no_grad()
     def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
         """MAP poses, long ``(B, K, 3)``."""
+        return self.crf.map(features, self._with_support(unary, sizes, features))
+
+    def _with_support(self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], features: Tensor) -> Tensor | None:
         support = self.support(sizes, tuple(features.shape[-2:]))
-        extra = support if unary is None else (unary if support is None else unary + support)
-        return self.crf.map(features, extra)
+        if unary is None or support is None:
+            return support if unary is None else unary
+        return unary + support

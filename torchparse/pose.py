@@ -160,7 +160,6 @@ class PartTree:
         """The paper's 10-part human over the 14 PARSE/LSP joints (part order of ``Skeleton.human10``)."""
         from .data.base import PARSE_JOINTS, PARSE_MIRROR  # here: the data package imports this module
 
-
         def side(s: str) -> list[PartSpec]:
             return [
                 PartSpec(f"{s}_upper_arm", "torso", (f"{s}_shoulder",), (f"{s}_elbow",), 0.35),
