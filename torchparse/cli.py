@@ -122,6 +122,19 @@ def load_split(config: RunConfig, split: str, root: str | None = None, mirror: b
     return prepare(list(_progress(data, len(data), f"features ({split})")), featurizer(config))
 
 
+def complete_poses(data: Prepared, tree: PartTree) -> Prepared:
+    """Keep the examples whose every part has both ends labelled (training needs whole poses)."""
+    _, known = tree.part_ends(data.joints, data.labelled)
+    keep = np.flatnonzero(known.all(1))
+    if len(keep) < len(data):
+        logger.warning(
+            "%d of %d training images have unlabelled parts and are left out", len(data) - len(keep), len(data)
+        )
+    return Prepared(
+        [data.features[i] for i in keep], data.joints[keep], data.labelled[keep], [data.names[i] for i in keep]
+    )
+
+
 # -- progress, logging -----------------------------------------------------------------------------
 
 
@@ -237,7 +250,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         config.image_size = tuple(config.image_size)
         logger.info("resuming from epoch %d of %s", resume["epoch"], checkpoint_path)
     mirror = config.mirror and config.dataset != "synthetic"
-    train_data = load_split(config, "train", mirror=mirror)
+    train_data = complete_poses(load_split(config, "train", mirror=mirror), part_tree_for(config))
     logger.info("%d training images%s", len(train_data), " (with mirrors)" if mirror else "")
     if resume is None:
         tree = part_tree_for(config)
