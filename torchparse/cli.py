@@ -208,6 +208,7 @@ def _train_parser() -> argparse.ArgumentParser:
         "margin_bins",
         "train_images",
         "test_images",
+        "clutter",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
     for name in ("lr", "weight_decay"):
@@ -247,7 +248,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         model, resume = load_checkpoint(checkpoint_path, args.device)
         saved = resume.get("run_config", {})
         config = RunConfig(**{**saved, "epochs": config.epochs, "out": config.out})
-        config.image_size = tuple(config.image_size)
+        config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
         logger.info("resuming from epoch %d of %s", resume["epoch"], checkpoint_path)
     mirror = config.mirror and config.dataset != "synthetic"
     train_data = complete_poses(load_split(config, "train", mirror=mirror), part_tree_for(config))
