@@ -224,7 +224,8 @@ class TreeCRF(nn.Module):
         part, step = self.parts[i], self.stride
         pad, (ay, ax) = self._fft_pad(), part.rotator.anchor
         kernel = torch.fft.fft2(part.filter_bank(), s=size).conj() * _phase_ramp(size, pad - ay, pad - ax, spectrum)
-        folded = _complex_contract(self._own_channels(i, spectrum), _split_aliases(kernel, step))
+        # (B, 1, C, a, p, q) x (1, T, C, a, p, q) summed over channels and aliases
+        folded = (self._own_channels(i, spectrum)[:, None] * _split_aliases(kernel, step)[None]).sum((2, 3))
         response = torch.fft.ifft2(folded).real / (step * step)
         height, width = self.grid_size(*image_size)
         return response[:, :, :height, :width]
@@ -390,19 +391,6 @@ def _split_aliases(spectrum: Tensor, step: int) -> Tensor:
     n, c, p, q = spectrum.shape
     split = spectrum.view(n, c, step, p // step, step, q // step).permute(0, 1, 2, 4, 3, 5)
     return split.reshape(n, c, step * step, p // step, q // step)
-
-
-def _complex_contract(x: Tensor, y: Tensor) -> Tensor:
-    """``einsum("bcapq,tcapq->btpq")`` of complex tensors as one real batched product (complex
-    batched matmul on the CPU runs matrix by matrix)."""
-    b, t = x.shape[0], y.shape[0]
-    p, q = x.shape[-2:]
-    xr, xi = x.real.reshape(b, -1, p * q), x.imag.reshape(b, -1, p * q)
-    yr, yi = y.real.reshape(t, -1, p * q), y.imag.reshape(t, -1, p * q)
-    left = torch.cat([xr, xi], 1).permute(2, 0, 1)  # (pq, B, 2A)
-    right = torch.cat([torch.cat([yr, -yi], 1), torch.cat([yi, yr], 1)], 0).permute(2, 1, 0)  # (pq, 2A, 2T)
-    out = torch.bmm(left.contiguous(), right.contiguous()).permute(1, 2, 0).reshape(b, 2, t, p, q)
-    return torch.complex(out[:, 0], out[:, 1])
 
 
 def _phase_ramp(size: tuple[int, int], shift_y: int, shift_x: int, like: Tensor) -> Tensor:
