@@ -207,11 +207,15 @@ class TreeCRF(nn.Module):
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
     def _feature_spectrum(self, features: Tensor) -> tuple[Tensor, tuple[int, int]]:
-        """Spectrum of the padded features with its ``s x s`` aliases split out: ``(B, C, s*s, P/s, Q/s)``."""
+        """Spectrum of the padded features with its ``s x s`` aliases split out: ``(B, C, s*s, P/s, Q/s)``
+        (for stride 1 the real half spectrum ``(B, C, 1, P, Q//2 + 1)``)."""
         pad, step = self._fft_pad(), self.stride
         # multiples of the stride, so that the strided output can be read off a folded spectrum
         size = tuple(step * _fast_length(-(-(n + 2 * pad) // step)) for n in features.shape[2:])
-        return _split_aliases(torch.fft.fft2(F.pad(features, (pad, pad, pad, pad)), s=size), step), size
+        padded = F.pad(features, (pad, pad, pad, pad))
+        if step == 1:  # nothing to fold: the half spectrum of a real transform is enough
+            return torch.fft.rfft2(padded, s=size)[:, :, None], size
+        return _split_aliases(torch.fft.fft2(padded, s=size), step), size
 
     def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
         """Correlation by FFT, evaluated only on the state grid.
@@ -223,11 +227,16 @@ class TreeCRF(nn.Module):
         """
         part, step = self.parts[i], self.stride
         pad, (ay, ax) = self._fft_pad(), part.rotator.anchor
+        height, width = self.grid_size(*image_size)
+        own = self._own_channels(i, spectrum)
+        if step == 1:
+            kernel = torch.fft.rfft2(part.filter_bank(), s=size).conj()
+            response = torch.fft.irfft2((own[:, None, :, 0] * kernel[None]).sum(2), s=size)
+            return response[:, :, pad - ay : pad - ay + height, pad - ax : pad - ax + width]
         kernel = torch.fft.fft2(part.filter_bank(), s=size).conj() * _phase_ramp(size, pad - ay, pad - ax, spectrum)
         # (B, 1, C, a, p, q) x (1, T, C, a, p, q) summed over channels and aliases
-        folded = (self._own_channels(i, spectrum)[:, None] * _split_aliases(kernel, step)[None]).sum((2, 3))
+        folded = (own[:, None] * _split_aliases(kernel, step)[None]).sum((2, 3))
         response = torch.fft.ifft2(folded).real / (step * step)
-        height, width = self.grid_size(*image_size)
         return response[:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
