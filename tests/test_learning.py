@@ -171,3 +171,39 @@ def test_scripts_train_then_eval(tmp_path, capsys):
     assert len(entries) == 6 and entries[0]["image"].startswith("synthetic_")
     assert np.array(entries[0]["joints"]).shape == (14, 2)
     assert "overall" in capsys.readouterr().out
+
+
+def test_resume_continues_to_the_same_result(tree, synthetic, tmp_path):
+    train_set, _ = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 6, 4)
+    straight = PoseModel(tree, geometry, 6, 4)
+    train(straight, train_set, TrainConfig(epochs=2, batch_size=16, seed=5))
+    path = tmp_path / "model.pt"
+    first = PoseModel(tree, geometry, 6, 4)
+    train(first, train_set, TrainConfig(epochs=1, batch_size=16, seed=5), checkpoint=path)
+    resumed, checkpoint = load_checkpoint(path)
+    history = train(
+        resumed, train_set, TrainConfig(epochs=2, batch_size=16, seed=5), checkpoint=path, resume=checkpoint
+    )
+    assert len(history) == 2 and torch.load(path, weights_only=True)["epoch"] == 2
+    for a, b in zip(straight.parameters(), resumed.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_a_non_finite_loss_stops_training_and_names_the_step(tree, synthetic, tmp_path, monkeypatch):
+    train_set, _ = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 6, 4)
+    model = PoseModel(tree, geometry, 6, 4)
+    path = tmp_path / "model.pt"
+    train(model, train_set, TrainConfig(epochs=1, batch_size=16), checkpoint=path)
+    kept = path.read_bytes()
+    monkeypatch.setattr(model, "nll", lambda *a, **k: torch.full((2,), float("nan"), requires_grad=True))
+    with pytest.raises(FloatingPointError, match=r"at step 4 \(epoch 2\)"):
+        train(
+            model,
+            train_set,
+            TrainConfig(epochs=2, batch_size=16),
+            checkpoint=path,
+            resume=torch.load(path, weights_only=True),
+        )
+    assert path.read_bytes() == kept
