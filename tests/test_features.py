@@ -257,3 +257,17 @@ def test_save_filter_image_writes_a_png(tmp_path):
     np.testing.assert_array_equal(back, filter_image(crf, scale=4))
     with pytest.raises(OSError, match="could not write"):
         save_filter_image(crf, tmp_path / "missing" / "folder" / "filters.png")
+
+
+def test_soften_keeps_a_line_peak_and_spreads_it():
+    from torchparse.features import soften
+
+    edges = torch.zeros(1, 21, 21)
+    edges[0, :, 10] = 1.0
+    assert soften(edges, 0.0) is edges
+    soft = soften(edges, 1.0)
+    assert soft.shape == edges.shape
+    torch.testing.assert_close(soft[0, 10, 10], torch.tensor(1.0), atol=0.01, rtol=0)
+    assert 0.5 < soft[0, 10, 9] < 0.7 and soft[0, 10, 5] < 1e-3  # exp(-1/2) one pixel off, ~0 five off
+    with pytest.raises(ValueError, match="non-negative"):
+        soften(edges, -1.0)

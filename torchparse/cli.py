@@ -16,7 +16,7 @@ import torch
 
 from .data import CocoKeypoints, LSPDataset, MirroredDataset, ParseDataset, SyntheticFigures
 from .data.base import JointDataset
-from .features import edge_map, oriented_edge_map
+from .features import edge_map, oriented_edge_map, soften
 from .learn import Prepared, TrainConfig, evaluate, load_checkpoint, prepare, train
 from .metrics import (
     PARSE_STICKS,
@@ -54,6 +54,7 @@ class RunConfig:
     bin_size: int = 1
     margin_bins: int = 1
     features: str = "edges"
+    edge_blur: float = 0.0
     mirror: bool = True
     train_images: int = 160
     test_images: int = 100
@@ -104,10 +105,10 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
 
 def featurizer(config: RunConfig):
     if config.features == "edges":
-        return edge_map
+        return lambda image: soften(edge_map(image), config.edge_blur)
     if config.features.startswith("oriented"):
         bins = int(config.features[len("oriented") :] or 4)
-        return lambda image: oriented_edge_map(image, bins)
+        return lambda image: soften(oriented_edge_map(image, bins), config.edge_blur)
     raise SystemExit(f"--features must be 'edges' or 'orientedN', got {config.features!r}")
 
 
@@ -211,7 +212,7 @@ def _train_parser() -> argparse.ArgumentParser:
         "clutter",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
-    for name in ("lr", "weight_decay"):
+    for name in ("lr", "weight_decay", "edge_blur"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
     p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
     p.add_argument("--features", default=defaults.features, help="'edges' (paper) or 'orientedN' (N edge channels)")
