@@ -276,7 +276,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         train_config,
         checkpoint_path,
         resume,
-        progress=_progress_bar,
+        progress=_progress,
         extra_payload={"run_config": _plain(config)},
     )
     logger.info("saved %s (losses per epoch: %s)", checkpoint_path, ", ".join(f"{h:.3f}" for h in history))
@@ -289,10 +289,6 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         return 0
     print_report(report(model, test_data, config.batch_size), f"{config.dataset} test ({len(test_data)} images)")
     return 0
-
-
-def _progress_bar(chunks, total: int, desc: str):
-    return _progress(chunks, total, desc)
 
 
 def _plain(config: RunConfig) -> dict:

@@ -13,7 +13,7 @@ import os
 import signal
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +84,6 @@ class TrainConfig:
     weight_decay: float = 1e-3
     optimizer: str = "adam"
     seed: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
