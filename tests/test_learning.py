@@ -160,17 +160,26 @@ def test_scripts_train_then_eval(tmp_path, capsys):
         "6",
         "--batch-size",
         "8",
+        "--region-epochs",
+        "1",
     ]
     assert train_main(args) == 0
     printed = capsys.readouterr().out
-    assert "strict PCP" in printed and "PCK@0.1" in printed and "mean -log P(L_gt | I)" in printed
-    assert (out / "model.pt").exists() and (out / "filters.png").exists()
+    assert "strict PCP" in printed and "PCK@0.1" in printed and "-log P(L_gt | I)" in printed
+    assert "Iter 0" in printed and "Iter 2" in printed
+    for name in ("edge.pt", "model.pt", "filters-edge.png", "filters-region.png", "test_metrics.json"):
+        assert (out / name).exists(), name
+    assert [m["iteration"] for m in json.loads((out / "test_metrics.json").read_text())] == [0, 1, 2]
     predictions = tmp_path / "pred.json"
-    assert eval_main(["--checkpoint", str(out / "model.pt"), "--predictions", str(predictions)]) == 0
+    args = ["--checkpoint", str(out / "model.pt"), "--predictions", str(predictions), "--iterations", "1"]
+    assert eval_main(args) == 0
     entries = json.loads(predictions.read_text())
     assert len(entries) == 6 and entries[0]["image"].startswith("synthetic_")
     assert np.array(entries[0]["joints"]).shape == (14, 2)
-    assert "overall" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "overall" in printed and "Iter 1" in printed and "Iter 2" not in printed
+    assert eval_main(["--checkpoint", str(out / "edge.pt")]) == 0  # an edge model alone: Iter 0 only
+    assert "Iter 1" not in capsys.readouterr().out
 
 
 def test_resume_continues_to_the_same_result(tree, synthetic, tmp_path):

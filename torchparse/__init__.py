@@ -1,13 +1,18 @@
 """torchparse: articulated pose estimation with tree-structured CRFs (pictorial structures).
 
 Implements D. Ramanan, "Learning to parse images of articulated bodies" (NIPS 2006) as PyTorch
-modules: exact sum-product inference (log Z and marginals), max-product (MAP) and exact sampling.
+modules: exact sum-product inference (log Z and marginals), max-product (MAP) and exact sampling,
+CRF learning, and iterative parsing with per-image colour models (``IterativeParser``).
 """
 
 from .crf import CRFOutput, TreeCRF
-from .model import PoseModel, UnsupportedPoseError
+from .features import EdgeFeatures
+from .model import PoseModel, RegionModel, UnsupportedPoseError
+from .parser import IterativeParser, ParseResult, load_parser
 from .part import Part
 from .pose import PartGeometry, PartSpec, PartTree, fit_geometry
+from .pretrained import pretrained
+from .region import ColourSettings, parse_maps
 from .rotation import FilterRotator, orientation_angles
 from .semiring import LogSemiring, MaxSemiring
 from .skeleton import HUMAN10_NAMES, Skeleton
@@ -15,19 +20,27 @@ from .skeleton import HUMAN10_NAMES, Skeleton
 __all__ = [
     "HUMAN10_NAMES",
     "CRFOutput",
+    "ColourSettings",
+    "EdgeFeatures",
     "FilterRotator",
+    "IterativeParser",
     "LogSemiring",
     "MaxSemiring",
+    "ParseResult",
     "Part",
     "PartGeometry",
     "PartSpec",
     "PartTree",
     "PoseModel",
+    "RegionModel",
     "Skeleton",
     "TreeCRF",
     "UnsupportedPoseError",
     "fit_geometry",
+    "load_parser",
     "orientation_angles",
+    "parse_maps",
+    "pretrained",
 ]
 
 __version__ = "0.1.0"

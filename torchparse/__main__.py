@@ -1,10 +1,10 @@
-"""``python -m torchparse train|eval ...``"""
+"""``python -m torchparse train|eval|parse ...``"""
 
 import sys
 
-from .cli import eval_main, train_main
+from .cli import eval_main, parse_main, train_main
 
-COMMANDS = {"train": train_main, "eval": eval_main}
+COMMANDS = {"train": train_main, "eval": eval_main, "parse": parse_main}
 
 
 def main(argv: list[str] | None = None) -> int:

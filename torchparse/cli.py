@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
@@ -16,8 +17,9 @@ import torch
 
 from .data import CocoKeypoints, LSPDataset, MirroredDataset, ParseDataset, SyntheticFigures
 from .data.base import JointDataset
-from .features import edge_map, oriented_edge_map, soften
-from .learn import Prepared, TrainConfig, evaluate, load_checkpoint, prepare, train
+from .data.parse import read_rgb
+from .features import EdgeFeatures
+from .learn import Prepared, TrainConfig, concat_prepared, evaluate, load_checkpoint, prepare, train
 from .metrics import (
     PARSE_STICKS,
     pck,
@@ -27,9 +29,12 @@ from .metrics import (
     summarize_pck,
     summarize_pcp,
 )
-from .model import PoseModel
-from .pose import PartTree, fit_geometry
-from .viz import save_filter_image
+from .model import PoseModel, RegionModel
+from .parser import IterativeParser, evaluate_parser, region_data
+from .pose import PartTree, fit_geometry, part_axes
+from .pretrained import PRETRAINED, pretrained, pretrained_checkpoint
+from .region import ColourSettings
+from .viz import parse_figure, save_filter_image, save_rgb
 
 logger = logging.getLogger("torchparse")
 
@@ -54,7 +59,12 @@ class RunConfig:
     bin_size: int = 1
     margin_bins: int = 1
     features: str = "edges"
-    edge_blur: float = 0.0
+    edge_blur: float = 1.0
+    region_epochs: int = 6
+    iterations: int = 2
+    colour_bins: int = 8
+    colour_prior: float = 20.0
+    soft_labels: bool = False
     mirror: bool = True
     train_images: int = 160
     test_images: int = 100
@@ -103,48 +113,53 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
     raise SystemExit(f"unknown dataset {config.dataset!r}; choose from {DATASETS}")
 
 
-def featurizer(config: RunConfig):
-    if config.features == "edges":
-        return lambda image: soften(edge_map(image), config.edge_blur)
-    if config.features.startswith("oriented"):
-        bins = int(config.features[len("oriented") :] or 4)
-        return lambda image: soften(oriented_edge_map(image, bins), config.edge_blur)
-    raise SystemExit(f"--features must be 'edges' or 'orientedN', got {config.features!r}")
+def featurizer(config: RunConfig) -> EdgeFeatures:
+    try:
+        return EdgeFeatures(config.features, config.edge_blur)
+    except ValueError as err:
+        raise SystemExit(f"--features / --edge-blur: {err}") from None
 
 
-def in_channels(config: RunConfig) -> int:
-    return 1 if config.features == "edges" else int(config.features[len("oriented") :] or 4)
-
-
-def load_split(config: RunConfig, split: str, root: str | None = None, mirror: bool = False) -> Prepared:
+def load_split(
+    config: RunConfig, split: str, root: str | None = None, mirror: bool = False, features: EdgeFeatures | None = None
+) -> Prepared:
     data = dataset_split(config, split, root)
     if mirror:
         data = MirroredDataset(data)
-    return prepare(list(_progress(data, len(data), f"features ({split})")), featurizer(config))
+    examples = list(_progress(data, len(data), f"features ({split})"))
+    return prepare(examples, features or featurizer(config), keep_images=True)
 
 
-def complete_poses(data: Prepared, tree: PartTree) -> Prepared:
-    """Keep the examples whose every part has both ends labelled (training needs whole poses)."""
+def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
+    """Keep the examples with at least one labelled part; unlabelled parts are latent (marginalised)."""
     _, known = tree.part_ends(data.joints, data.labelled)
-    keep = np.flatnonzero(known.all(1))
+    keep = np.flatnonzero(known.any(1))
+    latent = int((~known[keep]).any(1).sum())
+    if latent:
+        logger.info("%d training images have unlabelled parts, marginalised as latent", latent)
     if len(keep) < len(data):
-        logger.warning(
-            "%d of %d training images have unlabelled parts and are left out", len(data) - len(keep), len(data)
-        )
+        logger.warning("%d of %d training images label no part and are left out", len(data) - len(keep), len(data))
+    pick = [int(i) for i in keep]
     return Prepared(
-        [data.features[i] for i in keep], data.joints[keep], data.labelled[keep], [data.names[i] for i in keep]
+        [data.features[i] for i in pick],
+        data.joints[keep],
+        data.labelled[keep],
+        [data.names[i] for i in pick],
+        None if data.images is None else [data.images[i] for i in pick],
     )
 
 
 # -- progress, logging -----------------------------------------------------------------------------
 
 
-def _progress(iterable, total: int, desc: str):
+def _progress(iterable, total: int, desc: str, always: bool = False):
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm is a dependency, but a bare progress bar is not worth a crash
         return iterable
-    return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, disable=not sys.stderr.isatty())
+    return tqdm(
+        iterable, total=total, desc=desc, leave=always, dynamic_ncols=True, disable=not (always or sys.stderr.isatty())
+    )
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -156,37 +171,58 @@ def _setup_logging(verbose: bool) -> None:
 # -- metrics ---------------------------------------------------------------------------------------
 
 
-def report(model: PoseModel, data: Prepared, batch_size: int) -> dict:
-    """The paper's score, strict PCP per stick and PCK@0.1 per joint on prepared examples."""
-    result = evaluate(model, data, batch_size)
-    sticks = PARSE_STICKS if model.tree.keypoints == PartTree.human10().keypoints else sticks_from_part_tree(model.tree)
-    correct, valid = strict_pcp(result["joints"], data.joints, sticks, data.labelled)
-    pck_correct, pck_valid = pck(result["joints"], data.joints, data.labelled, alpha=0.1)
-    log_prob = result["log_prob"]
+def metrics_of(tree: PartTree, data: Prepared, joints: np.ndarray, log_prob: np.ndarray) -> dict:
+    """The paper's score, strict PCP per stick and PCK@0.1 per joint of predicted ``joints``."""
+    sticks = PARSE_STICKS if tree.keypoints == PartTree.human10().keypoints else sticks_from_part_tree(tree)
+    correct, valid = strict_pcp(joints, data.joints, sticks, data.labelled)
+    pck_correct, pck_valid = pck(joints, data.joints, data.labelled, alpha=0.1)
+    _, known = tree.part_ends(data.joints, data.labelled)
     return {
-        "score": perplexity_score(log_prob[~np.isnan(log_prob)]),
-        "num_unlabelled_poses": int(np.isnan(log_prob).sum()),
+        "score": perplexity_score(log_prob),
+        "num_latent_poses": int((~known.all(1)).sum()),
         "pcp": summarize_pcp(correct, valid, [s.name for s in sticks]),
-        "pck": summarize_pck(pck_correct, pck_valid, list(model.tree.keypoints)),
-        "predictions": result["joints"],
+        "pck": summarize_pck(pck_correct, pck_valid, list(tree.keypoints)),
+        "predictions": joints,
     }
 
 
-def print_report(metrics: dict, title: str) -> None:
-    score = metrics["score"]
+def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) -> list[dict]:
+    """Metrics of every iteration (one entry for an edge model alone)."""
+    if isinstance(model, IterativeParser):
+        results = evaluate_parser(model, data, batch_size)
+        tree = model.edge_model.tree
+    else:
+        results = [evaluate(model, data, batch_size)]
+        tree = model.tree
+    return [metrics_of(tree, data, r["joints"], r["log_prob"]) for r in results]
+
+
+def print_report(metrics: list[dict], title: str) -> None:
+    """One column per iteration (Iter 0 = edge model), as the paper's Table 1."""
+    columns = [f"Iter {i}" for i in range(len(metrics))]
+    first = metrics[0]["score"]
     print(f"\n== {title} ==")
-    unlabelled = metrics["num_unlabelled_poses"]
     print(
-        f"paper's score, mean -log P(L_gt | I): {score['mean_neg_log_prob']:.3f} over {score['num_scored']} images"
-        f" ({score['num_unsupported']} with a ground-truth pose outside the model's support are left out"
-        + (f", {unlabelled} with unlabelled parts too)" if unlabelled else ")")
+        f"paper's score (mean -log P(L_gt | I)) over {first['num_scored']} images; {first['num_unsupported']} "
+        "ground-truth poses outside the model's support are counted apart"
+        + (
+            f"; {metrics[0]['num_latent_poses']} poses with unlabelled parts marginalise them"
+            if metrics[0]["num_latent_poses"]
+            else ""
+        )
     )
-    print(f"{'strict PCP':<22}{'%':>7}")
-    for name, value in metrics["pcp"].items():
-        print(f"  {name:<20}{value:>7.1f}")
-    print(f"{'PCK@0.1':<22}{'%':>7}")
-    for name, value in metrics["pck"].items():
-        print(f"  {name:<20}{value:>7.1f}")
+    header = f"{'':<22}" + "".join(f"{c:>9}" for c in columns)
+    print(header)
+    print(f"{'  -log P(L_gt | I)':<22}" + "".join(f"{m['score']['mean_neg_log_prob']:>9.2f}" for m in metrics))
+    print(f"{'  unsupported':<22}" + "".join(f"{m['score']['num_unsupported']:>9d}" for m in metrics))
+    for section, key in (("strict PCP %", "pcp"), ("PCK@0.1 %", "pck")):
+        print(section)
+        for name in metrics[0][key]:
+            print(f"  {name:<20}" + "".join(f"{m[key][name]:>9.1f}" for m in metrics))
+
+
+def metrics_json(metrics: list[dict]) -> list[dict]:
+    return [{"iteration": i, **{k: v for k, v in m.items() if k != "predictions"}} for i, m in enumerate(metrics)]
 
 
 # -- train -----------------------------------------------------------------------------------------
@@ -194,13 +230,26 @@ def print_report(metrics: dict, title: str) -> None:
 
 def _train_parser() -> argparse.ArgumentParser:
     defaults = RunConfig()
-    p = argparse.ArgumentParser(prog="train.py", description="Train the edge-based deformable model (Theta^e).")
+    p = argparse.ArgumentParser(
+        prog="train.py",
+        description="Train the iterative parser: the edge model Theta^e, then the region model Theta^r on "
+        "label images from the edge model's parses of the training images.",
+    )
     p.add_argument("--dataset", choices=DATASETS, default=defaults.dataset)
     p.add_argument("--root", help="data set folder (PARSE, lsp-train or a COCO folder with images/ and *.json)")
-    p.add_argument("--out", default=defaults.out, help="output folder; the checkpoint is OUT/model.pt")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/model.pt")
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="DATASET=ROOT",
+        help="more training data, e.g. lsp=../shared/data/lsp-train (repeatable; test stays the main data set)",
+    )
+    p.add_argument("--out", default=defaults.out, help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/edge.pt and OUT/model.pt")
     for name in (
         "epochs",
+        "region_epochs",
+        "iterations",
         "batch_size",
         "seed",
         "orientations",
@@ -210,10 +259,12 @@ def _train_parser() -> argparse.ArgumentParser:
         "train_images",
         "test_images",
         "clutter",
+        "colour_bins",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
-    for name in ("lr", "weight_decay", "edge_blur"):
+    for name in ("lr", "weight_decay", "edge_blur", "colour_prior"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
+    p.add_argument("--soft-labels", action="store_true", help="label images hold the colour log-ratio, not the test")
     p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
     p.add_argument("--features", default=defaults.features, help="'edges' (paper) or 'orientedN' (N edge channels)")
     p.add_argument("--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images")
@@ -234,27 +285,47 @@ def _train_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _config_from(saved: dict, **overrides) -> RunConfig:
+    names = {f.name for f in fields(RunConfig)}
+    config = RunConfig(**{k: v for k, v in {**saved, **overrides}.items() if k in names})
+    config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
+    return config
+
+
+def _training_data(config: RunConfig, extra: Sequence[str], features: EdgeFeatures) -> Prepared:
+    mirror = config.mirror and config.dataset != "synthetic"
+    parts = [load_split(config, "train", mirror=mirror, features=features)]
+    for item in extra:
+        name, _, root = item.partition("=")
+        if name not in DATASETS or not root:
+            raise SystemExit(f"--extra must be DATASET=ROOT with DATASET in {DATASETS}, got {item!r}")
+        parts.append(load_split(_config_from(_plain(config), dataset=name), "train", root, mirror, features))
+    data = parts[0] if len(parts) == 1 else concat_prepared(parts)
+    data = labelled_poses(data, part_tree_for(config))
+    logger.info("%d training images%s", len(data), " (with mirrors)" if mirror else "")
+    return data
+
+
 def train_main(argv: Sequence[str] | None = None) -> int:
     args = _train_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    config = RunConfig(**{f.name: getattr(args, f.name) for f in fields(RunConfig) if hasattr(args, f.name)})
-    config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
+    config = _config_from(vars(args))
     torch.manual_seed(config.seed)
     out = Path(config.out)
-    checkpoint_path = out / "model.pt"
-    resume = None
+    edge_path, pipeline_path = out / "edge.pt", out / "model.pt"
+    edge_resume = region_resume = None
     if args.resume:
-        if not checkpoint_path.exists():
-            raise SystemExit(f"--resume: no checkpoint at {checkpoint_path}")
-        model, resume = load_checkpoint(checkpoint_path, args.device)
-        saved = resume.get("run_config", {})
-        config = RunConfig(**{**saved, "epochs": config.epochs, "out": config.out})
-        config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
-        logger.info("resuming from epoch %d of %s", resume["epoch"], checkpoint_path)
-    mirror = config.mirror and config.dataset != "synthetic"
-    train_data = complete_poses(load_split(config, "train", mirror=mirror), part_tree_for(config))
-    logger.info("%d training images%s", len(train_data), " (with mirrors)" if mirror else "")
-    if resume is None:
+        if not edge_path.exists():
+            raise SystemExit(f"--resume: no checkpoint at {edge_path}")
+        edge_model, edge_resume = load_checkpoint(edge_path, args.device)
+        keep = {"epochs": config.epochs, "region_epochs": config.region_epochs, "out": config.out}
+        config = _config_from(edge_resume.get("run_config", {}), **keep)
+        logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
+        if pipeline_path.exists():
+            region_model, region_resume = load_checkpoint(pipeline_path, args.device)
+    features = featurizer(config)
+    train_data = _training_data(config, args.extra, features)
+    if edge_resume is None:
         tree = part_tree_for(config)
         geometry = fit_geometry(
             tree,
@@ -265,29 +336,49 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             config.bin_size,
             config.margin_bins,
         )
-        model = PoseModel(tree, geometry, config.orientations, config.stride, in_channels(config))
-    model.to(args.device)
-    train_config = TrainConfig(
-        config.epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed
-    )
-    history = train(
-        model,
-        train_data,
-        train_config,
-        checkpoint_path,
-        resume,
-        progress=_progress,
-        extra_payload={"run_config": _plain(config)},
-    )
-    logger.info("saved %s (losses per epoch: %s)", checkpoint_path, ", ".join(f"{h:.3f}" for h in history))
-    save_filter_image(model.crf, out / "filters.png")
-    logger.info("filters drawn in %s", out / "filters.png")
+        edge_model = PoseModel(tree, geometry, config.orientations, config.stride, features.channels)
+    edge_model.to(args.device)
+    payload = {
+        "run_config": _plain(config),
+        "parser": {"iterations": config.iterations, "features": features.to_dict()},
+    }
+
+    def train_config(epochs: int) -> TrainConfig:
+        return TrainConfig(epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+
+    history = train(edge_model, train_data, train_config(config.epochs), edge_path, edge_resume, _progress, payload)
+    logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in history))
+    save_filter_image(edge_model.crf, out / "filters-edge.png")
+    model: PoseModel | IterativeParser = edge_model
+    if config.region_epochs > 0:
+        colour = ColourSettings(config.colour_bins, config.colour_prior, config.soft_labels)
+        if region_resume is None:
+            region_model = RegionModel(edge_model, colour)
+        region_model.to(args.device)
+        parser = IterativeParser(edge_model, region_model, config.iterations, features)
+        logger.info("label images of the training images from the edge model's parses")
+        region_train = region_data(parser, train_data, config.batch_size)
+        history = train(
+            region_model,
+            region_train,
+            train_config(config.region_epochs),
+            pipeline_path,
+            region_resume,
+            _progress,
+            payload,
+        )
+        logger.info("region model: %s (losses per epoch: %s)", pipeline_path, ", ".join(f"{h:.3f}" for h in history))
+        logger.info("learned edge-feature weights per part: %s", [round(float(w), 3) for w in region_model.edge_weight.detach()])
+        save_filter_image(region_model.crf, out / "filters-region.png")
+        model = parser
     try:
-        test_data = load_split(config, "test")
+        test_data = load_split(config, "test", features=features)
     except ValueError as err:  # e.g. LSP's test half is not in this copy
         print(f"no test metrics: {err}")
         return 0
-    print_report(report(model, test_data, config.batch_size), f"{config.dataset} test ({len(test_data)} images)")
+    metrics = report(model, test_data, config.batch_size)
+    print_report(metrics, f"{config.dataset} test ({len(test_data)} images)")
+    (out / "test_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
     return 0
 
 
@@ -303,33 +394,144 @@ def _plain(config: RunConfig) -> dict:
 
 def _eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="eval.py", description="Evaluate a trained model on a data set split.")
-    p.add_argument("--checkpoint", required=True, help="a model.pt written by train.py")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="a model.pt (pipeline) or edge.pt written by train.py")
+    source.add_argument("--pretrained", choices=PRETRAINED, help="a model shipped with torchparse")
     p.add_argument("--dataset", choices=DATASETS, help="default: the one the model was trained on")
     p.add_argument("--root", help="data set folder (default: the training root)")
     p.add_argument("--split", default="test", choices=("train", "test", "all"))
-    p.add_argument("--predictions", help="write the MAP joints of every image to this JSON file")
+    p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
+    p.add_argument("--predictions", help="write the final iteration's MAP joints of every image to this JSON file")
+    p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--device", default="cpu")
     p.add_argument("--verbose", action="store_true")
     return p
 
 
+def load_any(
+    checkpoint: str | None, pretrained_name: str | None, device: str
+) -> tuple[PoseModel | IterativeParser, dict]:
+    """A parser (pipeline checkpoint or a shipped model) or an edge model, with its checkpoint dict."""
+    if pretrained_name is not None:
+        return pretrained(pretrained_name, device), pretrained_checkpoint(pretrained_name)
+    model, saved = load_checkpoint(checkpoint, device)
+    if isinstance(model, RegionModel):
+        return IterativeParser.from_checkpoint(saved).to(device), saved
+    return model, saved
+
+
 def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _eval_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    model, checkpoint = load_checkpoint(args.checkpoint, args.device)
+    model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
     if args.dataset and args.dataset != saved.get("dataset"):
         saved = {**saved, "dataset": args.dataset, "root": None}
-    config = RunConfig(**saved)
-    data = load_split(config, args.split, root=args.root)
+    config = _config_from(saved)
+    if isinstance(model, IterativeParser):
+        if args.iterations is not None:
+            model.iterations = args.iterations
+        features = model.features
+    else:
+        features = EdgeFeatures(
+            **checkpoint.get("parser", {}).get("features", {"kind": config.features, "blur": config.edge_blur})
+        )
+    data = load_split(config, args.split, root=args.root, features=features)
     metrics = report(model, data, args.batch_size)
     print_report(metrics, f"{config.dataset} {args.split} ({len(data)} images)")
+    if args.metrics:
+        Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
     if args.predictions:
         entries = [
             {"image": name, "joints": [[float(x), float(y)] for x, y in joints]}
-            for name, joints in zip(data.names, metrics["predictions"], strict=True)
+            for name, joints in zip(data.names, metrics[-1]["predictions"], strict=True)
         ]
         Path(args.predictions).write_text(json.dumps(entries, indent=1))
-        print(f"MAP joints of {len(entries)} images written to {args.predictions}")
+        print(f"MAP joints of {len(entries)} images (iteration {len(metrics) - 1}) written to {args.predictions}")
     return 0
+
+
+# -- parse -----------------------------------------------------------------------------------------
+
+
+def _parse_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m torchparse parse",
+        description="Parse images: for each, a picture (input, parse map, best pose, samples) and a JSON of the "
+        "MAP joints and part poses, named after the image.",
+    )
+    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--checkpoint", help="a pipeline model.pt from train.py (default: the pretrained PARSE model)")
+    p.add_argument("--pretrained", default="parse", choices=PRETRAINED)
+    p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
+    p.add_argument("--samples", type=int, default=4, help="sampled poses drawn in the picture")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--verbose", action="store_true")
+    return p
+
+
+def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
+    model = parser.region_model if len(results) > 1 else parser.edge_model
+    final = results[-1]
+    pose = final.map_poses[0].cpu().numpy()
+    axes = part_axes(pose, model.geometry.lengths, model.num_orientations, model.stride)
+    step = 2 * math.pi / model.num_orientations
+    return {
+        "image": name,
+        "iterations": len(results) - 1,
+        "log_partition": [float(r.log_partition[0]) for r in results],
+        "joints": {
+            k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
+            for k, xy in zip(model.tree.keypoints, final.map_joints[0], strict=True)
+        },
+        "parts": [
+            {
+                "name": part_name,
+                "anchor": [float(a[0][0]), float(a[0][1])],
+                "end": [float(a[1][0]), float(a[1][1])],
+                "angle": float(t * step),
+                "state": [int(t), int(y), int(x)],
+            }
+            for part_name, a, (t, y, x) in zip(model.tree.names, axes, pose, strict=True)
+        ],
+        "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
+    }
+
+
+def parse_main(argv: Sequence[str] | None = None) -> int:
+    args = _parse_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    if args.samples < 0:
+        raise SystemExit(f"--samples must be >= 0, got {args.samples}")
+    if args.checkpoint:
+        parser, _ = load_any(args.checkpoint, None, args.device)
+        if not isinstance(parser, IterativeParser):
+            raise SystemExit(f"{args.checkpoint} is an edge model only; parse needs a pipeline model.pt")
+    else:
+        parser = pretrained(args.pretrained, args.device)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    generator = torch.Generator(parser.edge_model._device).manual_seed(args.seed)
+    skipped = []
+    for path in _progress(args.images, len(args.images), "parsing", always=True):
+        try:
+            image = read_rgb(path)
+        except FileNotFoundError as err:
+            logger.error("skipped %s: %s", path, err)
+            skipped.append(path)
+            continue
+        results = parser([image], args.iterations, num_samples=args.samples, generator=generator)
+        model = parser.region_model if len(results) > 1 else parser.edge_model
+        final = results[-1]
+        lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
+        best = part_axes(final.map_poses[0].cpu().numpy(), lengths, t, s)
+        samples = None if final.samples is None else part_axes(final.samples[:, 0].cpu().numpy(), lengths, t, s)
+        stem = Path(path).stem
+        save_rgb(parse_figure(image, final.parse_maps[0], best, samples), out / f"{stem}_parse.png")
+        (out / f"{stem}.json").write_text(json.dumps(_parse_record(parser, Path(path).name, results), indent=1))
+    done = len(args.images) - len(skipped)
+    print(f"parsed {done} of {len(args.images)} images into {out}" + (f"; skipped {len(skipped)}" if skipped else ""))
+    return 1 if skipped else 0

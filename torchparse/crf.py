@@ -158,6 +158,15 @@ class TreeCRF(nn.Module):
         if bool(torch.isnan(unary).any()) or bool((unary == float("inf")).any()):
             raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
 
+    def _check_phi(self, phi: Tensor) -> None:
+        if (
+            not isinstance(phi, Tensor)
+            or phi.dim() != 5
+            or tuple(phi.shape[1:3]) != (self.num_parts, self.num_orientations)
+        ):
+            shape = tuple(phi.shape) if isinstance(phi, Tensor) else type(phi).__name__
+            raise ValueError(f"unaries must be (B, K={self.num_parts}, T={self.num_orientations}, H', W'), got {shape}")
+
     def _check_poses(self, poses: Tensor, batch: int, grid: tuple[int, int]) -> None:
         if not isinstance(poses, Tensor) or poses.dtype != torch.long:
             raise ValueError("poses must be a long tensor of shape (B, K, 3) holding (t, y, x)")
@@ -278,7 +287,11 @@ class TreeCRF(nn.Module):
         Returns:
             :class:`CRFOutput`; both ``log_partition`` and ``marginals`` are differentiable.
         """
-        phi = self.unaries(features, unary)
+        return self.forward_unaries(self.unaries(features, unary))
+
+    def forward_unaries(self, phi: Tensor) -> CRFOutput:
+        """:meth:`forward` given precomputed unaries ``(B, K, T, H', W')``."""
+        self._check_phi(phi)
         beliefs, messages = self._upward(phi, LogSemiring)
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
         outside = self._downward(phi, messages)
@@ -333,7 +346,12 @@ class TreeCRF(nn.Module):
 
         For an image where no pose is supported (log Z = -inf) the pose returned scores ``-inf``.
         """
-        phi = self.unaries(features, unary)
+        return self.map_unaries(self.unaries(features, unary))
+
+    @torch.no_grad()
+    def map_unaries(self, phi: Tensor) -> Tensor:
+        """:meth:`map` given precomputed unaries ``(B, K, T, H', W')``."""
+        self._check_phi(phi)
         beliefs, _ = self._upward(phi, MaxSemiring)
         root = beliefs[self.skeleton.root]
         flat = root.flatten(1).argmax(1)
@@ -344,9 +362,14 @@ class TreeCRF(nn.Module):
         self, features: Tensor, n: int, unary: Tensor | None = None, generator: torch.Generator | None = None
     ) -> Tensor:
         """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``."""
+        return self.sample_unaries(self.unaries(features, unary), n, generator)
+
+    @torch.no_grad()
+    def sample_unaries(self, phi: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """:meth:`sample` given precomputed unaries ``(B, K, T, H', W')``."""
+        self._check_phi(phi)
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
-        phi = self.unaries(features, unary)
         beliefs, _ = self._upward(phi, LogSemiring)
         root = beliefs[self.skeleton.root]
         batch = root.shape[0]

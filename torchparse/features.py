@@ -18,13 +18,14 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["edge_map", "edge_maps", "oriented_edge_map", "oriented_edges"]
+__all__ = ["EdgeFeatures", "edge_map", "edge_maps", "oriented_edge_map", "oriented_edges", "soften"]
 
 logger = logging.getLogger(__name__)
 
@@ -232,3 +233,36 @@ def soften(features: Tensor, sigma: float) -> Tensor:
     blurred = np.stack([cv2.GaussianBlur(f, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT) for f in flat])
     blurred *= math.sqrt(2 * math.pi) * sigma
     return torch.from_numpy(blurred).reshape(features.shape).to(features.device)
+
+
+@dataclass(frozen=True)
+class EdgeFeatures:
+    """The edge features a model was trained on, as plain data, callable on an image.
+
+    Attributes:
+        kind: ``"edges"`` (one binary Canny channel, the paper's) or ``"orientedN"`` (``N``
+            orientation channels).
+        blur: sigma of :func:`soften` (0: binary edges).
+
+    Calling it on one uint8 RGB image ``(H, W, 3)`` gives float32 ``(C, H, W)``.
+    """
+
+    kind: str = "edges"
+    blur: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind != "edges" and not (self.kind.startswith("oriented") and self.kind[8:].isdigit()):
+            raise ValueError(f"edge features must be 'edges' or 'orientedN' (e.g. 'oriented4'), got {self.kind!r}")
+        if self.blur < 0:
+            raise ValueError(f"blur must be non-negative, got {self.blur}")
+
+    @property
+    def channels(self) -> int:
+        return 1 if self.kind == "edges" else int(self.kind[8:])
+
+    def __call__(self, image: np.ndarray | Tensor) -> Tensor:
+        raw = edge_map(image) if self.kind == "edges" else oriented_edge_map(image, self.channels)
+        return soften(raw, self.blur)
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "blur": float(self.blur)}

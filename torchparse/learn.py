@@ -22,9 +22,19 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .data.base import Example
-from .model import PoseModel
+from .model import PoseModel, UnsupportedPoseError, model_from_config
 
-__all__ = ["Prepared", "TrainConfig", "batches", "evaluate", "load_checkpoint", "prepare", "save_checkpoint", "train"]
+__all__ = [
+    "Prepared",
+    "TrainConfig",
+    "batches",
+    "concat_prepared",
+    "evaluate",
+    "load_checkpoint",
+    "prepare",
+    "save_checkpoint",
+    "train",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -37,12 +47,14 @@ class Prepared:
         features: ``N`` tensors ``(C, h, w)``.
         joints: ``(N, J, 2)`` float64 keypoints; labelled: ``(N, J)`` bool.
         names: image names.
+        images: the RGB uint8 images ``(h, w, 3)`` when kept (the region model needs them).
     """
 
     features: list[Tensor]
     joints: np.ndarray
     labelled: np.ndarray
     names: list[str]
+    images: list[np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.features)
@@ -52,12 +64,30 @@ class Prepared:
         return [tuple(f.shape[-2:]) for f in self.features]
 
 
-def prepare(examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor]) -> Prepared:
-    """Compute features ``(C, h, w)`` of every example's image with ``featurize``."""
+def prepare(
+    examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor], keep_images: bool = False
+) -> Prepared:
+    """Compute features ``(C, h, w)`` of every example's image with ``featurize`` (and keep the
+    images themselves if asked)."""
     feats = [featurize(e.image) for e in examples]
     joints = np.stack([e.joints for e in examples]) if examples else np.zeros((0, 0, 2))
     labelled = np.stack([e.labelled for e in examples]) if examples else np.zeros((0, 0), bool)
-    return Prepared(feats, joints, labelled, [e.name for e in examples])
+    images = [e.image for e in examples] if keep_images else None
+    return Prepared(feats, joints, labelled, [e.name for e in examples], images)
+
+
+def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
+    """One :class:`Prepared` holding the examples of all ``parts`` in order (same keypoint set)."""
+    if len({p.joints.shape[1:] for p in parts}) > 1:
+        raise ValueError(f"cannot join data sets with different keypoints: {[p.joints.shape[1:] for p in parts]}")
+    images = None if any(p.images is None for p in parts) else [im for p in parts for im in p.images]
+    return Prepared(
+        [f for p in parts for f in p.features],
+        np.concatenate([p.joints for p in parts]),
+        np.concatenate([p.labelled for p in parts]),
+        [n for p in parts for n in p.names],
+        images,
+    )
 
 
 def pad_batch(features: Sequence[Tensor]) -> Tensor:
@@ -87,10 +117,11 @@ class TrainConfig:
 
 
 def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]  # frozen stages stay as they are
     if config.optimizer == "adam":
-        return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        return torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
     if config.optimizer == "sgd":
-        return torch.optim.SGD(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, momentum=0.9)
+        return torch.optim.SGD(params, lr=config.lr, weight_decay=config.weight_decay, momentum=0.9)
     raise ValueError(f"optimizer must be 'adam' or 'sgd', got {config.optimizer!r}")
 
 
@@ -102,16 +133,29 @@ def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[T
 
 
 def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64) -> None:
-    """Raise :class:`~torchparse.model.UnsupportedPoseError` for the first training pose the model cannot hold."""
+    """Raise :class:`~torchparse.model.UnsupportedPoseError` for the first training pose the model
+    cannot hold. Unlabelled parts are latent; an image whose labelled parts no pose of the model
+    can join (log Z with them clamped is ``-inf``) is refused too."""
     for index in batches(data, batch_size):
-        _, poses, known, _sizes = _batch_inputs(model, data, index)
-        if not bool(known.all()):
-            b, k = (int(v) for v in (~known).nonzero()[0])
-            raise ValueError(
-                f"image {data.names[index[b]]}: part {model.tree.names[k]!r} is not labelled; "
-                "training needs every part labelled"
-            )
-        model.check_supported(poses, [data.names[i] for i in index])
+        feats, poses, known, sizes = _batch_inputs(model, data, index)
+        names = [data.names[i] for i in index]
+        if not bool(known.any(1).all()):
+            raise ValueError(f"image {names[int((~known.any(1)).nonzero()[0])]}: no part is labelled")
+        model.check_supported(poses, names, known)
+        latent = ~known.all(1)
+        if bool(latent.any()):
+            with torch.no_grad():
+                nll = model.nll(
+                    feats[latent],
+                    poses[latent],
+                    [s for s, m in zip(sizes, latent, strict=True) if m],
+                    known=known[latent],
+                )
+            if not bool(torch.isfinite(nll).all()):
+                who = [n for n, m in zip(names, latent, strict=True) if m][int((~torch.isfinite(nll)).nonzero()[0])]
+                raise UnsupportedPoseError(
+                    f"image {who}: no pose of the model joins its labelled parts through the unlabelled ones"
+                )
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:
@@ -135,7 +179,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     if "model_config" not in checkpoint:
         raise ValueError(f"{path} is not a torchparse checkpoint (no 'model_config')")
-    model = PoseModel.from_config(checkpoint["model_config"])
+    model = model_from_config(checkpoint["model_config"])
     model.load_state_dict(checkpoint["state_dict"])
     return model, checkpoint
 
@@ -178,7 +222,8 @@ def train(
 
     Args:
         model: the model to train (its geometry already fitted).
-        data: prepared training examples; every part of every pose must be labelled and supported.
+        data: prepared training examples; every labelled pose must be supported. Unlabelled parts
+            are latent: their likelihood is marginalised (see :meth:`PoseModel.nll`).
         config: optimisation settings.
         checkpoint: where to save ``model.pt`` after every epoch (atomically).
         resume: a loaded checkpoint dict to continue from (its epoch, optimiser state and history).
@@ -211,8 +256,8 @@ def train(
             )
             total, count = 0.0, 0
             for index in iterator:
-                feats, poses, _, sizes = _batch_inputs(model, data, index)
-                loss = model.nll(feats, poses, sizes).mean()
+                feats, poses, known, sizes = _batch_inputs(model, data, index)
+                loss = model.nll(feats, poses, sizes, known=known).mean()
                 if not bool(torch.isfinite(loss)):
                     raise FloatingPointError(
                         f"loss became {loss.item()} at step {step} (epoch {epoch + 1}); the last checkpoint is kept"
@@ -273,14 +318,13 @@ def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
 
     Returns:
         ``{"joints": (N, J, 2) predicted keypoints, "log_prob": (N,) with -inf for ground-truth
-        poses outside the model's support (and nan where a part is not labelled)}``.
+        poses outside the model's support; unlabelled parts are marginalised}``.
     """
     predicted, log_probs = [], []
     for index in batches(data, batch_size):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
         best = model.predict(feats, sizes)
         predicted.append(model.decode(best))
-        lp = -model.nll(feats, poses, sizes)
-        lp = torch.where(known.all(1), lp, torch.full_like(lp, float("nan")))
+        lp = -model.nll(feats, poses, sizes, known=known)
         log_probs.append(lp.cpu().numpy())
     return {"joints": np.concatenate(predicted), "log_prob": np.concatenate(log_probs)}

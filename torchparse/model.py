@@ -14,11 +14,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .crf import TreeCRF
+from .crf import CRFOutput, TreeCRF
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
+from .region import ColourSettings, part_groups
 from .skeleton import Skeleton
 
-__all__ = ["PoseModel", "UnsupportedPoseError"]
+__all__ = ["PoseModel", "RegionModel", "UnsupportedPoseError", "clamp_unary", "model_from_config"]
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +38,7 @@ class PoseModel(nn.Module):
         stride: state-grid step in pixels.
         in_channels: feature channels.
         angle_bin_size: orientation steps per angular bin.
+        part_channels: optional channels each part's filter sees (see :class:`~torchparse.TreeCRF`).
 
     Convention:
         Keypoints are ``(x, y)`` in 0-based pixels of the feature map (= the image). Feature maps
@@ -52,6 +54,7 @@ class PoseModel(nn.Module):
         stride: int = 2,
         in_channels: int = 1,
         angle_bin_size: int = 1,
+        part_channels: Sequence[Sequence[int]] | None = None,
     ) -> None:
         super().__init__()
         self.tree = tree
@@ -65,6 +68,7 @@ class PoseModel(nn.Module):
             num_bins=geometry.num_bins,
             bin_size=geometry.bin_size,
             angle_bin_size=angle_bin_size,
+            part_channels=part_channels,
         )
         for part, mu in zip(self.crf.parts, geometry.mean_offsets, strict=True):
             part.set_mean_offset(mu)
@@ -73,6 +77,7 @@ class PoseModel(nn.Module):
             "stride": stride,
             "in_channels": in_channels,
             "angle_bin_size": angle_bin_size,
+            "part_channels": None if part_channels is None else [list(c) for c in part_channels],
         }
 
     @property
@@ -98,6 +103,7 @@ class PoseModel(nn.Module):
             config["stride"],
             config["in_channels"],
             config["angle_bin_size"],
+            config.get("part_channels"),
         )
 
     # -- between keypoints and states --------------------------------------------------------------
@@ -150,14 +156,16 @@ class PoseModel(nn.Module):
 
     # -- learning and prediction -------------------------------------------------------------------
 
-    def check_supported(self, poses: Tensor, names: Sequence[str] | None = None) -> None:
+    def check_supported(self, poses: Tensor, names: Sequence[str] | None = None, known: Tensor | None = None) -> None:
         """Raise :class:`UnsupportedPoseError` naming the image and part of any pose that the
-        pairwise bins cannot hold."""
+        pairwise bins cannot hold (only between parts that are both ``known``, when given)."""
         for i, part in enumerate(self.crf.parts):
             j = self.crf.skeleton.parents[i]
             if j < 0:
                 continue
             bad = torch.isinf(part.pairwise(poses[:, i], poses[:, j]))
+            if known is not None:
+                bad &= known[:, i] & known[:, j]
             if bool(bad.any()):
                 b = int(bad.nonzero()[0])
                 who = names[b] if names is not None else f"#{b}"
@@ -172,20 +180,129 @@ class PoseModel(nn.Module):
                     "includes this pose or add margin bins"
                 )
 
+    def unaries(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
+        """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it)."""
+        return self.crf.unaries(features, self._with_support(unary, sizes, features))
+
     def nll(
-        self, features: Tensor, poses: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None
+        self,
+        features: Tensor,
+        poses: Tensor,
+        sizes: Sequence[tuple[int, int]],
+        unary: Tensor | None = None,
+        known: Tensor | None = None,
     ) -> Tensor:
-        """``-log P(L_gt | I)`` per image, ``(B,)``."""
-        phi = self.crf.unaries(features, self._with_support(unary, sizes, features))
-        return self.crf.log_partition_unaries(phi) - self.crf.score_unaries(phi, poses)
+        """``-log P(L_gt | I)`` per image, ``(B,)``.
+
+        ``known`` ``(B, K)`` marks the labelled parts; the others are latent and marginalised:
+        ``log P(L_known | I) = log Z(labelled parts clamped) - log Z``.
+        """
+        return self.nll_unaries(self.unaries(features, sizes, unary), poses, known)
+
+    def nll_unaries(
+        self, phi: Tensor, poses: Tensor, known: Tensor | None = None, log_z: Tensor | None = None
+    ) -> Tensor:
+        """:meth:`nll` given unaries ``(B, K, T, H', W')`` (and optionally their log Z)."""
+        log_z = self.crf.log_partition_unaries(phi) if log_z is None else log_z
+        if known is None or bool(known.all()):
+            return log_z - self.crf.score_unaries(phi, poses)
+        return log_z - self.crf.log_partition_unaries(phi + clamp_unary(phi, poses, known))
+
+    def posterior(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> CRFOutput:
+        """Exact sum-product on the image: log Z ``(B,)`` and marginals ``(B, K, T, H', W')``."""
+        return self.crf.forward_unaries(self.unaries(features, sizes, unary))
 
     @torch.no_grad()
     def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
         """MAP poses, long ``(B, K, 3)``."""
-        return self.crf.map(features, self._with_support(unary, sizes, features))
+        return self.crf.map_unaries(self.unaries(features, sizes, unary))
 
     def _with_support(self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], features: Tensor) -> Tensor | None:
         support = self.support(sizes, tuple(features.shape[-2:]))
         if unary is None or support is None:
             return support if unary is None else unary
         return unary + support
+
+
+def clamp_unary(phi: Tensor, poses: Tensor, known: Tensor) -> Tensor:
+    """Additive unary like ``phi`` ``(B, K, T, H', W')`` that clamps every known part to its pose:
+    ``-inf`` at all other states of a known part, ``0`` everywhere for a latent one."""
+    batch, parts = known.shape
+    keep = ~known[:, :, None, None, None].expand_as(phi).clone()
+    b = torch.arange(batch, device=phi.device)[:, None].expand(-1, parts)
+    k = torch.arange(parts, device=phi.device)[None].expand(batch, -1)
+    t, y, x = poses.unbind(-1)
+    keep[b, k, t, y, x] = True
+    return torch.zeros_like(phi).masked_fill(~keep, float("-inf"))
+
+
+class RegionModel(PoseModel):
+    """The region-based deformable model Theta^r (paper, section 4).
+
+    Its features are the label images of the part groups (one channel per group, each part's filter
+    sees its own group's); the frozen edge model's filter responses ``phi^e`` are added as one more
+    feature with a learned weight per part. It starts as the edge model itself (the edge model's
+    spatial terms, zero region filters, edge weight 1) and learning moves it from there.
+
+    Args:
+        edge_model: the trained edge model Theta^e (kept frozen, saved with this model).
+        colour: how the label images are made.
+
+    Convention:
+        ``features`` are ``(B, C_e + G, H, W)``: the edge model's ``C_e`` feature channels followed
+        by the ``G`` label images (see :func:`~torchparse.region.label_images`).
+    """
+
+    def __init__(self, edge_model: PoseModel, colour: ColourSettings | None = None) -> None:
+        groups = part_groups(edge_model.crf.skeleton)
+        super().__init__(
+            edge_model.tree,
+            edge_model.geometry,
+            edge_model.num_orientations,
+            edge_model.stride,
+            in_channels=max(groups) + 1,
+            angle_bin_size=edge_model.settings["angle_bin_size"],
+            part_channels=[[g] for g in groups],
+        )
+        self.edge_model = edge_model.requires_grad_(False)
+        self.colour = colour or ColourSettings()
+        self.groups = groups
+        self.edge_weight = nn.Parameter(torch.ones(len(groups)))
+        with torch.no_grad():
+            for mine, theirs in zip(self.crf.parts, edge_model.crf.parts, strict=True):
+                for name in ("alpha_y", "alpha_x", "alpha_theta"):
+                    if hasattr(theirs, name):
+                        getattr(mine, name).copy_(getattr(theirs, name))
+
+    @property
+    def edge_channels(self) -> int:
+        return self.edge_model.settings["in_channels"]
+
+    @property
+    def num_groups(self) -> int:
+        return max(self.groups) + 1
+
+    def config(self) -> dict:
+        return {"kind": "region", "edge": self.edge_model.config(), "colour": self.colour.to_dict()}
+
+    @classmethod
+    def from_config(cls, config: dict) -> RegionModel:
+        return cls(PoseModel.from_config(config["edge"]), ColourSettings(**config["colour"]))
+
+    def unaries(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
+        expected = self.edge_channels + self.num_groups
+        if features.dim() != 4 or features.shape[1] != expected:
+            raise ValueError(
+                f"region model features must be (B, C_e + G = {self.edge_channels} + {self.num_groups}, H, W), "
+                f"got {tuple(features.shape)}"
+            )
+        edges, labels = features.split([self.edge_channels, self.num_groups], 1)
+        with torch.no_grad():
+            edge_phi = self.edge_model.crf.unaries(edges)
+        extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_phi.dtype) * edge_phi
+        return self.crf.unaries(labels, self._with_support(extra if unary is None else extra + unary, sizes, features))
+
+
+def model_from_config(config: dict) -> PoseModel:
+    """Rebuild an edge model (:class:`PoseModel`) or a :class:`RegionModel` from its ``config()``."""
+    return RegionModel.from_config(config) if config.get("kind") == "region" else PoseModel.from_config(config)

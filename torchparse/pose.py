@@ -16,7 +16,16 @@ import torch
 
 from .part import rotated_offsets
 
-__all__ = ["PartGeometry", "PartSpec", "PartTree", "decode_poses", "encode_poses", "fit_geometry", "part_poses"]
+__all__ = [
+    "PartGeometry",
+    "PartSpec",
+    "PartTree",
+    "decode_poses",
+    "encode_poses",
+    "fit_geometry",
+    "part_axes",
+    "part_poses",
+]
 
 
 @dataclass(frozen=True)
@@ -340,13 +349,20 @@ def encode_poses(
     return np.where(known[..., None], poses, 0), known
 
 
-def decode_poses(
-    tree: PartTree, poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int
-) -> np.ndarray:
-    """Discrete part poses ``(N, K, 3)`` to keypoints ``(N, J, 2)`` (``nan`` for keypoints no part
-    end is): each part runs ``lengths[i]`` pixels from its anchor along its orientation."""
+def part_axes(poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int) -> np.ndarray:
+    """Discrete part poses ``(..., K, 3)`` as ``(t, y, x)`` to each part's axis, its anchor and far
+    end: ``(..., K, 2, 2)`` pixel points ``(x, y)``; part ``i`` runs ``lengths[i]`` pixels from its
+    anchor along its orientation."""
     poses = np.asarray(poses)
     anchor = np.stack([poses[..., 2], poses[..., 1]], -1).astype(np.float64) * stride  # (x, y)
     direction = direction_of(poses[..., 0] * (2 * math.pi / num_orientations))
     distal = anchor + direction * np.asarray(lengths, dtype=np.float64)[:, None]
-    return tree.joints_from_ends(np.stack([anchor, distal], -2))
+    return np.stack([anchor, distal], -2)
+
+
+def decode_poses(
+    tree: PartTree, poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int
+) -> np.ndarray:
+    """Discrete part poses ``(N, K, 3)`` to keypoints ``(N, J, 2)`` (``nan`` for keypoints no part
+    end is), through :func:`part_axes`."""
+    return tree.joints_from_ends(part_axes(poses, lengths, num_orientations, stride))

@@ -1,4 +1,4 @@
-"""Pictures of a model's part filters, in the style of the paper's Fig. 6."""
+"""Pictures: a model's part filters (the paper's Fig. 6) and parses of images (Figs. 2-4)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from torch import Tensor
 
 from .crf import TreeCRF
 
-__all__ = ["filter_image", "save_filter_image"]
+__all__ = ["filter_image", "parse_colour_image", "parse_figure", "part_colours", "save_filter_image", "save_rgb"]
 
 logger = logging.getLogger(__name__)
 
@@ -135,4 +136,85 @@ def save_filter_image(crf: TreeCRF, path: str | Path, **kwargs: object) -> Path:
     if not ok:
         raise OSError(f"could not write the filter image to {path}")
     logger.info("wrote the filter image (%d x %d) to %s", image.shape[1], image.shape[0], path)
+    return path
+
+
+# -- parses ----------------------------------------------------------------------------------------
+
+_PALETTE = (
+    (230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+    (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (220, 190, 255),
+    (170, 110, 40), (255, 250, 200), (128, 0, 0), (170, 255, 195), (128, 128, 0), (255, 215, 180),
+)  # fmt: skip
+
+
+def part_colours(num_parts: int) -> np.ndarray:
+    """A distinct RGB colour per part, ``(K, 3)`` uint8 (the palette repeats after 18 parts)."""
+    return np.array([_PALETTE[i % len(_PALETTE)] for i in range(num_parts)], dtype=np.uint8)
+
+
+def parse_colour_image(maps: Tensor | np.ndarray, colours: np.ndarray | None = None) -> np.ndarray:
+    """Colour-coded parse of one image: parse maps ``(K, H, W)`` in ``[0, 1]`` -> RGB uint8
+    ``(H, W, 3)``, each pixel the sum of the parts' colours weighted by their coverage (black =
+    background), as the paper's Figs. 2-4."""
+    maps = maps.detach().cpu().numpy() if isinstance(maps, Tensor) else np.asarray(maps)
+    if maps.ndim != 3:
+        raise ValueError(f"parse maps must be (K, H, W), got {maps.shape}")
+    colours = part_colours(maps.shape[0]) if colours is None else colours
+    blend = np.einsum("khw,kc->hwc", maps.astype(np.float64), colours.astype(np.float64))
+    return np.clip(np.rint(blend), 0, 255).astype(np.uint8)
+
+
+def _draw_sticks(canvas: np.ndarray, segments: np.ndarray, colours: np.ndarray, thickness: int) -> None:
+    for (a, b), colour in zip(segments, colours, strict=True):
+        p = (round(float(a[0])), round(float(a[1])))
+        q = (round(float(b[0])), round(float(b[1])))
+        cv2.line(canvas, p, q, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
+
+
+def parse_figure(
+    image: np.ndarray,
+    maps: Tensor | np.ndarray,
+    best: np.ndarray,
+    samples: np.ndarray | None = None,
+    titles: tuple[str, str, str, str] = ("input", "parse", "best pose", "samples"),
+) -> np.ndarray:
+    """The paper's Fig. 4 for one image: input, parse map, MAP pose, sampled poses, side by side.
+
+    Args:
+        image: RGB uint8 ``(H, W, 3)``.
+        maps: parse maps ``(K, H, W)``.
+        best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.pose.part_axes`).
+        samples: optional sampled poses' axes ``(n, K, 2, 2)``.
+
+    Returns:
+        RGB uint8 ``(H + title, 4 W + gaps, 3)``.
+    """
+    colours = part_colours(len(best))
+    height, width = image.shape[:2]
+    thickness = max(1, round(min(height, width) / 80))
+    pose = image.copy()
+    _draw_sticks(pose, best, colours, thickness + 1)
+    drawn = (image.astype(np.float64) * 0.5).astype(np.uint8)
+    for sample in [] if samples is None else samples:
+        _draw_sticks(drawn, sample, colours, thickness)
+    panels = [image, parse_colour_image(maps, colours), pose, drawn]
+    title_height, gap = 16, 4
+    out = np.full((height + title_height, 4 * width + 3 * gap, 3), 255, np.uint8)
+    for k, (panel, title) in enumerate(zip(panels, titles, strict=True)):
+        x0 = k * (width + gap)
+        out[title_height:, x0 : x0 + width] = panel
+        cv2.putText(out, title, (x0 + 2, title_height - 4), _FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
+
+
+def save_rgb(image: np.ndarray, path: str | Path) -> Path:
+    """Write an RGB uint8 image with OpenCV; raises :class:`OSError` if it cannot."""
+    path = Path(path)
+    try:
+        ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    except cv2.error as error:
+        raise OSError(f"could not write {path}: {error}") from error
+    if not ok:
+        raise OSError(f"could not write {path}")
     return path

@@ -1,0 +1,235 @@
+"""Region models: parse maps, colour models, label images, the region model, latent parts, the parser."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import torchparse as tp
+from torchparse.data import SyntheticFigures
+from torchparse.features import EdgeFeatures
+from torchparse.learn import prepare
+from torchparse.model import PoseModel, RegionModel, clamp_unary
+from torchparse.parser import IterativeParser
+from torchparse.pose import PartTree, fit_geometry
+from torchparse.region import (
+    ColourSettings,
+    colour_codes,
+    colour_models,
+    label_images,
+    parse_maps,
+    part_groups,
+    part_masks,
+)
+
+from helpers import brute_force, make_crf
+
+
+def _crf(T: int, stride: int) -> tp.TreeCRF:
+    skeleton = tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(5, 3), (4, 2), (3, 3)])
+    return tp.TreeCRF(skeleton, 1, T, stride).double()
+
+
+def _rendered(marginals: torch.Tensor, crf: tp.TreeCRF, size: tuple[int, int]) -> torch.Tensor:
+    """Eq. 7 by brute force: paste every state's rectangle, weighted by its probability."""
+    B, K, T, Hg, Wg = marginals.shape
+    out = torch.zeros(B, K, *size, dtype=marginals.dtype)
+    for k, mask in enumerate(part_masks(crf)):
+        ay, ax = crf.parts[k].rotator.anchor
+        hc, wc = mask.shape[-2:]
+        for b in range(B):
+            for t in range(T):
+                for y in range(Hg):
+                    for x in range(Wg):
+                        top, left = crf.stride * y - ay, crf.stride * x - ax
+                        for r in range(hc):
+                            for c in range(wc):
+                                if 0 <= top + r < size[0] and 0 <= left + c < size[1]:
+                                    out[b, k, top + r, left + c] += marginals[b, k, t, y, x] * mask[t, r, c]
+    return out
+
+
+@pytest.mark.parametrize("T, stride, size", [(4, 1, (7, 6)), (3, 2, (9, 8)), (6, 3, (10, 11))])
+def test_parse_maps_equal_a_brute_force_sum_of_rendered_rectangles(T, stride, size):
+    crf = _crf(T, stride)
+    grid = crf.grid_size(*size)
+    g = torch.Generator().manual_seed(T)
+    logits = torch.randn(2, 3, T * grid[0] * grid[1], generator=g, dtype=torch.float64)
+    marginals = logits.softmax(-1).view(2, 3, T, *grid)
+    maps = parse_maps(marginals, crf, size)
+    torch.testing.assert_close(maps, _rendered(marginals, crf, size))
+    assert maps.min() >= 0 and maps.max() <= 1
+
+
+def test_part_masks_are_the_part_rectangles():
+    crf = _crf(4, 1)
+    for part, mask in zip(crf.parts, part_masks(crf), strict=True):
+        h, w = part.size
+        ay, ax = part.rotator.anchor
+        upright = torch.zeros_like(mask[0])
+        upright[ay : ay + h, ax - w // 2 : ax - w // 2 + w] = 1  # theta = 0 points down the image
+        torch.testing.assert_close(mask[0], upright)
+        # a quarter turn counter-clockwise points the part along +x
+        across = torch.zeros_like(mask[1])
+        across[ay - (w - 1 - w // 2) : ay + w // 2 + 1, ax : ax + h] = 1
+        torch.testing.assert_close(mask[1], across)
+
+
+def test_symmetric_parts_share_a_colour_model():
+    skeleton = tp.Skeleton.human10()
+    groups = part_groups(skeleton)
+    assert groups == [0, 1, 2, 3, 2, 3, 4, 5, 4, 5]
+    for a, b in skeleton.symmetric_pairs:
+        assert groups[a] == groups[b]
+
+
+def test_colour_histograms_weight_pixels_by_the_parse():
+    codes = torch.tensor([[[0, 1], [1, 2]]])
+    maps = torch.tensor([[[[1.0, 0.5], [0.0, 0.0]]]])
+    settings = ColourSettings(bins=2, prior=1e-6)
+    models = colour_models(codes, maps, [0], settings)
+    fg = np.array([1.0, 0.5, 0, 0, 0, 0, 0, 0]) / 1.5
+    bg = np.array([0.0, 1.5, 1.0, 0, 0, 0, 0, 0]) / 2.5
+    np.testing.assert_allclose(models.foreground[0, 0].numpy(), fg, atol=1e-6)
+    np.testing.assert_allclose(models.background[0, 0].numpy(), bg, atol=1e-6)
+    valid = torch.tensor([[[True, True], [True, False]]])
+    labels = label_images(codes, colour_models(codes, maps, [0], settings, valid), settings, valid)
+    assert labels.tolist() == [[[[1.0, 0.0], [0.0, 0.0]]]]
+    soft = label_images(codes, models, ColourSettings(bins=2, prior=1e-6, soft=True, clip=3.0))
+    assert soft[0, 0, 0, 0] == pytest.approx(3.0) and soft[0, 0, 1, 1] == pytest.approx(-3.0)
+
+
+def test_colour_codes_quantise_rgb():
+    image = torch.tensor([[[[0, 255]], [[31, 32]], [[128, 127]]]], dtype=torch.uint8)  # (1, 3, 1, 2)
+    assert colour_codes(image, 8).tolist() == [[[0 * 64 + 0 * 8 + 4, 7 * 64 + 1 * 8 + 3]]]
+    with pytest.raises(ValueError, match="RGB"):
+        colour_codes(image[:, :2], 8)
+
+
+def test_colour_models_recover_the_known_colours_of_synthetic_figures():
+    """With the true poses as the parse, every part group's most likely colour is its paint."""
+    tree = PartTree.human10()
+    data = SyntheticFigures(3, seed=4, image_size=(120, 100), clutter=6, noise=0.0, textures=("flat",))
+    examples = list(data)
+    joints = np.stack([e.joints for e in examples])
+    geometry = fit_geometry(tree, joints, None, 24, 1)
+    model = PoseModel(tree, geometry, 24, 1).double()
+    sizes = [e.image.shape[:2] for e in examples]
+    poses, _ = model.encode(joints, None, sizes)
+    grid = model.crf.grid_size(*sizes[0])
+    onehot = torch.zeros(3, len(tree), 24, *grid, dtype=torch.float64)
+    for b in range(3):
+        for k in range(len(tree)):
+            onehot[b, k, poses[b, k, 0], poses[b, k, 1], poses[b, k, 2]] = 1
+    maps = parse_maps(onehot, model.crf, sizes[0])
+    rgb = torch.stack([torch.from_numpy(e.image).permute(2, 0, 1) for e in examples])
+    settings = ColourSettings()
+    codes = colour_codes(rgb, settings.bins)
+    groups = part_groups(model.crf.skeleton)
+    models = colour_models(codes, maps, groups, settings)
+    labels = label_images(codes, models, settings)
+    for b, example in enumerate(examples):
+        paint = colour_codes(torch.from_numpy(example.meta["colours"]).T[None, :, :, None], settings.bins)[0, :, 0]
+        for k, g in enumerate(groups):
+            assert int(models.foreground[b, g].argmax()) == int(paint[k])
+            inside = maps[b, k] > 0.99
+            assert float(labels[b, g][inside].mean()) > 0.7  # the part itself is labelled foreground
+        far = maps[b].amax(0) == 0
+        assert float(labels[b][:, far].mean()) < 0.15  # most of the background is not
+
+
+@pytest.mark.parametrize("known", [[True, False, True], [False, True, False], [True, True, True]])
+def test_latent_parts_are_marginalised_exactly(known):
+    crf = make_crf("chain", 3, C=1)
+    features = torch.randn(1, 1, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    poses, scores = brute_force(crf, features)
+    truth = poses[17][None]
+    mask = torch.tensor(known)[None]
+    phi = crf.unaries(features)
+    clamped = crf.log_partition_unaries(phi + clamp_unary(phi, truth, mask))
+    log_p = clamped - crf.log_partition_unaries(phi)
+    match = (poses[:, mask[0]] == truth[:, mask[0]]).all(-1).all(-1)
+    expected = torch.logsumexp(scores[match], 0) - torch.logsumexp(scores, 0)
+    torch.testing.assert_close(log_p[0], expected)
+
+
+def _tiny_models(dtype=torch.float64):
+    tree = PartTree.human10()
+    data = list(SyntheticFigures(4, seed=3, image_size=(40, 36), clutter=2))
+    joints = np.stack([e.joints for e in data])
+    edge = PoseModel(tree, fit_geometry(tree, joints, None, 4, 4), 4, 4).to(dtype)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in edge.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=dtype) * 0.3)
+    return edge, RegionModel(edge).to(dtype), data
+
+
+def test_the_region_model_starts_as_the_edge_model():
+    edge, region, data = _tiny_models()
+    feats = torch.stack([EdgeFeatures()(e.image) for e in data]).double()
+    labels = torch.rand(len(data), region.num_groups, *feats.shape[-2:], dtype=torch.float64)
+    sizes = [tuple(feats.shape[-2:])] * len(data)
+    both = torch.cat([feats, labels], 1)
+    torch.testing.assert_close(region.unaries(both, sizes), edge.unaries(feats, sizes))
+    with torch.no_grad():
+        region.crf.parts[3].filter.add_(0.1)
+    assert not torch.allclose(region.unaries(both, sizes), edge.unaries(feats, sizes))
+    assert not any(p.requires_grad for p in region.edge_model.parameters())
+    with pytest.raises(ValueError, match="C_e \\+ G"):
+        region.unaries(feats, sizes)
+
+
+def test_region_model_gradients_gradcheck():
+    edge, region, data = _tiny_models()
+    feats = torch.stack([EdgeFeatures()(e.image) for e in data[:2]]).double()
+    labels = (torch.rand(2, region.num_groups, *feats.shape[-2:], dtype=torch.float64) > 0.5).double()
+    sizes = [tuple(feats.shape[-2:])] * 2
+    poses, known = region.encode(np.stack([e.joints for e in data[:2]]), None, sizes)
+    known[0, 4] = False  # one latent part
+
+    def nll(weight, patch):
+        with torch.no_grad():
+            region.edge_weight.copy_(weight.detach())
+        region.edge_weight.requires_grad_(False)
+        lab = labels.clone()
+        lab[:, :, 10:13, 10:13] = patch
+        phi = region.crf.unaries(
+            lab, weight.view(1, -1, 1, 1, 1) * region.edge_model.crf.unaries(feats) + 0 * feats.sum()
+        )
+        return region.nll_unaries(phi, poses, known)
+
+    weight = torch.ones(10, dtype=torch.float64, requires_grad=True)
+    patch = torch.rand(2, region.num_groups, 3, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(nll, (weight, patch))
+
+
+def test_iterative_parser_outputs_and_checkpoint_round_trip():
+    edge, region, data = _tiny_models(torch.float32)
+    parser = IterativeParser(edge, region, iterations=2, features=EdgeFeatures(blur=1.0))
+    images = [data[0].image, data[1].image[:30, :33]]
+    joints = np.stack([data[0].joints, data[1].joints.clip(0, 29)])
+    out = parser(images, num_samples=5, joints=joints, generator=torch.Generator().manual_seed(0))
+    assert [r.iteration for r in out] == [0, 1, 2]
+    assert out[0].label_images is None and out[1].label_images.shape == (2, 6, 40, 36)
+    for r in out:
+        assert r.marginals.shape[:3] == (2, 10, 4)
+        torch.testing.assert_close(r.marginals.sum((2, 3, 4)), torch.ones(2, 10))
+        assert r.map_poses.shape == (2, 10, 3) and r.map_joints.shape == (2, 14, 2)
+        assert r.samples.shape == (5, 2, 10, 3) and r.parse_maps.shape == (2, 10, 40, 36)
+        assert bool((r.log_prob <= 1e-5).all()) and bool(torch.isfinite(r.log_partition).all())
+        # the second image is smaller: nothing of it lies in the padding
+        assert float(r.parse_maps[1, :, 30:].abs().sum()) == 0 and float(r.parse_maps[1, :, :, 33:].abs().sum()) == 0
+        assert int(r.map_poses[1, :, 1].max()) * 4 < 30
+    alone = parser([images[1]])
+    torch.testing.assert_close(alone[2].log_partition[0], out[2].log_partition[1])
+    again = IterativeParser.from_checkpoint(parser.checkpoint())
+    twin = again(images)
+    for a, b in zip(out, twin, strict=True):
+        torch.testing.assert_close(a.log_partition, b.log_partition)
+        assert torch.equal(a.map_poses, b.map_poses)
+    with pytest.raises(ValueError, match="RGB"):
+        parser([data[0].image[:, :, 0]])
+    with pytest.raises(ValueError, match="no images"):
+        parser([])

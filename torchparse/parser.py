@@ -1,0 +1,276 @@
+"""Iterative parsing (the paper's Fig. 3): an edge-based parse, then region-based re-parses.
+
+``IterativeParser`` runs the edge model Theta^e on an image, turns its soft parse into colour
+models of every part and the background for this very image, and re-parses with the region model
+Theta^r on the resulting label images, as many times as asked. Every iteration's distribution
+P(L | I) is returned: log Z, marginals, the MAP pose, samples, parse maps and label images.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .crf import CRFOutput
+from .features import EdgeFeatures
+from .learn import Prepared, batches, load_checkpoint, pad_batch
+from .model import PoseModel, RegionModel
+from .region import colour_codes, colour_models, label_images, parse_maps
+
+__all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class ParseResult:
+    """One iteration's parse of a batch of ``B`` images (iteration 0: the edge model).
+
+    Attributes:
+        iteration: 0 for the edge model, ``r >= 1`` for the r-th region re-parse.
+        log_partition: ``(B,)`` log Z.
+        marginals: ``(B, K, T, H', W')`` P(l_i | I).
+        map_poses: long ``(B, K, 3)`` the most likely pose as ``(t, y, x)`` states.
+        map_joints: ``(B, J, 2)`` float64 its keypoints ``(x, y)`` in pixels.
+        parse_maps: ``(B, K, H, W)`` eq. 7, from this iteration's marginals (0 outside each image).
+        label_images: ``(B, G, H, W)`` the label images this iteration parsed (``None`` for 0).
+        samples: long ``(n, B, K, 3)`` poses drawn from P(L | I) (``None`` unless asked for).
+        log_prob: ``(B,)`` log P(L_gt | I) of given ground truth (``None`` unless given); parts
+            not labelled are marginalised.
+    """
+
+    iteration: int
+    log_partition: Tensor
+    marginals: Tensor
+    map_poses: Tensor
+    map_joints: np.ndarray
+    parse_maps: Tensor
+    label_images: Tensor | None = None
+    samples: Tensor | None = None
+    log_prob: Tensor | None = None
+
+
+def _to_chw(image: np.ndarray | Tensor) -> Tensor:
+    array = image.cpu().numpy() if isinstance(image, Tensor) else np.asarray(image)
+    if array.ndim != 3 or array.shape[2] != 3:
+        raise ValueError(f"images must be RGB (H, W, 3), got shape {array.shape}")
+    return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)
+
+
+class IterativeParser(nn.Module):
+    """The whole pipeline: an edge parse followed by ``iterations`` region re-parses.
+
+    Args:
+        edge_model: Theta^e.
+        region_model: Theta^r (trained on label images from the edge model's parses); its own
+            ``edge_model`` supplies the edge responses, so normally it is ``edge_model``.
+        iterations: default number of region re-parses (the paper: 1-2).
+        features: the edge features both models were trained on.
+
+    Convention:
+        Images are RGB uint8 ``(H, W, 3)`` (NumPy or torch); a batch is a list (sizes may differ,
+        each image's distribution is its own). Keypoints are ``(x, y)`` pixels, 0-based.
+    """
+
+    def __init__(
+        self,
+        edge_model: PoseModel,
+        region_model: RegionModel,
+        iterations: int = 2,
+        features: EdgeFeatures | None = None,
+    ) -> None:
+        super().__init__()
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        if region_model.tree.to_dict() != edge_model.tree.to_dict():
+            raise ValueError("the edge and region models have different part trees")
+        self.edge_model = edge_model
+        self.region_model = region_model
+        self.iterations = iterations
+        self.features = features or EdgeFeatures()
+
+    # -- inputs ------------------------------------------------------------------------------------
+
+    def prepare(self, images: Sequence[np.ndarray | Tensor]) -> tuple[Tensor, Tensor, list[tuple[int, int]]]:
+        """Edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of a list of images."""
+        if len(images) == 0:
+            raise ValueError("no images to parse")
+        rgb = [_to_chw(im) for im in images]
+        feats = pad_batch([self.features(im) for im in images])
+        return feats, pad_batch(rgb), [tuple(im.shape[-2:]) for im in rgb]
+
+    def region_features(
+        self, edge_features: Tensor, rgb: Tensor, sizes: Sequence[tuple[int, int]], marginals: Tensor, model: PoseModel
+    ) -> tuple[Tensor, Tensor]:
+        """Label images ``(B, G, H, W)`` from ``model``'s marginals, and the region model's input
+        ``(B, C_e + G, H, W)`` (edge features then label images)."""
+        height, width = edge_features.shape[-2:]
+        valid = _valid_mask(sizes, (height, width), edge_features.device)
+        maps = parse_maps(marginals, model.crf, (height, width))
+        codes = colour_codes(rgb.to(edge_features.device), self.region_model.colour.bins)
+        colour = self.region_model.colour
+        models = colour_models(codes, maps, self.region_model.groups, colour, valid)
+        labels = label_images(codes, models, colour, valid).to(edge_features.dtype)
+        return labels, torch.cat([edge_features, labels], 1)
+
+    # -- parsing -----------------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def forward(
+        self,
+        images: Sequence[np.ndarray | Tensor],
+        iterations: int | None = None,
+        num_samples: int = 0,
+        joints: np.ndarray | None = None,
+        labelled: np.ndarray | None = None,
+        generator: torch.Generator | None = None,
+    ) -> list[ParseResult]:
+        """Parse a batch of images; one :class:`ParseResult` per iteration, edge model first.
+
+        Args:
+            images: ``B`` RGB uint8 images ``(H, W, 3)``.
+            iterations: region re-parses (default: ``self.iterations``).
+            num_samples: poses to draw from each iteration's P(L | I).
+            joints, labelled: optional ground truth ``(B, J, 2)`` / ``(B, J)`` for ``log_prob``.
+            generator: random source for the samples (on the models' device).
+        """
+        feats, rgb, sizes = self.prepare(images)
+        device, dtype = self.edge_model._device, self.edge_model._dtype
+        return self.parse_features(
+            feats.to(device, dtype), rgb.to(device), sizes, iterations, num_samples, joints, labelled, generator
+        )
+
+    @torch.inference_mode()
+    def parse_features(
+        self,
+        edge_features: Tensor,
+        rgb: Tensor,
+        sizes: Sequence[tuple[int, int]],
+        iterations: int | None = None,
+        num_samples: int = 0,
+        joints: np.ndarray | None = None,
+        labelled: np.ndarray | None = None,
+        generator: torch.Generator | None = None,
+    ) -> list[ParseResult]:
+        """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``."""
+        iterations = self.iterations if iterations is None else iterations
+        truth = None if joints is None else self.edge_model.encode(joints, labelled, sizes)
+        model: PoseModel = self.edge_model
+        phi = model.unaries(edge_features, sizes)
+        labels = None
+        valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
+        results = []
+        for iteration in range(iterations + 1):
+            out = model.crf.forward_unaries(phi)
+            results.append(self._result(iteration, model, phi, out, labels, valid, num_samples, truth, generator))
+            if iteration == iterations:
+                break
+            labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model)
+            model = self.region_model
+            phi = model.unaries(region_input, sizes)
+        return results
+
+    def _result(self, iteration, model, phi, out: CRFOutput, labels, valid, num_samples, truth, generator):
+        best = model.crf.map_unaries(phi)
+        samples = None
+        if num_samples:
+            samples = model.crf.sample_unaries(phi, num_samples, generator)
+        log_prob = None
+        if truth is not None:
+            log_prob = -model.nll_unaries(phi, truth[0], truth[1], out.log_partition)
+        return ParseResult(
+            iteration,
+            out.log_partition,
+            out.marginals,
+            best,
+            model.decode(best),
+            parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:])) * valid[:, None],
+            labels,
+            samples,
+            log_prob,
+        )
+
+    # -- plain-data form ---------------------------------------------------------------------------
+
+    def checkpoint(self) -> dict:
+        """Everything needed to rebuild the parser, for ``torch.save`` (loadable ``weights_only``)."""
+        return {
+            "model_config": self.region_model.config(),
+            "state_dict": self.region_model.state_dict(),
+            "parser": {"iterations": self.iterations, "features": self.features.to_dict()},
+        }
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict) -> IterativeParser:
+        """Rebuild from a dict written by :meth:`checkpoint` (or a region checkpoint of ``train.py``)."""
+        region = RegionModel.from_config(checkpoint["model_config"])
+        region.load_state_dict(checkpoint["state_dict"])
+        settings = checkpoint.get("parser", {})
+        features = EdgeFeatures(**settings.get("features", {}))
+        return cls(region.edge_model, region, int(settings.get("iterations", 2)), features)
+
+
+def _valid_mask(sizes: Sequence[tuple[int, int]], shape: tuple[int, int], device: torch.device) -> Tensor:
+    rows = torch.arange(shape[0], device=device)
+    cols = torch.arange(shape[1], device=device)
+    return torch.stack([(rows[:, None] < h) & (cols[None] < w) for h, w in sizes])
+
+
+def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> IterativeParser:
+    """An :class:`IterativeParser` from a pipeline checkpoint (``train.py``'s ``model.pt``)."""
+    model, checkpoint = load_checkpoint(path, map_location)
+    if not isinstance(model, RegionModel):
+        raise ValueError(f"{path} holds an edge model only, not the iterative pipeline (train it with region epochs)")
+    return IterativeParser.from_checkpoint(checkpoint)
+
+
+def _images_of(data: Prepared) -> list[np.ndarray]:
+    if data.images is None:
+        raise ValueError("these prepared examples carry no images (prepare them with keep_images=True)")
+    return data.images
+
+
+@torch.no_grad()
+def region_data(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> Prepared:
+    """Training inputs of the region model: for each example, its edge features followed by the
+    label images learned from the *edge model's* parse of it (not from ground truth, as the paper
+    does, so that training sees what a test image will give)."""
+    images = _images_of(data)
+    features: list[Tensor] = []
+    edge = parser.edge_model
+    for index in batches(data, batch_size):
+        sizes = [data.sizes[i] for i in index]
+        feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
+        rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+        out = edge.posterior(feats, sizes)
+        _, region_input = parser.region_features(feats, rgb, sizes, out.marginals, edge)
+        features.extend(region_input[b, :, :h, :w].cpu() for b, (h, w) in enumerate(sizes))
+    return Prepared(features, data.joints, data.labelled, data.names, data.images)
+
+
+@torch.no_grad()
+def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> list[dict]:
+    """MAP keypoints and ``log P(L_gt | I)`` of every example at every iteration.
+
+    Returns:
+        One dict per iteration: ``{"joints": (N, J, 2), "log_prob": (N,)}`` (``-inf`` for a
+        ground-truth pose outside the model's support).
+    """
+    images = _images_of(data)
+    per_iteration: list[dict[str, list]] = [{"joints": [], "log_prob": []} for _ in range(parser.iterations + 1)]
+    edge = parser.edge_model
+    for index in batches(data, batch_size):
+        sizes = [data.sizes[i] for i in index]
+        feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
+        rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+        results = parser.parse_features(feats, rgb, sizes, joints=data.joints[index], labelled=data.labelled[index])
+        for store, result in zip(per_iteration, results, strict=True):
+            store["joints"].append(result.map_joints)
+            store["log_prob"].append(result.log_prob.cpu().numpy())
+    return [{key: np.concatenate(value) for key, value in store.items()} for store in per_iteration]

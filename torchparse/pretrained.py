@@ -1,0 +1,38 @@
+"""Models shipped with torchparse as package data (``torchparse/weights/NAME.pt``)."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import torch
+
+from .parser import IterativeParser
+
+__all__ = ["PRETRAINED", "pretrained", "pretrained_checkpoint"]
+
+PRETRAINED = ("parse",)
+"""Names of the shipped models. ``"parse"``: the 10-part human pipeline trained on PARSE 1..100
+and their mirror images (the command that makes it is in the README)."""
+
+
+def pretrained_checkpoint(name: str = "parse") -> dict:
+    """The shipped checkpoint dict (plain tensors and data, loaded with ``weights_only=True``)."""
+    if name not in PRETRAINED:
+        raise ValueError(f"no pretrained model {name!r}; available: {', '.join(PRETRAINED)}")
+    source = resources.files("torchparse").joinpath("weights", f"{name}.pt")
+    if not source.is_file():
+        raise FileNotFoundError(f"the pretrained weights {name}.pt are missing from this installation ({source})")
+    with source.open("rb") as fh:
+        return torch.load(fh, map_location="cpu", weights_only=True)
+
+
+def pretrained(name: str = "parse", device: str | torch.device = "cpu") -> IterativeParser:
+    """The shipped :class:`~torchparse.IterativeParser` ``name`` on ``device``, in eval mode.
+
+    Example::
+
+        parser = torchparse.pretrained("parse")
+        results = parser([image])          # image: RGB uint8 (H, W, 3)
+        joints = results[-1].map_joints[0]  # (14, 2) PARSE joints (x, y)
+    """
+    return IterativeParser.from_checkpoint(pretrained_checkpoint(name)).to(device).eval()

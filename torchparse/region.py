@@ -1,0 +1,189 @@
+"""Region models (the paper's sections 3-4): parse maps, per-image colour models, label images.
+
+From a soft parse (the marginals of a TreeCRF) of one image, each part gets a *parse map*
+``p_i(x, y)`` (eq. 7): the probability that the part covers the pixel, the marginals correlated
+with the part's rotated rectangle. The parse maps weight colour histograms of the part and of its
+background (eqs. 8-9), learned for this very image; left/right symmetric parts share one model.
+A pixel's *label image* value is the likelihood-ratio test ``P(fg_i(im)) > P(bg_i(im))`` (or the
+log-ratio itself), the features of the region-based model.
+
+Convention:
+    Images are RGB, ``(B, 3, H, W)``, uint8 or values in ``[0, 255]``. Parse maps and label images
+    are ``(B, K, H, W)`` and ``(B, G, H, W)`` on the same pixel grid; a state ``(t, y, x)`` of the
+    CRF places the part's anchor at pixel ``(stride * y, stride * x)`` (see :class:`~torchparse.TreeCRF`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .crf import TreeCRF
+from .skeleton import Skeleton
+
+__all__ = [
+    "ColourModels",
+    "ColourSettings",
+    "colour_codes",
+    "colour_models",
+    "label_images",
+    "parse_maps",
+    "part_groups",
+    "part_masks",
+]
+
+
+def part_masks(crf: TreeCRF) -> list[Tensor]:
+    """Each part's rectangle (its filter's footprint) at every orientation: ``K`` tensors
+    ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.parts[i].rotator.anchor``."""
+    masks = []
+    for part in crf.parts:
+        ones = torch.ones(1, *part.size, dtype=part.filter.dtype, device=part.filter.device)
+        # the bilinear splat of a solid rectangle: 1 inside, fractional along the rotated border
+        masks.append(part.rotator(ones)[:, 0].clamp(0.0, 1.0))
+    return masks
+
+
+def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> Tensor:
+    """Eq. 7: ``p_i(x, y) = sum_l P(l_i = l | I) s_i^l(x, y)``, the expected coverage of each part.
+
+    Args:
+        marginals: ``(B, K, T, H', W')`` part marginals on the CRF's state grid.
+        crf: the model the marginals come from (its parts' sizes, orientations and stride).
+        image_size: ``(H, W)`` of the output.
+
+    Returns:
+        ``(B, K, H, W)`` with values in ``[0, 1]``: each marginal scattered through the part's
+        rotated rectangles (a transposed convolution, no sampling).
+    """
+    if marginals.dim() != 5 or marginals.shape[1:3] != (crf.num_parts, crf.num_orientations):
+        raise ValueError(
+            f"marginals must be (B, K={crf.num_parts}, T={crf.num_orientations}, H', W'), got {tuple(marginals.shape)}"
+        )
+    height, width = image_size
+    maps = []
+    for i, mask in enumerate(part_masks(crf)):
+        ay, ax = crf.parts[i].rotator.anchor
+        painted = F.conv_transpose2d(marginals[:, i], mask[:, None].to(marginals.dtype), stride=crf.stride)
+        # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
+        short_y = max(0, ay + height - painted.shape[-2])
+        short_x = max(0, ax + width - painted.shape[-1])
+        painted = F.pad(painted, (0, short_x, 0, short_y))
+        maps.append(painted[:, 0, ay : ay + height, ax : ax + width])
+    return torch.stack(maps, 1).clamp(0.0, 1.0)
+
+
+def part_groups(skeleton: Skeleton) -> list[int]:
+    """The colour model of each part: ``K`` indices into ``G`` groups, numbered in part order;
+    the two parts of a symmetric pair share one group."""
+    partner = {a: b for a, b in skeleton.symmetric_pairs} | {b: a for a, b in skeleton.symmetric_pairs}
+    groups: list[int] = []
+    for i in range(len(skeleton)):
+        j = partner.get(i, i)
+        groups.append(groups[j] if j < i else max(groups, default=-1) + 1)
+    return groups
+
+
+@dataclass
+class ColourSettings:
+    """How colour models are built and turned into label images.
+
+    Attributes:
+        bins: histogram bins per RGB channel (``bins ** 3`` colours).
+        prior: pseudo-pixels spread evenly over all colours of every histogram (keeps unseen
+            colours finite).
+        soft: label images hold the clipped log-likelihood ratio instead of the binary test.
+        clip: the log-ratio's range ``[-clip, clip]`` for ``soft``.
+    """
+
+    bins: int = 8
+    prior: float = 20.0
+    soft: bool = False
+    clip: float = 4.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.bins <= 64:
+            raise ValueError(f"colour bins per channel must be in 1..64, got {self.bins}")
+        if not self.prior > 0:
+            raise ValueError(f"the colour prior must be positive, got {self.prior}")
+        if not self.clip > 0:
+            raise ValueError(f"the log-ratio clip must be positive, got {self.clip}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def colour_codes(images: Tensor, bins: int) -> Tensor:
+    """Quantised colour of every pixel: ``(B, 3, H, W)`` RGB in ``[0, 255]`` -> long ``(B, H, W)``
+    in ``0 .. bins**3 - 1``."""
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be RGB (B, 3, H, W), got {tuple(images.shape)}")
+    levels = (images.to(torch.float32).clamp(0, 255) * (bins / 256.0)).long().clamp_(0, bins - 1)
+    return (levels[:, 0] * bins + levels[:, 1]) * bins + levels[:, 2]
+
+
+@dataclass
+class ColourModels:
+    """Per-image colour histograms (eqs. 8-9) of ``G`` part groups.
+
+    Attributes:
+        foreground: ``(B, G, bins**3)`` ``P(fg_g(k))``, each row summing to 1.
+        background: ``(B, G, bins**3)`` ``P(bg_g(k))``.
+    """
+
+    foreground: Tensor
+    background: Tensor
+
+    def log_ratio(self, codes: Tensor) -> Tensor:
+        """``log P(fg_g(im)) - log P(bg_g(im))`` at every pixel: ``(B, H, W)`` codes -> ``(B, G, H, W)``."""
+        table = self.foreground.log() - self.background.log()
+        flat = codes.flatten(1)[:, None].expand(-1, table.shape[1], -1)
+        return table.gather(2, flat).view(*table.shape[:2], *codes.shape[1:])
+
+
+def colour_models(
+    codes: Tensor, maps: Tensor, groups: Sequence[int], settings: ColourSettings, valid: Tensor | None = None
+) -> ColourModels:
+    """Weighted colour histograms of every part group and its background (eqs. 8-9).
+
+    Args:
+        codes: ``(B, H, W)`` colour codes (:func:`colour_codes`).
+        maps: ``(B, K, H, W)`` parse maps; part ``i`` counts for group ``groups[i]``.
+        groups: ``K`` group indices (:func:`part_groups`).
+        settings: bins and prior.
+        valid: optional ``(B, H, W)`` bool, the pixels that belong to each image (padding excluded).
+
+    Returns:
+        :class:`ColourModels`; the foreground of a group weights pixels by the sum of its parts'
+        parse maps, the background by the sum of ``1 - p_i``.
+    """
+    if maps.dim() != 4 or maps.shape[0] != codes.shape[0] or maps.shape[2:] != codes.shape[1:]:
+        raise ValueError(f"parse maps {tuple(maps.shape)} do not match colour codes {tuple(codes.shape)}")
+    if len(groups) != maps.shape[1]:
+        raise ValueError(f"{len(groups)} groups given for {maps.shape[1]} parts")
+    num_groups, colours = max(groups) + 1, settings.bins**3
+    index = torch.as_tensor(groups, device=maps.device)
+    weight = torch.ones_like(maps[:, :1]) if valid is None else valid[:, None].to(maps.dtype)
+    shape = (maps.shape[0], num_groups, *maps.shape[2:])
+    fg = maps.new_zeros(shape).index_add_(1, index, maps * weight)
+    bg = maps.new_zeros(shape).index_add_(1, index, (1 - maps) * weight)
+    flat = codes.flatten(1)[:, None].expand(-1, num_groups, -1)
+
+    def histogram(w: Tensor) -> Tensor:
+        counts = w.new_zeros(w.shape[0], num_groups, colours).scatter_add_(2, flat, w.flatten(2))
+        counts = counts + settings.prior / colours
+        return counts / counts.sum(2, keepdim=True)
+
+    return ColourModels(histogram(fg), histogram(bg))
+
+
+def label_images(codes: Tensor, models: ColourModels, settings: ColourSettings, valid: Tensor | None = None) -> Tensor:
+    """The region features: ``(B, G, H, W)``, 1 where ``P(fg_g) > P(bg_g)`` else 0 (or, with
+    ``settings.soft``, the log-ratio clipped to ``[-clip, clip]``); 0 outside ``valid`` pixels."""
+    ratio = models.log_ratio(codes)
+    labels = ratio.clamp(-settings.clip, settings.clip) if settings.soft else (ratio > 0).to(ratio.dtype)
+    return labels if valid is None else labels * valid[:, None].to(labels.dtype)
