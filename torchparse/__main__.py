@@ -1,10 +1,10 @@
-"""``python -m torchparse train|eval|parse ...``"""
+"""``python -m torchparse train|eval|parse|export ...``"""
 
 import sys
 
-from .cli import eval_main, parse_main, train_main
+from .cli import eval_main, export_main, parse_main, train_main
 
-COMMANDS = {"train": train_main, "eval": eval_main, "parse": parse_main}
+COMMANDS = {"train": train_main, "eval": eval_main, "parse": parse_main, "export": export_main}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,18 @@ from .data import CocoKeypoints, LSPDataset, MirroredDataset, ParseDataset, Synt
 from .data.base import JointDataset
 from .data.parse import read_rgb
 from .features import EdgeFeatures
-from .learn import Prepared, TrainConfig, concat_prepared, evaluate, load_checkpoint, prepare, train
+from .learn import (
+    Prepared,
+    TrainConfig,
+    concat_prepared,
+    evaluate,
+    load_checkpoint,
+    prepare,
+    save_checkpoint,
+    subset,
+    train,
+    unreachable_poses,
+)
 from .metrics import (
     PARSE_STICKS,
     pck,
@@ -64,7 +75,7 @@ class RunConfig:
     iterations: int = 2
     colour_bins: int = 8
     colour_prior: float = 20.0
-    soft_labels: bool = False
+    labels: str = "soft"
     mirror: bool = True
     train_images: int = 160
     test_images: int = 100
@@ -139,14 +150,20 @@ def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
         logger.info("%d training images have unlabelled parts, marginalised as latent", latent)
     if len(keep) < len(data):
         logger.warning("%d of %d training images label no part and are left out", len(data) - len(keep), len(data))
-    pick = [int(i) for i in keep]
-    return Prepared(
-        [data.features[i] for i in pick],
-        data.joints[keep],
-        data.labelled[keep],
-        [data.names[i] for i in pick],
-        None if data.images is None else [data.images[i] for i in pick],
-    )
+    return subset(data, keep)
+
+
+def reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
+    """Leave out (with a warning) the training images whose labelled parts the model cannot join
+    through their latent ones."""
+    bad = set(unreachable_poses(model, data))
+    if bad:
+        logger.warning(
+            "%d training images are left out: no pose joins their labelled parts through the unlabelled ones (%s)",
+            len(bad),
+            ", ".join(data.names[i] for i in sorted(bad)),
+        )
+    return subset(data, [i for i in range(len(data)) if i not in bad])
 
 
 # -- progress, logging -----------------------------------------------------------------------------
@@ -264,7 +281,12 @@ def _train_parser() -> argparse.ArgumentParser:
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
     for name in ("lr", "weight_decay", "edge_blur", "colour_prior"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
-    p.add_argument("--soft-labels", action="store_true", help="label images hold the colour log-ratio, not the test")
+    p.add_argument(
+        "--labels",
+        choices=("soft", "binary"),
+        default=defaults.labels,
+        help="label images: the clipped colour log-ratio (soft) or the paper's test P(fg) > P(bg) (binary)",
+    )
     p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
     p.add_argument("--features", default=defaults.features, help="'edges' (paper) or 'orientedN' (N edge channels)")
     p.add_argument("--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images")
@@ -338,6 +360,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         )
         edge_model = PoseModel(tree, geometry, config.orientations, config.stride, features.channels)
     edge_model.to(args.device)
+    train_data = reachable_poses(edge_model, train_data)
     payload = {
         "run_config": _plain(config),
         "parser": {"iterations": config.iterations, "features": features.to_dict()},
@@ -351,7 +374,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     save_filter_image(edge_model.crf, out / "filters-edge.png")
     model: PoseModel | IterativeParser = edge_model
     if config.region_epochs > 0:
-        colour = ColourSettings(config.colour_bins, config.colour_prior, config.soft_labels)
+        colour = ColourSettings(config.colour_bins, config.colour_prior, config.labels == "soft")
         if region_resume is None:
             region_model = RegionModel(edge_model, colour)
         region_model.to(args.device)
@@ -368,7 +391,9 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             payload,
         )
         logger.info("region model: %s (losses per epoch: %s)", pipeline_path, ", ".join(f"{h:.3f}" for h in history))
-        logger.info("learned edge-feature weights per part: %s", [round(float(w), 3) for w in region_model.edge_weight.detach()])
+        logger.info(
+            "learned edge-feature weights per part: %s", [round(float(w), 3) for w in region_model.edge_weight.detach()]
+        )
         save_filter_image(region_model.crf, out / "filters-region.png")
         model = parser
     try:
@@ -535,3 +560,25 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
     done = len(args.images) - len(skipped)
     print(f"parsed {done} of {len(args.images)} images into {out}" + (f"; skipped {len(skipped)}" if skipped else ""))
     return 1 if skipped else 0
+
+
+# -- export ----------------------------------------------------------------------------------------
+
+
+def export_main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m torchparse export",
+        description="Write a pipeline checkpoint's weights and settings alone (no optimiser state): "
+        "the file torchparse.pretrained() ships.",
+    )
+    p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
+    p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
+    args = p.parse_args(argv)
+    model, saved = load_checkpoint(args.checkpoint)
+    if not isinstance(model, RegionModel):
+        raise SystemExit(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
+    parser = IterativeParser.from_checkpoint(saved)
+    payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}
+    save_checkpoint(args.out, payload)
+    print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1024:.0f} KiB)")
+    return 0

@@ -132,30 +132,49 @@ def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[T
     return feats, poses, known, sizes
 
 
+def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) -> list[int]:
+    """Indices of the examples whose labelled parts no pose of the model joins through their
+    unlabelled (latent) parts: log Z with the labelled parts clamped is ``-inf``."""
+    bad: list[int] = []
+    for index in batches(data, batch_size):
+        feats, poses, known, sizes = _batch_inputs(model, data, index)
+        latent = (~known.all(1)).nonzero().flatten().tolist()
+        if not latent:
+            continue
+        with torch.no_grad():
+            nll = model.nll(feats[latent], poses[latent], [sizes[b] for b in latent], known=known[latent])
+        bad.extend(index[latent[b]] for b in (~torch.isfinite(nll)).nonzero().flatten().tolist())
+    return bad
+
+
 def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64) -> None:
     """Raise :class:`~torchparse.model.UnsupportedPoseError` for the first training pose the model
     cannot hold. Unlabelled parts are latent; an image whose labelled parts no pose of the model
-    can join (log Z with them clamped is ``-inf``) is refused too."""
+    can join through them is refused too (see :func:`unreachable_poses`)."""
     for index in batches(data, batch_size):
-        feats, poses, known, sizes = _batch_inputs(model, data, index)
+        _, poses, known, _ = _batch_inputs(model, data, index)
         names = [data.names[i] for i in index]
         if not bool(known.any(1).all()):
             raise ValueError(f"image {names[int((~known.any(1)).nonzero()[0])]}: no part is labelled")
         model.check_supported(poses, names, known)
-        latent = ~known.all(1)
-        if bool(latent.any()):
-            with torch.no_grad():
-                nll = model.nll(
-                    feats[latent],
-                    poses[latent],
-                    [s for s, m in zip(sizes, latent, strict=True) if m],
-                    known=known[latent],
-                )
-            if not bool(torch.isfinite(nll).all()):
-                who = [n for n, m in zip(names, latent, strict=True) if m][int((~torch.isfinite(nll)).nonzero()[0])]
-                raise UnsupportedPoseError(
-                    f"image {who}: no pose of the model joins its labelled parts through the unlabelled ones"
-                )
+    unreachable = unreachable_poses(model, data)
+    if unreachable:
+        raise UnsupportedPoseError(
+            f"images {[data.names[i] for i in unreachable]}: no pose of the model joins their labelled parts "
+            "through the unlabelled ones; leave them out (see unreachable_poses) or widen the bins"
+        )
+
+
+def subset(data: Prepared, keep: Sequence[int]) -> Prepared:
+    """The examples ``keep`` of ``data``, in that order."""
+    keep = [int(i) for i in keep]
+    return Prepared(
+        [data.features[i] for i in keep],
+        data.joints[keep],
+        data.labelled[keep],
+        [data.names[i] for i in keep],
+        None if data.images is None else [data.images[i] for i in keep],
+    )
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:

@@ -289,8 +289,9 @@ def fit_geometry(
     widths = [int(2 * max(0, round(tree.parts[i].width_ratio * mean_length[i] / 2)) + 1) for i in range(k)]
     offsets: list[tuple[float, float]] = []
     bins: list[tuple[int, int]] = []
-    t_index = np.round(angles / (2 * math.pi / num_orientations)).astype(int) % num_orientations
-    grid = np.floor(anchors / stride + 0.5).astype(int)  # (N, K, 2) as (x, y) cells
+    # unlabelled parts (nan) are never read below; zeros keep the casts quiet
+    t_index = np.round(np.nan_to_num(angles) / (2 * math.pi / num_orientations)).astype(int) % num_orientations
+    grid = np.floor(np.nan_to_num(anchors) / stride + 0.5).astype(int)  # (N, K, 2) as (x, y) cells
     for i, j in enumerate(tree.parents):
         if j < 0:
             offsets.append((0.0, 0.0))

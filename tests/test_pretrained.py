@@ -1,0 +1,62 @@
+"""The shipped PARSE pipeline and the ``parse`` command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import torchparse as tp
+from torchparse.cli import parse_main
+from torchparse.data import SyntheticFigures
+
+PARSE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "PARSE"
+
+
+def _image() -> np.ndarray:
+    if (PARSE / "im0101.jpg").exists():
+        return cv2.imread(str(PARSE / "im0101.jpg"))[:, :, ::-1].copy()
+    return SyntheticFigures(1, seed=0, image_size=(150, 120))[0].image  # still a valid RGB image
+
+
+@pytest.fixture(scope="module")
+def parser():
+    return tp.pretrained("parse")
+
+
+def test_the_pretrained_model_loads_and_parses_an_image(parser):
+    assert isinstance(parser, tp.IterativeParser) and parser.iterations >= 1
+    assert parser.edge_model.tree.keypoints == tp.PartTree.human10().keypoints
+    image = _image()
+    results = parser([image], num_samples=3, generator=torch.Generator().manual_seed(0))
+    assert len(results) == parser.iterations + 1
+    for r in results:
+        torch.testing.assert_close(r.marginals.sum((2, 3, 4)), torch.ones(1, 10), rtol=1e-4, atol=1e-4)
+        assert bool(torch.isfinite(r.log_partition).all())
+        assert r.parse_maps.shape == (1, 10, *image.shape[:2])
+        inside = (r.map_joints[0] >= -1e-6) & (r.map_joints[0] <= np.array(image.shape[1::-1]) + 1e-6)
+        assert inside[:, 1].all()  # every part anchor lies in the image, so joints are near it
+    with pytest.raises(ValueError, match="no pretrained model"):
+        tp.pretrained("nonsense")
+
+
+def test_the_parse_command_writes_a_picture_and_json_per_image(tmp_path):
+    image = _image()
+    first = tmp_path / "first.png"
+    cv2.imwrite(str(first), image[:, :, ::-1])
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not an image")
+    out = tmp_path / "out"
+    assert parse_main([str(first), str(out / "missing.jpg"), str(broken), "--out", str(out), "--samples", "2"]) == 1
+    picture = cv2.imread(str(out / "first_parse.png"))
+    assert picture is not None and picture.shape[1] > 3 * image.shape[1]
+    record = json.loads((out / "first.json").read_text())
+    assert record["image"] == "first.png" and len(record["joints"]) == 14 and len(record["parts"]) == 10
+    assert len(record["log_partition"]) == record["iterations"] + 1
+    assert not (out / "missing.json").exists() and not (out / "broken.json").exists()
+    assert parse_main([str(first), "--out", str(out), "--iterations", "0", "--samples", "0"]) == 0
+    assert json.loads((out / "first.json").read_text())["iterations"] == 0
