@@ -216,3 +216,26 @@ def test_a_non_finite_loss_stops_training_and_names_the_step(tree, synthetic, tm
             resume=torch.load(path, weights_only=True),
         )
     assert path.read_bytes() == kept
+
+
+def test_training_marginalises_unlabelled_parts(tree, synthetic):
+    from torchparse.learn import Prepared, subset, unreachable_poses
+
+    train_set, test_set = synthetic
+    labelled = train_set.labelled.copy()
+    labelled[::3, 6] = False  # right wrist: the right lower arm is latent in every third image
+    labelled[1::4, 13] = False  # head top: the head
+    partial = Prepared(train_set.features, train_set.joints, labelled, train_set.names)
+    geometry = fit_geometry(tree, partial.joints, partial.labelled, 6, 4)
+    model = PoseModel(tree, geometry, 6, 4)
+    assert unreachable_poses(model, partial) == []
+    history = train(model, partial, TrainConfig(epochs=1, batch_size=16))
+    assert np.isfinite(history).all()
+    scored = evaluate(model, Prepared(test_set.features, test_set.joints, labelled[: len(test_set)], test_set.names))
+    complete = evaluate(model, test_set)
+    assert np.isfinite(scored["log_prob"]).all()
+    latent = ~labelled[: len(test_set)].all(1)
+    # leaving parts out can only make the labelled rest more probable
+    assert (scored["log_prob"][latent] >= complete["log_prob"][latent] - 1e-4).all()
+    assert np.allclose(scored["log_prob"][~latent], complete["log_prob"][~latent], atol=1e-4)
+    assert len(subset(partial, [2, 0])) == 2 and subset(partial, [2, 0]).names == [partial.names[2], partial.names[0]]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import CocoKeypoints, LSPDataset, MirroredDataset, ParseDataset, SyntheticFigures
+from .data import CocoKeypoints, FirstImages, LSPDataset, MirroredDataset, ParseDataset, Resized, SyntheticFigures
 from .data.base import JointDataset
 from .data.parse import read_rgb
 from .features import EdgeFeatures
@@ -58,7 +58,7 @@ class RunConfig:
 
     dataset: str = "synthetic"
     root: str | None = None
-    out: str = "runs/edge"
+    out: str = "runs/synthetic"
     epochs: int = 9
     batch_size: int = 8
     lr: float = 0.02
@@ -69,6 +69,8 @@ class RunConfig:
     stride: int = 2
     bin_size: int = 1
     margin_bins: int = 1
+    bin_coverage: float = 1.0
+    longest_side: int | None = None
     features: str = "edges"
     edge_blur: float = 1.0
     region_epochs: int = 6
@@ -85,6 +87,8 @@ class RunConfig:
     train_json: str = "train.json"
     test_json: str = "test.json"
     part_tree: str | None = None
+    extra: tuple[str, ...] = ()
+    extra_images: int | None = None
 
 
 # -- data ------------------------------------------------------------------------------------------
@@ -132,9 +136,18 @@ def featurizer(config: RunConfig) -> EdgeFeatures:
 
 
 def load_split(
-    config: RunConfig, split: str, root: str | None = None, mirror: bool = False, features: EdgeFeatures | None = None
+    config: RunConfig,
+    split: str,
+    root: str | None = None,
+    mirror: bool = False,
+    features: EdgeFeatures | None = None,
+    limit: int | None = None,
 ) -> Prepared:
     data = dataset_split(config, split, root)
+    if config.longest_side:
+        data = Resized(data, config.longest_side)
+    if limit is not None:
+        data = FirstImages(data, limit)
     if mirror:
         data = MirroredDataset(data)
     examples = list(_progress(data, len(data), f"features ({split})"))
@@ -159,7 +172,7 @@ def reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
     bad = set(unreachable_poses(model, data))
     if bad:
         logger.warning(
-            "%d training images are left out: no pose joins their labelled parts through the unlabelled ones (%s)",
+            "%d training images are left out: their labelled poses lie outside the model's support (%s)",
             len(bad),
             ", ".join(data.names[i] for i in sorted(bad)),
         )
@@ -261,6 +274,8 @@ def _train_parser() -> argparse.ArgumentParser:
         metavar="DATASET=ROOT",
         help="more training data, e.g. lsp=../shared/data/lsp-train (repeatable; test stays the main data set)",
     )
+    p.add_argument("--longest-side", type=int, help="scale every image to this longer side (pixels)")
+    p.add_argument("--extra-images", type=int, help="use only the first N images of each --extra data set")
     p.add_argument("--out", default=defaults.out, help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt")
     p.add_argument("--resume", action="store_true", help="continue from OUT/edge.pt and OUT/model.pt")
     for name in (
@@ -279,7 +294,7 @@ def _train_parser() -> argparse.ArgumentParser:
         "colour_bins",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
-    for name in ("lr", "weight_decay", "edge_blur", "colour_prior"):
+    for name in ("lr", "weight_decay", "edge_blur", "colour_prior", "bin_coverage"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
     p.add_argument(
         "--labels",
@@ -311,17 +326,19 @@ def _config_from(saved: dict, **overrides) -> RunConfig:
     names = {f.name for f in fields(RunConfig)}
     config = RunConfig(**{k: v for k, v in {**saved, **overrides}.items() if k in names})
     config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
+    config.extra = tuple(config.extra)
     return config
 
 
-def _training_data(config: RunConfig, extra: Sequence[str], features: EdgeFeatures) -> Prepared:
+def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
     mirror = config.mirror and config.dataset != "synthetic"
     parts = [load_split(config, "train", mirror=mirror, features=features)]
-    for item in extra:
+    for item in config.extra:
         name, _, root = item.partition("=")
         if name not in DATASETS or not root:
             raise SystemExit(f"--extra must be DATASET=ROOT with DATASET in {DATASETS}, got {item!r}")
-        parts.append(load_split(_config_from(_plain(config), dataset=name), "train", root, mirror, features))
+        extra_config = _config_from(_plain(config), dataset=name)
+        parts.append(load_split(extra_config, "train", root, mirror, features, config.extra_images))
     data = parts[0] if len(parts) == 1 else concat_prepared(parts)
     data = labelled_poses(data, part_tree_for(config))
     logger.info("%d training images%s", len(data), " (with mirrors)" if mirror else "")
@@ -346,7 +363,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         if pipeline_path.exists():
             region_model, region_resume = load_checkpoint(pipeline_path, args.device)
     features = featurizer(config)
-    train_data = _training_data(config, args.extra, features)
+    train_data = _training_data(config, features)
     if edge_resume is None:
         tree = part_tree_for(config)
         geometry = fit_geometry(
@@ -357,6 +374,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             config.stride,
             config.bin_size,
             config.margin_bins,
+            config.bin_coverage,
         )
         edge_model = PoseModel(tree, geometry, config.orientations, config.stride, features.channels)
     edge_model.to(args.device)
@@ -411,6 +429,7 @@ def _plain(config: RunConfig) -> dict:
     data = asdict(config)
     data["image_size"] = list(config.image_size)
     data["figure_size"] = list(config.figure_size)
+    data["extra"] = list(config.extra)
     return data
 
 

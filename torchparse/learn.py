@@ -133,11 +133,22 @@ def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[T
 
 
 def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) -> list[int]:
-    """Indices of the examples whose labelled parts no pose of the model joins through their
-    unlabelled (latent) parts: log Z with the labelled parts clamped is ``-inf``."""
+    """Indices of the examples whose labelled pose the model cannot hold: a pair of labelled parts
+    outside the pairwise bins, or labelled parts that no pose joins through the unlabelled
+    (latent) ones (log Z with the labelled parts clamped is ``-inf``)."""
     bad: list[int] = []
     for index in batches(data, batch_size):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
+        outside = torch.zeros(len(index), dtype=torch.bool, device=poses.device)
+        for i, part in enumerate(model.crf.parts):
+            j = model.crf.skeleton.parents[i]
+            if j >= 0:
+                outside |= torch.isinf(part.pairwise(poses[:, i], poses[:, j])) & known[:, i] & known[:, j]
+        bad.extend(index[b] for b in outside.nonzero().flatten().tolist())
+        keep = ~outside
+        feats, poses, known = feats[keep], poses[keep], known[keep]
+        index = [i for i, k in zip(index, keep.tolist(), strict=True) if k]
+        sizes = [data.sizes[i] for i in index]
         latent = (~known.all(1)).nonzero().flatten().tolist()
         if not latent:
             continue

@@ -271,6 +271,7 @@ def fit_geometry(
     stride: int,
     bin_size: int = 1,
     margin_bins: int = 1,
+    coverage: float = 1.0,
 ) -> PartGeometry:
     """Measure part lengths, widths, mean offsets and bin extents on training keypoints.
 
@@ -279,7 +280,12 @@ def fit_geometry(
 
     Args:
         joints: ``(N, J, 2)`` training keypoints; labelled: ``(N, J)`` bool or ``None``.
+        coverage: the fraction of training deviations (per axis, central) the bins must hold;
+            below 1, outlying poses (often label noise) fall outside the support and long-tailed
+            data gets far fewer bins (cheaper inference). Training leaves such poses out.
     """
+    if not 0 < coverage <= 1:
+        raise ValueError(f"coverage must be in (0, 1], got {coverage}")
     anchors, angles, lengths, known = part_poses(tree, joints, labelled)
     k = len(tree)
     if not known.any(0).all():
@@ -308,13 +314,21 @@ def fit_geometry(
         expected = rotated_offsets(torch.tensor(mu), num_orientations, stride).numpy()[t_index[both, j]]  # (oy, ox)
         dev_y = grid[both, i, 1] - grid[both, j, 1] - expected[:, 0]
         dev_x = grid[both, i, 0] - grid[both, j, 0] - expected[:, 1]
-        bins.append((_bins_covering(dev_y, bin_size, margin_bins), _bins_covering(dev_x, bin_size, margin_bins)))
+        bins.append(
+            (
+                _bins_covering(dev_y, bin_size, margin_bins, coverage),
+                _bins_covering(dev_x, bin_size, margin_bins, coverage),
+            )
+        )
     return PartGeometry(mean_length, widths, offsets, bins, bin_size)
 
 
-def _bins_covering(deviations: np.ndarray, bin_size: int, margin: int) -> int:
-    """Odd number of ``bin_size`` bins centred on 0 whose range holds every deviation."""
-    low, high = int(deviations.min()), int(deviations.max())
+def _bins_covering(deviations: np.ndarray, bin_size: int, margin: int, coverage: float = 1.0) -> int:
+    """Odd number of ``bin_size`` bins centred on 0 whose range holds the central ``coverage``
+    fraction of the deviations (all of them for 1)."""
+    tail = (1.0 - coverage) / 2
+    low = math.floor(np.quantile(deviations, tail)) if tail else int(deviations.min())
+    high = math.ceil(np.quantile(deviations, 1 - tail)) if tail else int(deviations.max())
     half = max(
         math.ceil((high - (bin_size - 1 - bin_size // 2)) / bin_size),
         math.ceil((-low - bin_size // 2) / bin_size),

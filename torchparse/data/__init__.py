@@ -6,19 +6,22 @@ from .lsp import LSPDataset
 from .matfile import load_mat
 from .parse import ParseDataset
 from .synthetic import SyntheticFigures
-from .transforms import MirroredDataset, mirror_example, mirror_map_from_names
+from .transforms import FirstImages, MirroredDataset, Resized, mirror_example, mirror_map_from_names, resize_example
 
 __all__ = [
     "PARSE_JOINTS",
     "PARSE_MIRROR",
     "CocoKeypoints",
     "Example",
+    "FirstImages",
     "JointDataset",
     "LSPDataset",
     "MirroredDataset",
     "ParseDataset",
+    "Resized",
     "SyntheticFigures",
     "load_mat",
     "mirror_example",
     "mirror_map_from_names",
+    "resize_example",
 ]

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from .base import Example, JointDataset
@@ -121,3 +123,53 @@ class MirroredDataset(JointDataset):
         n = len(self.dataset)
         i = check_index(index, 2 * n)
         return self.dataset[i] if i < n else mirror_example(self.dataset[i - n], self.mirror_map)
+
+
+class FirstImages(JointDataset):
+    """The first ``count`` examples of a data set (all of them if it has fewer)."""
+
+    def __init__(self, dataset: JointDataset, count: int) -> None:
+        if count < 0:
+            raise ValueError(f"count must be non-negative, got {count}")
+        self.dataset = dataset
+        self.count = min(int(count), len(dataset))
+        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
+        self.mirror_map = tuple(getattr(dataset, "mirror_map", ()))
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, index: int) -> Example:
+        return self.dataset[check_index(index, self.count)]
+
+
+def resize_example(example: Example, longest_side: int) -> Example:
+    """The example with its image scaled (area interpolation down, linear up) so that its longer
+    side is ``longest_side`` pixels, and its joints scaled with it (pixel centres kept)."""
+    height, width = example.image.shape[:2]
+    scale = longest_side / max(height, width)
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    image = cv2.resize(example.image, size, interpolation=interpolation)
+    factor = np.array([size[0] / width, size[1] / height])
+    joints = (example.joints + 0.5) * factor - 0.5
+    return replace(example, image=image, joints=joints, meta={**example.meta, "scale": factor.tolist()})
+
+
+class Resized(JointDataset):
+    """Every image scaled to the same longer side (a scale normalisation that needs no labels:
+    for data sets with one object filling each image, it evens out the object's size)."""
+
+    def __init__(self, dataset: JointDataset, longest_side: int) -> None:
+        if longest_side < 8:
+            raise ValueError(f"longest_side must be at least 8 pixels, got {longest_side}")
+        self.dataset = dataset
+        self.longest_side = int(longest_side)
+        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
+        self.mirror_map = tuple(getattr(dataset, "mirror_map", ()))
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Example:
+        return resize_example(self.dataset[index], self.longest_side)
