@@ -393,3 +393,18 @@ def test_parse_missing_image(tmp_path):
     (tmp_path / "labels.mat").write_bytes((PARSE_DIR / "labels.mat").read_bytes())
     with pytest.raises(FileNotFoundError, match=r"im0001\.jpg"):
         ParseDataset(tmp_path)
+
+
+def test_resized_and_first_images_scale_joints_with_the_image():
+    from torchparse.data import FirstImages, Resized, SyntheticFigures
+
+    data = SyntheticFigures(3, seed=0, image_size=(60, 40))
+    small = Resized(data, 30)
+    example, original = small[1], data[1]
+    assert example.image.shape == (30, 20, 3)
+    np.testing.assert_allclose(example.joints, (original.joints + 0.5) * 0.5 - 0.5)
+    assert len(FirstImages(data, 2)) == 2 and len(FirstImages(data, 10)) == 3
+    with pytest.raises(IndexError):
+        FirstImages(data, 2)[2]
+    with pytest.raises(ValueError, match="longest_side"):
+        Resized(data, 2)

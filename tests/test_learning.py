@@ -13,6 +13,7 @@ from torchparse.cli import eval_main, train_main
 from torchparse.data import SyntheticFigures
 from torchparse.features import edge_map
 from torchparse.learn import TrainConfig, evaluate, load_checkpoint, prepare, train
+from torchparse.learn import _batch_inputs as _inputs
 from torchparse.metrics import strict_pcp
 from torchparse.model import PoseModel, UnsupportedPoseError
 from torchparse.pose import PartTree, decode_poses, encode_poses, fit_geometry
@@ -239,3 +240,21 @@ def test_training_marginalises_unlabelled_parts(tree, synthetic):
     assert (scored["log_prob"][latent] >= complete["log_prob"][latent] - 1e-4).all()
     assert np.allclose(scored["log_prob"][~latent], complete["log_prob"][~latent], atol=1e-4)
     assert len(subset(partial, [2, 0])) == 2 and subset(partial, [2, 0]).names == [partial.names[2], partial.names[0]]
+
+
+def test_bins_can_cover_a_central_fraction_of_the_deviations(tree, synthetic):
+    train_set, _ = synthetic
+    full = fit_geometry(tree, train_set.joints, None, 12, 2, margin_bins=0)
+    most = fit_geometry(tree, train_set.joints, None, 12, 2, margin_bins=0, coverage=0.8)
+    assert all(a <= b for m, f in zip(most.num_bins, full.num_bins, strict=True) for a, b in zip(m, f, strict=True))
+    assert most.num_bins != full.num_bins
+    with pytest.raises(ValueError, match="coverage"):
+        fit_geometry(tree, train_set.joints, None, 12, 2, coverage=0.0)
+    from torchparse.learn import unreachable_poses
+
+    model = PoseModel(tree, most, 12, 2)
+    outside = unreachable_poses(model, train_set)
+    assert 0 < len(outside) < len(train_set)  # the outlying poses, and only those
+    _, poses, _, _ = _inputs(model, train_set, outside)
+    with pytest.raises(UnsupportedPoseError):
+        model.check_supported(poses)
