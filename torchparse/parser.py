@@ -236,6 +236,13 @@ def _images_of(data: Prepared) -> list[np.ndarray]:
     return data.images
 
 
+def _batch(edge: PoseModel, data: Prepared, images: list[np.ndarray], index: list[int]):
+    """Padded edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of examples ``index``."""
+    feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
+    rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+    return feats, rgb, [data.sizes[i] for i in index]
+
+
 @torch.no_grad()
 def region_data(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> Prepared:
     """Training inputs of the region model: for each example, its edge features followed by the
@@ -245,9 +252,7 @@ def region_data(parser: IterativeParser, data: Prepared, batch_size: int = 8) ->
     features: list[Tensor] = []
     edge = parser.edge_model
     for index in batches(data, batch_size):
-        sizes = [data.sizes[i] for i in index]
-        feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
-        rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+        feats, rgb, sizes = _batch(edge, data, images, index)
         out = edge.posterior(feats, sizes)
         _, region_input = parser.region_features(feats, rgb, sizes, out.marginals, edge)
         features.extend(region_input[b, :, :h, :w].cpu() for b, (h, w) in enumerate(sizes))
@@ -266,9 +271,7 @@ def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8
     per_iteration: list[dict[str, list]] = [{"joints": [], "log_prob": []} for _ in range(parser.iterations + 1)]
     edge = parser.edge_model
     for index in batches(data, batch_size):
-        sizes = [data.sizes[i] for i in index]
-        feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
-        rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+        feats, rgb, sizes = _batch(edge, data, images, index)
         results = parser.parse_features(feats, rgb, sizes, joints=data.joints[index], labelled=data.labelled[index])
         for store, result in zip(per_iteration, results, strict=True):
             store["joints"].append(result.map_joints)

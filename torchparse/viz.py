@@ -129,12 +129,7 @@ def save_filter_image(crf: TreeCRF, path: str | Path, **kwargs: object) -> Path:
     """
     path = Path(path)
     image = filter_image(crf, **kwargs)  # type: ignore[arg-type]
-    try:
-        ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    except cv2.error as error:
-        raise OSError(f"could not write the filter image to {path}: {error}") from error
-    if not ok:
-        raise OSError(f"could not write the filter image to {path}")
+    save_rgb(image, path, "the filter image")
     logger.info("wrote the filter image (%d x %d) to %s", image.shape[1], image.shape[0], path)
     return path
 
@@ -208,13 +203,13 @@ def parse_figure(
     return out
 
 
-def save_rgb(image: np.ndarray, path: str | Path) -> Path:
-    """Write an RGB uint8 image with OpenCV; raises :class:`OSError` if it cannot."""
+def save_rgb(image: np.ndarray, path: str | Path, what: str = "the image") -> Path:
+    """Write an RGB uint8 image with OpenCV; raises :class:`OSError` naming ``what`` if it cannot."""
     path = Path(path)
     try:
         ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     except cv2.error as error:
-        raise OSError(f"could not write {path}: {error}") from error
+        raise OSError(f"could not write {what} to {path}: {error}") from error
     if not ok:
-        raise OSError(f"could not write {path}")
+        raise OSError(f"could not write {what} to {path}")
     return path
