@@ -220,7 +220,7 @@ class TreeCRF(nn.Module):
         (for stride 1 the real half spectrum ``(B, C, 1, P, Q//2 + 1)``)."""
         pad, step = self._fft_pad(), self.stride
         # multiples of the stride, so that the strided output can be read off a folded spectrum
-        size = tuple(step * _fast_length(-(-(n + 2 * pad) // step)) for n in features.shape[2:])
+        size = tuple(step * fast_length(-(-(n + 2 * pad) // step)) for n in features.shape[2:])
         padded = F.pad(features, (pad, pad, pad, pad))
         if step == 1:  # nothing to fold: the half spectrum of a real transform is enough
             return torch.fft.rfft2(padded, s=size)[:, :, None], size
@@ -379,11 +379,10 @@ class TreeCRF(nn.Module):
                 f"cannot sample images {impossible.nonzero().flatten().tolist()}: no pose is supported "
                 "(log Z = -inf); check the mean offsets, bins and any -inf unary"
             )
-        probs = torch.softmax(root.flatten(1), 1)
-        flat = torch.multinomial(probs, n, replacement=True, generator=generator).t().reshape(-1)  # (n*B,)
+        flat = _draw(root.flatten(1), n, generator).t().reshape(-1)  # (n*B,), sample-major
 
         def draw(scores: Tensor) -> Tensor:
-            return torch.multinomial(torch.softmax(scores, 1), 1, generator=generator).squeeze(1)
+            return _draw(scores, 1, generator).squeeze(1)
 
         states = self._descend(
             beliefs, _unravel(flat, root.shape[1:]), draw, batch=torch.arange(batch, device=root.device).repeat(n)
@@ -411,6 +410,20 @@ def _per_part(value, k: int, what: str) -> list:
     return list(value)
 
 
+def _draw(scores: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
+    """``n`` states per row of log-weights ``(N, S)``, drawn by inverting the cumulative sum: long ``(N, n)``.
+
+    (``torch.multinomial`` draws one exponential per state and row, far slower for wide rows.)
+    States of zero weight are never drawn: the first state whose cumulative weight exceeds ``u``
+    has positive weight.
+    """
+    weights = torch.exp(scores - scores.amax(1, keepdim=True)).to(torch.float64)
+    cdf = weights.cumsum(1)
+    u = torch.rand(scores.shape[0], n, generator=generator, dtype=torch.float64, device=scores.device)
+    index = torch.searchsorted(cdf, u * cdf[:, -1:], right=True)
+    return index.clamp_max(scores.shape[1] - 1)
+
+
 def _unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
     """Flat indices ``(N,)`` into a ``(T, H, W)`` grid -> long ``(N, 3)``."""
     _, height, width = shape
@@ -435,7 +448,7 @@ def _phase_ramp(size: tuple[int, int], shift_y: int, shift_x: int, like: Tensor)
     return ramp.to(like.dtype)
 
 
-def _fast_length(n: int) -> int:
+def fast_length(n: int) -> int:
     """Smallest length >= n whose only prime factors are 2, 3 and 5 (quick for the FFT)."""
     while True:
         m = n

@@ -184,6 +184,12 @@ class PoseModel(nn.Module):
         """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it)."""
         return self.crf.unaries(features, self._with_support(unary, sizes, features))
 
+    def unaries_with_support(self, phi: Tensor, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]) -> Tensor:
+        """Filter responses ``phi`` ``(B, K, T, H', W')`` of feature maps padded to ``shape`` = ``(H, W)``
+        with each image's support applied (``-inf`` at states outside its real size)."""
+        support = self.support(sizes, shape)
+        return phi if support is None else phi + support
+
     def nll(
         self,
         features: Tensor,
@@ -289,7 +295,15 @@ class RegionModel(PoseModel):
     def from_config(cls, config: dict) -> RegionModel:
         return cls(PoseModel.from_config(config["edge"]), ColourSettings(**config["colour"]))
 
-    def unaries(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
+    def unaries(
+        self,
+        features: Tensor,
+        sizes: Sequence[tuple[int, int]],
+        unary: Tensor | None = None,
+        edge_unaries: Tensor | None = None,
+    ) -> Tensor:
+        """Unary potentials ``(B, K, T, H', W')``; ``edge_unaries``: the frozen edge model's filter
+        responses to the same edge channels ``(B, K, T, H', W')``, when already computed."""
         expected = self.edge_channels + self.num_groups
         if features.dim() != 4 or features.shape[1] != expected:
             raise ValueError(
@@ -297,9 +311,10 @@ class RegionModel(PoseModel):
                 f"got {tuple(features.shape)}"
             )
         edges, labels = features.split([self.edge_channels, self.num_groups], 1)
-        with torch.no_grad():
-            edge_phi = self.edge_model.crf.unaries(edges)
-        extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_phi.dtype) * edge_phi
+        if edge_unaries is None:
+            with torch.no_grad():
+                edge_unaries = self.edge_model.crf.unaries(edges)
+        extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype) * edge_unaries
         return self.crf.unaries(labels, self._with_support(extra if unary is None else extra + unary, sizes, features))
 
 

@@ -106,13 +106,21 @@ class IterativeParser(nn.Module):
         return feats, pad_batch(rgb), [tuple(im.shape[-2:]) for im in rgb]
 
     def region_features(
-        self, edge_features: Tensor, rgb: Tensor, sizes: Sequence[tuple[int, int]], marginals: Tensor, model: PoseModel
+        self,
+        edge_features: Tensor,
+        rgb: Tensor,
+        sizes: Sequence[tuple[int, int]],
+        marginals: Tensor,
+        model: PoseModel,
+        maps: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Label images ``(B, G, H, W)`` from ``model``'s marginals, and the region model's input
-        ``(B, C_e + G, H, W)`` (edge features then label images)."""
+        ``(B, C_e + G, H, W)`` (edge features then label images). ``maps``: the parse maps of those
+        marginals ``(B, K, H, W)`` when already computed."""
         height, width = edge_features.shape[-2:]
         valid = _valid_mask(sizes, (height, width), edge_features.device)
-        maps = parse_maps(marginals, model.crf, (height, width))
+        if maps is None:
+            maps = parse_maps(marginals, model.crf, (height, width))
         codes = colour_codes(rgb.to(edge_features.device), self.region_model.colour.bins)
         colour = self.region_model.colour
         models = colour_models(codes, maps, self.region_model.groups, colour, valid)
@@ -162,21 +170,25 @@ class IterativeParser(nn.Module):
         iterations = self.iterations if iterations is None else iterations
         truth = None if joints is None else self.edge_model.encode(joints, labelled, sizes)
         model: PoseModel = self.edge_model
-        phi = model.unaries(edge_features, sizes)
+        # The frozen edge responses serve every iteration: the edge pass and each region pass.
+        edge_phi = model.crf.unaries(edge_features)
+        phi = model.unaries_with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
         results = []
         for iteration in range(iterations + 1):
             out = model.crf.forward_unaries(phi)
-            results.append(self._result(iteration, model, phi, out, labels, valid, num_samples, truth, generator))
+            maps = parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:]))
+            results.append(self._result(iteration, model, phi, out, maps, labels, valid, num_samples, truth, generator))
             if iteration == iterations:
                 break
-            labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model)
+            labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps)
             model = self.region_model
-            phi = model.unaries(region_input, sizes)
+            shared = edge_phi if self.region_model.edge_model is self.edge_model else None
+            phi = model.unaries(region_input, sizes, edge_unaries=shared)
         return results
 
-    def _result(self, iteration, model, phi, out: CRFOutput, labels, valid, num_samples, truth, generator):
+    def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, valid, num_samples, truth, generator):
         best = model.crf.map_unaries(phi)
         samples = None
         if num_samples:
@@ -190,7 +202,7 @@ class IterativeParser(nn.Module):
             out.marginals,
             best,
             model.decode(best),
-            parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:])) * valid[:, None],
+            maps * valid[:, None],
             labels,
             samples,
             log_prob,

@@ -15,6 +15,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -22,7 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .crf import TreeCRF
+from .crf import TreeCRF, fast_length
+from .rotation import FilterRotator
 from .skeleton import Skeleton
 
 __all__ = [
@@ -34,18 +36,26 @@ __all__ = [
     "parse_maps",
     "part_groups",
     "part_masks",
+    "rectangle_masks",
 ]
+
+
+def rectangle_masks(
+    size: tuple[int, int], num_orientations: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+) -> Tensor:
+    """A solid ``(h, w)`` rectangle rotated like a part's filter to every orientation: ``(T, Hc, Wc)``
+    with values in ``[0, 1]``, anchored as :class:`~torchparse.rotation.FilterRotator` says."""
+    rotator = FilterRotator(size, num_orientations).to(device)
+    ones = torch.ones(1, *rotator.size, dtype=dtype, device=device)
+    # the bilinear splat of a solid rectangle: 1 inside, fractional along the rotated border
+    return rotator(ones)[:, 0].clamp(0.0, 1.0)
 
 
 def part_masks(crf: TreeCRF) -> list[Tensor]:
     """Each part's rectangle (its filter's footprint) at every orientation: ``K`` tensors
     ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.parts[i].rotator.anchor``."""
-    masks = []
-    for part in crf.parts:
-        ones = torch.ones(1, *part.size, dtype=part.filter.dtype, device=part.filter.device)
-        # the bilinear splat of a solid rectangle: 1 inside, fractional along the rotated border
-        masks.append(part.rotator(ones)[:, 0].clamp(0.0, 1.0))
-    return masks
+    like = crf.parts[0].filter
+    return [rectangle_masks(part.size, crf.num_orientations, like.dtype, like.device) for part in crf.parts]
 
 
 def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> Tensor:
@@ -65,22 +75,44 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
             f"marginals must be (B, K={crf.num_parts}, T={crf.num_orientations}, H', W'), got {tuple(marginals.shape)}"
         )
     height, width = image_size
-    batch, _, num_t, grid_h, grid_w = marginals.shape
+    batch, parts, num_t, grid_h, grid_w = marginals.shape
     step = crf.stride
-    # the marginals on the pixel grid (zeros between states), then one FFT convolution per part
-    spread = marginals.new_zeros(batch, crf.num_parts, num_t, grid_h * step, grid_w * step)
-    spread[..., ::step, ::step] = marginals
-    masks = part_masks(crf)
-    size = (grid_h * step + max(m.shape[-2] for m in masks), grid_w * step + max(m.shape[-1] for m in masks))
+    # Polyphase: pixel (s*u + a, s*v + b) sees the marginals convolved with the mask's (a, b) phase
+    # mask[s*m + a, s*n + b], so every transform runs on the state grid, not the s^2 larger image.
+    reach = max(-(-max(p.rotator.canvas_size) // step) for p in crf.parts)
+    size = (fast_length(grid_h + reach), fast_length(grid_w + reach))
+    masks = _mask_spectra(
+        tuple(p.size for p in crf.parts), num_t, step, size, marginals.dtype, marginals.device
+    )  # (K, T, s*s, P, Q')
+    spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
+    phases = torch.einsum("bktpq,ktapq->bkapq", spectrum, masks)
+    painted = torch.fft.irfft2(phases, s=size).view(batch, parts, step, step, *size)
+    painted = painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
     maps = []
-    for i, mask in enumerate(masks):
-        ay, ax = crf.parts[i].rotator.anchor
-        spectrum = torch.fft.rfft2(spread[:, i], s=size) * torch.fft.rfft2(mask.to(marginals.dtype), s=size)
-        painted = torch.fft.irfft2(spectrum.sum(1), s=size)
+    for i, part in enumerate(crf.parts):
+        ay, ax = part.rotator.anchor
         # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
-        painted = F.pad(painted, (0, max(0, ax + width - size[1]), 0, max(0, ay + height - size[0])))
-        maps.append(painted[:, ay : ay + height, ax : ax + width])
+        own = F.pad(
+            painted[:, i], (0, max(0, ax + width - painted.shape[-1]), 0, max(0, ay + height - painted.shape[-2]))
+        )
+        maps.append(own[:, ay : ay + height, ax : ax + width])
     return torch.stack(maps, 1).clamp(0.0, 1.0)
+
+
+@functools.lru_cache(maxsize=8)
+def _mask_spectra(
+    parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
+) -> Tensor:
+    """Spectra of the polyphase components of every part's rectangles: ``(K, T, s*s, P, Q//2 + 1)``.
+
+    ``parts`` holds each part's ``(h, w)``; the rectangles depend on nothing learned, so
+    their spectra are kept for the next call with the same sizes."""
+    spectra = []
+    for part_size in parts:
+        mask = rectangle_masks(part_size, num_t, dtype, device)
+        phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
+        spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))
+    return torch.stack(spectra)
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:
