@@ -29,13 +29,19 @@ def _lse(w):
     return (w - m).exp().sum(-1).log() + m.squeeze(-1)
 
 
-@pytest.mark.parametrize("shape,dim", [((2, 3, 300, 4), 2), ((2, 3, 5, 290), 3), ((1, 2, 7, 9), 2), ((1, 2, 7, 9), 3)])
+SHAPES = [((2, 3, 300, 4), 2), ((2, 3, 5, 290), 3), ((1, 2, 7, 9), 2), ((1, 2, 7, 9), 3)]
+# lines just past one and two blocks of 32 outputs
+SHAPES += [((1, 3, 33, 2), 2), ((1, 3, 2, 65), 3)]
+
+
+@pytest.mark.parametrize("shape,dim", SHAPES)
 @pytest.mark.parametrize("scale", [1.0, 400.0])
-def test_correlate_matches_reference(shape, dim, scale):
-    g = torch.Generator().manual_seed(shape[dim])
+@pytest.mark.parametrize("length", [11, 45])
+def test_correlate_matches_reference(shape, dim, scale, length):
+    g = torch.Generator().manual_seed(shape[dim] + length)
     x = torch.randn(shape, generator=g, dtype=torch.float64) * scale
     x[torch.rand(shape, generator=g) < 0.2] = float("-inf")
-    kernel = torch.randn(11, generator=g, dtype=torch.float64)
+    kernel = torch.randn(length, generator=g, dtype=torch.float64)
     kernel[3] = float("-inf")
     starts = torch.tensor([-5, 0, 37][: shape[1]])
     got = LogSemiring.correlate(x, kernel, dim, starts)
@@ -44,6 +50,20 @@ def test_correlate_matches_reference(shape, dim, scale):
     torch.testing.assert_close(got[torch.isfinite(want)], want[torch.isfinite(want)], rtol=1e-12, atol=1e-9)
     got_max = MaxSemiring.correlate(x, kernel, dim, starts)
     assert torch.equal(got_max, _reference_correlate(x, kernel, dim, starts, lambda w: w.amax(-1)))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_correlate_float32_over_a_wide_range_matches_float64(dim):
+    """Windows spanning hundreds of nats underflow in float32 unless recomputed exactly."""
+    g = torch.Generator().manual_seed(dim)
+    x = torch.randn(2, 3, 70, 70, generator=g, dtype=torch.float64) * 300
+    kernel = torch.randn(15, generator=g, dtype=torch.float64)
+    starts = torch.tensor([-20, 3, 60])
+    want = _reference_correlate(x, kernel, dim, starts, _lse)
+    got = LogSemiring.correlate(x.float(), kernel.float(), dim, starts).double()
+    assert torch.equal(torch.isinf(got), torch.isinf(want))
+    finite = torch.isfinite(want)
+    torch.testing.assert_close(got[finite], want[finite], rtol=1e-5, atol=1e-3)
 
 
 @pytest.mark.parametrize("scale", [1.0, 2000.0])

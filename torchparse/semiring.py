@@ -20,9 +20,9 @@ from torch import Tensor
 
 __all__ = ["LogSemiring", "MaxSemiring", "Semiring", "safe_log", "safe_logsumexp"]
 
-# Lines longer than this are correlated in blocks, so that the cost stays linear in their length.
-_WHOLE_LINE = 128
-_MIN_BLOCK = 64
+# Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
+# each block is shifted by the maximum of its own window (few outputs need the exact fallback).
+_BLOCK = 32
 
 
 class _SafeLog(torch.autograd.Function):
@@ -111,11 +111,11 @@ class Semiring:
 class LogSemiring(Semiring):
     """Log-sum-exp semiring, exact in floating point whatever the range of the inputs.
 
-    Correlations run in the exponential domain, as banded matrix products (in blocks for long
-    lines, so the cost stays linear in their length), after subtracting the maximum of each line.
-    Outputs whose sum came out too small to be accurate (possible only where a line spans more
-    than about 60 nats in float32, 700 in float64) are recomputed exactly by a log-sum-exp over
-    their window, unless the window holds no finite value (then the output is exactly ``-inf``).
+    Correlations run in the exponential domain, as banded matrix products over blocks of 32
+    outputs, each block's window shifted by its own maximum (the circulant: each pixel's
+    orientations by theirs). Outputs whose sum came out too small to be accurate (possible only
+    where a window spans more than about 60 nats in float32, 700 in float64, or holds no finite
+    value) are recomputed exactly by a log-sum-exp over their window (``-inf`` for an empty one).
     """
 
     name = "log"
@@ -128,21 +128,26 @@ class LogSemiring(Semiring):
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
         dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
-        block = n if n <= _WHOLE_LINE else max(_MIN_BLOCK, length - 1)
+        block = min(n, _BLOCK)
         blocks = -(-n // block)
         window = block + length - 1
-        ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), (blocks - 1) * block + window)
-        shift = _finite_shift(ext, dim)
+        starts = _starts(start, x.shape[1], x.device)
+        ext = _aligned(x, dim, starts, (blocks - 1) * block + window)
+        # Each block of outputs is computed from its own window, shifted by that window's maximum.
+        pieces = ext.unfold(dim, window, block)  # blocks at ``dim``, each window along the last dim
+        peak = pieces.detach().amax(-1, keepdim=True)
+        supported = torch.isfinite(peak)
+        shift = torch.where(supported, peak, torch.zeros_like(peak))
         kmax = _finite_shift(kernel, 0)
         band = _band(torch.exp(kernel - kmax).to(x.dtype), block, window)  # (block, window)
-        total = _banded_product(torch.exp(ext - shift), band, dim, block, blocks).narrow(dim, 0, n)
-        out = safe_log(total) + shift + kmax
+        total = torch.exp(pieces - shift) @ band.t()  # (..., block) per block
+        out = _join_blocks(safe_log(total) + shift + kmax, dim).narrow(dim, 0, n)
         info = torch.finfo(x.dtype)
-        inaccurate = total.detach() < length * info.tiny / info.eps
+        inaccurate = (total.detach() < length * info.tiny / info.eps) & supported
+        # a window wholly off the grid sums to exactly 0: its -inf is already exact
+        inaccurate = _join_blocks(inaccurate, dim).narrow(dim, 0, n) & _on_grid(starts, n, length, dim)
         if bool(inaccurate.any()):
-            inaccurate &= _supported_windows(ext, dim, n, length)
-            if bool(inaccurate.any()):
-                out = _exact_correlate(out, inaccurate, ext, kernel, dim)
+            out = _exact_correlate(out, inaccurate, ext, kernel, dim)
         return out
 
     @staticmethod
@@ -182,24 +187,21 @@ def _band(kernel: Tensor, rows: int, cols: int) -> Tensor:
     return torch.where(inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros_like(kernel[:1]))
 
 
-def _banded_product(e: Tensor, band: Tensor, dim: int, block: int, blocks: int) -> Tensor:
-    """``out[.., p, ..] = sum_r band[p % block, r] e[.., (p // block) * block + r, ..]`` along ``dim``."""
-    if blocks == 1:
-        return band @ e if dim == 2 else e @ band.t()
-    window = band.shape[1]
-    pieces = e.unfold(dim, window, block)  # blocks at dim, each window as the last dim
-    product = pieces.reshape(-1, window) @ band.t()
-    b, t = e.shape[:2]
+def _on_grid(starts: Tensor, n: int, length: int, dim: int) -> Tensor:
+    """Whether output ``p``'s window ``p + starts[t] + (0 .. length - 1)`` meets the grid ``0 .. n - 1``,
+    shaped to broadcast over a ``(B, T, H, W)`` map along ``dim``."""
+    p = torch.arange(n, device=starts.device)[None, :] + starts[:, None]  # (T, n)
+    meets = (p + length - 1 >= 0) & (p < n)
+    return meets[None, :, :, None] if dim == 2 else meets[None, :, None, :]
+
+
+def _join_blocks(blocked: Tensor, dim: int) -> Tensor:
+    """Per-block outputs back into lines: ``(B, T, H, n_b, b)`` -> ``(B, T, H, n_b*b)`` for ``dim``
+    3, ``(B, T, n_b, W, b)`` -> ``(B, T, n_b*b, W)`` for ``dim`` 2."""
+    b, t = blocked.shape[:2]
     if dim == 3:
-        return product.view(b, t, e.shape[2], blocks * block)
-    return product.view(b, t, blocks, e.shape[3], block).transpose(3, 4).reshape(b, t, blocks * block, e.shape[3])
-
-
-def _supported_windows(ext: Tensor, dim: int, n: int, length: int) -> Tensor:
-    """Whether each output's window holds a finite value (integer window counts, exact)."""
-    finite = torch.isfinite(ext.narrow(dim, 0, n + length - 1)).to(torch.int32).cumsum(dim)
-    finite = F.pad(finite, [0, 0, 1, 0] if dim == 2 else [1, 0])
-    return (finite.narrow(dim, length, n) - finite.narrow(dim, 0, n)) > 0
+        return blocked.reshape(b, t, blocked.shape[2], -1)
+    return blocked.transpose(3, 4).reshape(b, t, -1, blocked.shape[3])
 
 
 def _logsumexp_rows(rows: Tensor) -> Tensor:

@@ -1,0 +1,354 @@
+"""Benchmarks: ``python -m torchparse.bench [--device cuda] [--json FILE]``.
+
+Prints one table (and writes the same figures as JSON) of the time and memory of every stage of
+parsing and training at the default settings (10-part human, ``T`` = 24, stride 2, PARSE-size
+images), how the cost grows with image area, orientations and parts (with the fitted exponent),
+and the machine's own matmul and convolution speed as a yardstick. Every time is the median of
+``--repeat`` runs after a warm-up. A script: it configures logging and prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from .crf import TreeCRF
+from .data import MirroredDataset, ParseDataset, SyntheticFigures
+from .features import EdgeFeatures
+from .learn import Prepared, TrainConfig, pad_batch, prepare, train
+from .model import PoseModel, RegionModel
+from .parser import IterativeParser
+from .pretrained import pretrained_checkpoint
+from .skeleton import Skeleton
+
+DEFAULT_PARSE = "../shared/data/PARSE"
+
+
+# -- timing ----------------------------------------------------------------------------------------
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn: Callable[[], object], device: torch.device, repeat: int = 5, warmup: int = 1) -> dict:
+    """Median and spread of ``repeat`` timed calls of ``fn`` after ``warmup`` untimed ones (seconds)."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": repeat}
+
+
+def fitted_exponent(sizes: list[float], seconds: list[float]) -> float:
+    """Slope of log(time) against log(size): 1 for linear growth."""
+    slope, _ = np.polyfit(np.log(sizes), np.log(seconds), 1)
+    return float(slope)
+
+
+# -- the models and images benchmarked -------------------------------------------------------------
+
+
+def human_parser(num_orientations: int = 24, device: str | torch.device = "cpu") -> IterativeParser:
+    """The shipped PARSE pipeline at ``num_orientations``: its filters and spatial weights as they
+    are, the angular weights resampled to the new number of orientations."""
+    checkpoint = pretrained_checkpoint("parse")
+    config = json.loads(json.dumps(checkpoint["model_config"]))
+    trained_t = config["edge"]["num_orientations"]
+    config["edge"]["num_orientations"] = num_orientations
+    region = RegionModel.from_config(config)
+    state = {}
+    for name, value in checkpoint["state_dict"].items():
+        if name.endswith("alpha_theta"):
+            # circular linear interpolation of the angular histogram onto the new orientations
+            where = torch.arange(num_orientations, dtype=torch.float64) * trained_t / num_orientations
+            low = where.floor().long()
+            frac = (where - low).to(value.dtype)
+            value = value[low % trained_t] * (1 - frac) + value[(low + 1) % trained_t] * frac
+        state[name] = value
+    region.load_state_dict(state)
+    parser = IterativeParser(region.edge_model, region, 2, EdgeFeatures(**checkpoint["parser"]["features"]))
+    return parser.requires_grad_(False).to(device).eval()
+
+
+def bench_images(root: str | None, count: int) -> tuple[list[np.ndarray], str]:
+    """``count`` PARSE test images (synthetic figures of PARSE's size when the folder is absent)."""
+    if root and Path(root).is_dir():
+        data = ParseDataset(root, "test")
+        return [data[i].image for i in range(count)], f"PARSE test images (from {root})"
+    data = SyntheticFigures(count, image_size=(186, 181), seed=0)
+    return [data[i].image for i in range(count)], "synthetic figures, 186 x 181 (PARSE folder not found)"
+
+
+def _resized(image: np.ndarray, side: int) -> np.ndarray:
+    return cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA)
+
+
+def random_tree_crf(num_parts: int, num_orientations: int, device: torch.device, seed: int = 0) -> TreeCRF:
+    """A random tree of human-sized parts (each part's parent drawn among the earlier ones)."""
+    rng = np.random.default_rng(seed)
+    parents = [-1] + [int(rng.integers(0, i)) for i in range(1, num_parts)]
+    sizes = [(int(rng.integers(16, 30)), int(rng.integers(6, 14))) for _ in range(num_parts)]
+    skeleton = Skeleton([f"p{i}" for i in range(num_parts)], parents, sizes)
+    crf = TreeCRF(skeleton, 1, num_orientations, stride=2, num_bins=7, bin_size=2)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for part in crf.parts:
+            part.filter.copy_(torch.randn(part.filter.shape, generator=gen) * 0.3)
+            part.set_mean_offset([float(v) for v in rng.uniform(-12, 12, 2)])
+            for name in ("alpha_y", "alpha_x", "alpha_theta"):
+                if hasattr(part, name):
+                    getattr(part, name).copy_(torch.randn(getattr(part, name).shape, generator=gen))
+    return crf.to(device)
+
+
+# -- the measurements ------------------------------------------------------------------------------
+
+
+class Bench:
+    """Runs the measurements, collecting rows ``(section, what, batch, median seconds, note)``."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.device = torch.device(args.device)
+        self.rows: list[dict] = []
+        self.extra: dict = {}
+
+    def add(self, section: str, what: str, batch: int, stats: dict | None, note: str = "", **more) -> None:
+        row = {"section": section, "what": what, "batch": batch, **(stats or {}), "note": note, **more}
+        self.rows.append(row)
+        seconds = row.get("median_s")
+        shown = "" if seconds is None else f"{seconds * 1e3:10.1f} ms  {seconds / max(batch, 1) * 1e3:9.1f} ms"
+        print(f"{section:<10} {what:<44} {batch:>5}  {shown:<24} {note}", flush=True)
+
+    def time(self, fn: Callable[[], object], repeat: int | None = None) -> dict:
+        return timed(fn, self.device, repeat or self.args.repeat)
+
+    def yardstick(self) -> None:
+        n = 2048
+        a = torch.randn(n, n, device=self.device)
+        stats = self.time(lambda: a @ a)
+        gflops = 2 * n**3 / stats["median_s"] / 1e9
+        self.extra["matmul_gflops"] = gflops
+        self.add("machine", f"float32 matmul {n} x {n}", 1, stats, f"{gflops:.1f} GFLOP/s")
+        x = torch.randn(8, 64, 128, 128, device=self.device)
+        w = torch.randn(64, 64, 3, 3, device=self.device)
+        stats = self.time(lambda: torch.nn.functional.conv2d(x, w, padding=1))
+        gflops = 2 * 8 * 64 * 64 * 9 * 128 * 128 / stats["median_s"] / 1e9
+        self.extra["conv_gflops"] = gflops
+        self.add("machine", "float32 conv2d 8x64x128x128, 64 3x3", 1, stats, f"{gflops:.1f} GFLOP/s")
+
+    def per_image(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
+        for batch in self.args.batches:
+            self._per_batch(parser, (images * (-(-batch // len(images))))[:batch], batch == self.args.batches[0])
+
+    @torch.inference_mode()
+    def _per_batch(self, parser: IterativeParser, chunk: list[np.ndarray], count_flops: bool) -> None:
+        edge, crf, batch = parser.edge_model, parser.edge_model.crf, len(chunk)
+        self.add("parse", "edge features (Canny, OpenCV)", batch, self.time(lambda: parser.prepare(chunk)))
+        feats, rgb, sizes = parser.prepare(chunk)
+        feats, rgb = feats.to(self.device), rgb.to(self.device)
+        self.add("parse", "unary filter responses (10 parts)", batch, self.time(lambda: edge.unaries(feats, sizes)))
+        phi = edge.unaries(feats, sizes)
+        self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.forward_unaries(phi)))
+        self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
+        self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
+        full = self.time(lambda: parser.parse_features(feats, rgb, sizes))
+        self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features")
+        whole = self.time(lambda: parser(chunk))
+        self.add("parse", "full iterative parse from RGB", batch, whole, f"{batch / whole['median_s']:.1f} images/s")
+        if not count_flops:
+            return
+        with FlopCounterMode(display=False) as counter:
+            parser.parse_features(feats, rgb, sizes)
+        flops = counter.get_total_flops() / batch
+        rate = flops / (full["median_s"] / batch) / 1e9
+        self.extra["parse_counted_gflop_per_image"] = flops / 1e9
+        peak = self.extra.get("matmul_gflops")
+        share = f", {100 * rate / peak:.1f} % of matmul peak" if peak else ""
+        note = f"{flops / 1e9:.2f} GFLOP, {rate:.1f} GFLOP/s{share}"
+        self.add("parse", "counted FLOPs per image (matmul/conv only)", batch, None, note)
+
+    def training(self, parser: IterativeParser, data: Prepared) -> None:
+        edge = parser.edge_model
+        model = PoseModel.from_config(edge.config()).to(self.device)
+        model.load_state_dict(edge.state_dict())
+        index = list(range(min(8, len(data))))
+        feats = pad_batch([data.features[i] for i in index]).to(self.device)
+        sizes = [data.sizes[i] for i in index]
+        poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
+
+        def step() -> None:
+            model.zero_grad(set_to_none=True)
+            model.nll(feats, poses, sizes, known=known).mean().backward()
+
+        self.add("train", "forward + backward, edge model", len(index), self.time(step))
+        if self.args.epoch:
+            model.to(self.device)
+            start = time.perf_counter()
+            train(model, data, TrainConfig(epochs=1, batch_size=8))
+            _sync(self.device)
+            seconds = time.perf_counter() - start
+            stats = {"median_s": seconds, "min_s": seconds, "max_s": seconds, "runs": 1}
+            self.add("train", f"one epoch, {len(data)} images (Adam, batch 8)", len(data), stats, "one run")
+
+    def scaling(self, images: list[np.ndarray]) -> None:
+        side_parser = human_parser(self.args.orientations, self.device)
+        sides = [100, 200, 300, 400]
+        seconds = []
+        for side in sides:
+            image = [_resized(images[0], side)]
+            stats = self.time(lambda image=image: side_parser(image), self.args.scale_repeat)
+            seconds.append(stats["median_s"])
+            self.add("area", f"full parse, {side} x {side}", 1, stats)
+        self.extra["area_exponent"] = fitted_exponent([s * s for s in sides], seconds)
+        self.add("area", "fitted exponent of time vs area", 1, None, f"{self.extra['area_exponent']:.2f}")
+        counts, seconds = [12, 24, 48], []
+        for t in counts:
+            t_parser = human_parser(t, self.device)
+            stats = self.time(lambda t_parser=t_parser: t_parser(images[:1]), self.args.scale_repeat)
+            seconds.append(stats["median_s"])
+            self.add("orient", f"full parse, T = {t}", 1, stats)
+        self.extra["orientation_exponent"] = fitted_exponent(counts, seconds)
+        self.add("orient", "fitted exponent of time vs T", 1, None, f"{self.extra['orientation_exponent']:.2f}")
+        counts, seconds = [5, 10, 15, 20], []
+        feats = torch.rand(1, 1, 186, 181, device=self.device)
+        for k in counts:
+            crf = random_tree_crf(k, self.args.orientations, self.device)
+            with torch.inference_mode():
+                stats = self.time(lambda crf=crf: crf(feats), self.args.scale_repeat)
+            seconds.append(stats["median_s"])
+            self.add("parts", f"unaries + sum-product, {k} parts", 1, stats)
+        self.extra["parts_exponent"] = fitted_exponent(counts, seconds)
+        self.add("parts", "fitted exponent of time vs parts", 1, None, f"{self.extra['parts_exponent']:.2f}")
+
+    def memory(self) -> None:
+        for what in ("idle", "inference", "train"):
+            command = [sys.executable, "-m", "torchparse.bench", "--memory-probe", what, "--device", self.args.device]
+            command += ["--orientations", str(self.args.orientations), "--parse-root", str(self.args.parse_root)]
+            result = subprocess.run(command, capture_output=True, text=True, check=False)
+            if result.returncode != 0:
+                self.add("memory", what, 1, None, f"probe failed: {result.stderr.strip()[-200:]}")
+                continue
+            probe = json.loads(result.stdout.strip().splitlines()[-1])
+            self.extra[f"memory_{what}"] = probe
+            note = f"peak RSS {probe['rss_mib']:.0f} MiB"
+            if probe.get("cuda_mib") is not None:
+                note += f", CUDA max allocated {probe['cuda_mib']:.0f} MiB"
+            label = {"idle": "process after loading", "inference": "inference, batch 1", "train": "training batch of 8"}
+            self.add("memory", label[what], 1 if what != "train" else 8, None, note)
+
+
+def memory_probe(what: str, args: argparse.Namespace) -> dict:
+    """Peak memory of one parse (batch 1) or one training step (batch 8) in this fresh process."""
+    device = torch.device(args.device)
+    parser = human_parser(args.orientations, device)
+    images, _ = bench_images(args.parse_root, 8)
+    if what == "inference":
+        parser(images[:1])
+    elif what == "train":
+        data = prepare(_examples(args.parse_root, 8), parser.features)
+        model = parser.edge_model.requires_grad_(True)
+        feats = pad_batch(data.features).to(device)
+        poses, known = model.encode(data.joints, data.labelled, data.sizes)
+        model.nll(feats, poses, data.sizes, known=known).mean().backward()
+    _sync(device)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    cuda = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
+    return {"rss_mib": rss, "cuda_mib": cuda}
+
+
+def _examples(root: str | None, count: int | None = None) -> list:
+    if root and Path(root).is_dir():
+        data = MirroredDataset(ParseDataset(root, "train"))
+    else:
+        data = MirroredDataset(SyntheticFigures(100, image_size=(186, 181), seed=0))
+    count = len(data) if count is None else count
+    return [data[i] for i in range(count)]
+
+
+def _header(args: argparse.Namespace, source: str) -> dict:
+    device = torch.device(args.device)
+    info = {
+        "machine": platform.node(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "orientations": args.orientations,
+        "images": source,
+        "repeat": args.repeat,
+    }
+    return info
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m torchparse.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--parse-root", default=DEFAULT_PARSE, help="the PARSE folder (synthetic images if absent)")
+    p.add_argument("--orientations", type=int, default=24, help="T of the default setting")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 16], help="batch sizes of the per-image rows")
+    p.add_argument("--repeat", type=int, default=7, help="timed runs per figure (the median is shown)")
+    p.add_argument("--scale-repeat", type=int, default=3, help="timed runs per figure of the scaling rows")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--no-epoch", dest="epoch", action="store_false", help="skip the full training epoch")
+    p.add_argument("--no-scaling", dest="scaling", action="store_false", help="skip the scaling rows")
+    p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
+    p.add_argument("--json", default="bench-results.json", help="where to write the figures")
+    p.add_argument("--memory-probe", choices=["idle", "inference", "train"], help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available")
+    if args.memory_probe:
+        print(json.dumps(memory_probe(args.memory_probe, args)))
+        return 0
+    images, source = bench_images(args.parse_root, 16)
+    header = _header(args, source)
+    for key, value in header.items():
+        print(f"# {key}: {value}")
+    print(f"{'section':<10} {'what':<44} {'batch':>5}  {'median':>13} {'per image':>12}  note")
+    bench = Bench(args)
+    bench.yardstick()
+    parser = human_parser(args.orientations, bench.device)
+    bench.per_image(parser, images)
+    data = prepare(_examples(args.parse_root), parser.features)
+    bench.training(parser, data)
+    if args.scaling:
+        bench.scaling(images)
+    if args.memory:
+        bench.memory()
+    Path(args.json).write_text(json.dumps({"header": header, "rows": bench.rows, **bench.extra}, indent=1))
+    print(f"# figures written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
