@@ -72,6 +72,7 @@ def test_circulant_matches_reference(scale, dtype):
     g = torch.Generator().manual_seed(1)
     x = torch.randn(2, 6, 4, 5, generator=g, dtype=torch.float64) * scale
     x[torch.rand(x.shape, generator=g) < 0.3] = float("-inf")
+    x[:, :, 0, :2] = float("-inf")  # pixels with no supported orientation, like a batch's padding
     w = torch.randn(6, generator=g, dtype=torch.float64)
     t = torch.arange(6)
     rolled = torch.stack([x[:, (j + t) % 6] + w.view(1, -1, 1, 1) for j in range(6)], 1)  # (B, j, d, H, W)

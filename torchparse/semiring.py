@@ -147,19 +147,24 @@ class LogSemiring(Semiring):
         # a window wholly off the grid sums to exactly 0: its -inf is already exact
         inaccurate = _join_blocks(inaccurate, dim).narrow(dim, 0, n) & _on_grid(starts, n, length, dim)
         if bool(inaccurate.any()):
-            out = _exact_correlate(out, inaccurate, ext, kernel, dim)
+            # e.g. outputs over the padding of a batch, whose windows hold only -inf: exact already
+            inaccurate &= _supported_windows(ext, dim, n, length)
+            if bool(inaccurate.any()):
+                out = _exact_correlate(out, inaccurate, ext, kernel, dim)
         return out
 
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
         num_t = x.shape[1]
-        shift = _finite_shift(x, 1)
+        peak = x.detach().amax(1, keepdim=True)
+        supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
+        shift = torch.where(supported, peak, torch.zeros_like(peak))
         wmax = _finite_shift(w, 0)
         matrix = torch.exp(w - wmax)[_circulant_index(num_t, x.device)].to(x.dtype)  # [j, i] = w[(i - j) mod T]
         total = (matrix @ torch.exp(x - shift).flatten(2)).view(x.shape)
         out = safe_log(total) + shift + wmax
         info = torch.finfo(x.dtype)
-        inaccurate = total.detach() < num_t * info.tiny / info.eps
+        inaccurate = (total.detach() < num_t * info.tiny / info.eps) & supported
         if bool(inaccurate.any()):
             b, j, y, xx = inaccurate.nonzero().unbind(1)
             windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
@@ -202,6 +207,13 @@ def _join_blocks(blocked: Tensor, dim: int) -> Tensor:
     if dim == 3:
         return blocked.reshape(b, t, blocked.shape[2], -1)
     return blocked.transpose(3, 4).reshape(b, t, -1, blocked.shape[3])
+
+
+def _supported_windows(ext: Tensor, dim: int, n: int, length: int) -> Tensor:
+    """Whether each output's window holds a finite value (integer window counts, exact)."""
+    finite = torch.isfinite(ext.narrow(dim, 0, n + length - 1)).to(torch.int32).cumsum(dim)
+    finite = F.pad(finite, [0, 0, 1, 0] if dim == 2 else [1, 0])
+    return (finite.narrow(dim, length, n) - finite.narrow(dim, 0, n)) > 0
 
 
 def _logsumexp_rows(rows: Tensor) -> Tensor:
