@@ -20,8 +20,10 @@ __all__ = ["CRFOutput", "TreeCRF"]
 logger = logging.getLogger(__name__)
 
 _STATE_DIMS = (1, 2, 3)
-# Canvases at least this many pixels are correlated through the FFT under unary_method="auto".
-_FFT_MIN_CANVAS = 144
+# Under unary_method="auto", canvases of at least this many pixels per stride^2 are correlated
+# through the FFT (direct convolution costs canvas / stride^2 per state; measured crossover on
+# PARSE-size images at stride 2: canvases near 60 x 60).
+_FFT_MIN_CANVAS = 900
 
 
 @dataclass
@@ -190,12 +192,13 @@ class TreeCRF(nn.Module):
         """Unary potentials ``phi`` (eq. 3) plus the optional additive ``unary``: ``(B, K, T, H', W')``."""
         self._check_features(features)
         self._check_unary(unary, features)
-        use_fft = [self._use_fft(part) for part in self.parts]
-        spectrum = self._feature_spectrum(features) if any(use_fft) else None
+        spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by padding, shared by parts
         maps = []
         for i, part in enumerate(self.parts):
-            if use_fft[i]:
-                maps.append(self._fft_unary(i, *spectrum, features.shape[2:]))
+            if self._use_fft(part):
+                if part.reach not in spectra:
+                    spectra[part.reach] = self._feature_spectrum(features, part.reach)
+                maps.append(self._fft_unary(i, *spectra[part.reach], features.shape[2:]))
             else:
                 maps.append(part.unary(self._own_channels(i, features)))
         phi = torch.stack(maps, 1)
@@ -205,48 +208,35 @@ class TreeCRF(nn.Module):
         if self.unary_method != "auto":
             return self.unary_method == "fft"
         hc, wc = part.rotator.canvas_size
-        return hc * wc >= _FFT_MIN_CANVAS
-
-    def _fft_pad(self) -> int:
-        return max(part.reach for part in self.parts)
+        return hc * wc >= _FFT_MIN_CANVAS * self.stride**2
 
     def _own_channels(self, i: int, x: Tensor) -> Tensor:
         if self.part_channels[i] == tuple(range(self.in_channels)):
             return x
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
-    def _feature_spectrum(self, features: Tensor) -> tuple[Tensor, tuple[int, int]]:
-        """Spectrum of the padded features with its ``s x s`` aliases split out: ``(B, C, s*s, P/s, Q/s)``
-        (for stride 1 the real half spectrum ``(B, C, 1, P, Q//2 + 1)``)."""
-        pad, step = self._fft_pad(), self.stride
-        # multiples of the stride, so that the strided output can be read off a folded spectrum
-        size = tuple(step * fast_length(-(-(n + 2 * pad) // step)) for n in features.shape[2:])
-        padded = F.pad(features, (pad, pad, pad, pad))
-        if step == 1:  # nothing to fold: the half spectrum of a real transform is enough
-            return torch.fft.rfft2(padded, s=size)[:, :, None], size
-        return _split_aliases(torch.fft.fft2(padded, s=size), step), size
+    def _feature_spectrum(self, features: Tensor, pad: int) -> tuple[Tensor, tuple[int, int]]:
+        """Real half spectrum of the features zero-padded by ``pad``: ``(B, C, P, Q//2 + 1)`` and ``(P, Q)``."""
+        size = tuple(fast_length(n + 2 * pad) for n in features.shape[2:])
+        return torch.fft.rfft2(F.pad(features, (pad, pad, pad, pad)), s=size), size
 
     def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
-        """Correlation by FFT, evaluated only on the state grid.
+        """Correlation by real FFTs at full resolution, read off on the state grid.
 
-        The response at pixel ``(y0 + s*y, x0 + s*x)`` is the circular correlation shifted by
-        ``(y0, x0)`` (a phase ramp folded into the filter's spectrum) and decimated by the stride
-        ``s``: decimation sums the ``s x s`` aliased blocks of the spectrum (a contraction over
-        aliases and channels), so the inverse transform is ``s^2`` times smaller.
+        With the features padded by the part's reach, the response anchored at pixel ``(y, x)``
+        sits at ``(reach - ay + y, reach - ax + x)`` of the circular correlation, and no wrapped
+        value reaches those positions. (Folding the spectrum's aliases instead, to invert a
+        stride^2 smaller transform, needs the complex spectrum of every filter: slower on CPU.)
         """
         part, step = self.parts[i], self.stride
-        pad, (ay, ax) = self._fft_pad(), part.rotator.anchor
+        pad, (ay, ax) = part.reach, part.rotator.anchor
         height, width = self.grid_size(*image_size)
+        kernel = torch.fft.rfft2(part.filter_bank(), s=size).conj()  # (T, C, P, Q//2 + 1)
         own = self._own_channels(i, spectrum)
-        if step == 1:
-            kernel = torch.fft.rfft2(part.filter_bank(), s=size).conj()
-            response = torch.fft.irfft2((own[:, None, :, 0] * kernel[None]).sum(2), s=size)
-            return response[:, :, pad - ay : pad - ay + height, pad - ax : pad - ax + width]
-        kernel = torch.fft.fft2(part.filter_bank(), s=size).conj() * _phase_ramp(size, pad - ay, pad - ax, spectrum)
-        # (B, 1, C, a, p, q) x (1, T, C, a, p, q) summed over channels and aliases
-        folded = (own[:, None] * _split_aliases(kernel, step)[None]).sum((2, 3))
-        response = torch.fft.ifft2(folded).real / (step * step)
-        return response[:, :, :height, :width]
+        # one channel (edges, a label image): a broadcast product, no sum over channels
+        product = own * kernel[:, 0] if own.shape[1] == 1 else torch.einsum("bcpq,tcpq->btpq", own, kernel)
+        response = torch.fft.irfft2(product, s=size)
+        return response[:, :, pad - ay :: step, pad - ax :: step][:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
@@ -428,24 +418,6 @@ def _unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
     """Flat indices ``(N,)`` into a ``(T, H, W)`` grid -> long ``(N, 3)``."""
     _, height, width = shape
     return torch.stack([flat // (height * width), (flat // width) % height, flat % width], -1)
-
-
-def _split_aliases(spectrum: Tensor, step: int) -> Tensor:
-    """``(N, C, P, Q)`` -> ``(N, C, step*step, P/step, Q/step)``: frequency ``(m*P/s + p, n*Q/s + q)``
-    goes to alias ``m*s + n`` at ``(p, q)``."""
-    n, c, p, q = spectrum.shape
-    split = spectrum.view(n, c, step, p // step, step, q // step).permute(0, 1, 2, 4, 3, 5)
-    return split.reshape(n, c, step * step, p // step, q // step)
-
-
-def _phase_ramp(size: tuple[int, int], shift_y: int, shift_x: int, like: Tensor) -> Tensor:
-    """Spectrum of a shift: multiplying by it turns ``c[n]`` into ``c[n + shift]``, ``(P, Q)`` complex."""
-    angle = [
-        2 * math.pi * torch.fft.fftfreq(n, device=like.device, dtype=torch.float64) * shift
-        for n, shift in zip(size, (shift_y, shift_x), strict=True)
-    ]
-    ramp = torch.polar(torch.ones((), dtype=torch.float64, device=like.device), angle[0][:, None] + angle[1][None, :])
-    return ramp.to(like.dtype)
 
 
 def fast_length(n: int) -> int:
