@@ -143,7 +143,10 @@ class LogSemiring(Semiring):
         total = torch.exp(pieces - shift) @ band.t()  # (..., block) per block
         out = _join_blocks(safe_log(total) + shift + kmax, dim).narrow(dim, 0, n)
         info = torch.finfo(x.dtype)
-        inaccurate = (total.detach() < length * info.tiny / info.eps) & supported
+        threshold = length * info.tiny / info.eps
+        if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+            return out
+        inaccurate = (total.detach() < threshold) & supported
         # a window wholly off the grid sums to exactly 0: its -inf is already exact
         inaccurate = _join_blocks(inaccurate, dim).narrow(dim, 0, n) & _on_grid(starts, n, length, dim)
         if bool(inaccurate.any()):
@@ -164,7 +167,10 @@ class LogSemiring(Semiring):
         total = (matrix @ torch.exp(x - shift).flatten(2)).view(x.shape)
         out = safe_log(total) + shift + wmax
         info = torch.finfo(x.dtype)
-        inaccurate = (total.detach() < num_t * info.tiny / info.eps) & supported
+        threshold = num_t * info.tiny / info.eps
+        if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+            return out
+        inaccurate = (total.detach() < threshold) & supported
         if bool(inaccurate.any()):
             b, j, y, xx = inaccurate.nonzero().unbind(1)
             windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
