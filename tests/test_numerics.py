@@ -74,22 +74,33 @@ def test_forbidden_states_give_no_nan_values_or_gradients(dtype, device):
 
 
 @pytest.mark.parametrize("stride", [1, 2, 3])
-def test_fft_and_direct_unaries_agree(stride):
-    sk = tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(9, 5), (6, 4), (3, 3)])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channels):
+    """direct, FFT and auto (which mixes them where the long part crosses the FFT threshold)."""
+    sk = tp.Skeleton(["a", "b", "c", "d"], [-1, 0, 0, 1], [(9, 5), (6, 4), (3, 3), (34, 14)])
     g = torch.Generator().manual_seed(stride)
-    crfs = [
-        tp.TreeCRF(sk, in_channels=3, num_orientations=6, stride=stride, unary_method=m).double()
-        for m in ("direct", "fft")
-    ]
-    crfs[1].load_state_dict(crfs[0].state_dict())
+    crfs = {
+        m: tp.TreeCRF(sk, in_channels=channels, num_orientations=6, stride=stride, unary_method=m).double()
+        for m in ("direct", "fft", "auto")
+    }
     with torch.no_grad():
-        for p in crfs[0].parameters():
+        for p in crfs["direct"].parameters():
             p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
-        crfs[1].load_state_dict(crfs[0].state_dict())
-    feats = torch.randn(2, 3, 23, 17, generator=g, dtype=torch.float64)
-    direct, fft = (c.unaries(feats) for c in crfs)
-    assert direct.shape == (2, 3, 6, -(-23 // stride), -(-17 // stride))
-    torch.testing.assert_close(fft, direct, rtol=1e-9, atol=1e-9)
+    for crf in crfs.values():
+        crf.load_state_dict(crfs["direct"].state_dict())
+    # the long part's canvas (69 x 69) is past the threshold at strides 1 and 2, not at 3
+    assert [crfs["auto"]._use_fft(p) for p in crfs["auto"].parts] == [False, False, False, stride < 3]
+    feats = torch.randn(2, channels, 45, 37, generator=g, dtype=torch.float64)
+    weights = torch.randn(2, 4, 6, -(-45 // stride), -(-37 // stride), generator=g, dtype=torch.float64)
+    results = {}
+    for name, crf in crfs.items():
+        phi = crf.unaries(feats)
+        (phi * weights).sum().backward()
+        results[name] = (phi.detach(), [p.grad for p in crf.parameters()])
+    for name in ("fft", "auto"):
+        torch.testing.assert_close(results[name][0], results["direct"][0], rtol=1e-9, atol=1e-9)
+        for got, want in zip(results[name][1], results["direct"][1], strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
 
 
 def test_float32_and_float64_agree_on_ordinary_inputs():

@@ -273,9 +273,20 @@ def memory_probe(what: str, args: argparse.Namespace) -> dict:
         poses, known = model.encode(data.joints, data.labelled, data.sizes)
         model.nll(feats, poses, data.sizes, known=known).mean().backward()
     _sync(device)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    rss = _peak_rss_mib()
     cuda = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
     return {"rss_mib": rss, "cuda_mib": cuda}
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident set (``VmHWM``; ``ru_maxrss`` would include the parent's peak
+    from before ``exec``)."""
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB elsewhere but macOS
 
 
 def _examples(root: str | None, count: int | None = None) -> list:

@@ -1,0 +1,42 @@
+"""The benchmark script runs and writes its figures (no timing is asserted: the numbers are reported)."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+
+from torchparse.bench import fitted_exponent, human_parser, main, random_tree_crf
+
+
+def test_fitted_exponent_recovers_a_power_law():
+    sizes = [1.0, 2.0, 4.0, 8.0]
+    assert abs(fitted_exponent(sizes, [3 * s**1.5 for s in sizes]) - 1.5) < 1e-9
+
+
+def test_human_parser_at_another_orientation_count_keeps_the_trained_weights():
+    parser = human_parser(24)
+    assert parser.edge_model.num_orientations == 24
+    part = parser.edge_model.crf.parts[1]
+    assert part.alpha_theta.shape == (24,) and bool(torch.isfinite(part.alpha_theta).all())
+    twelve = human_parser(12).edge_model.crf.parts[1]
+    # resampled on the even orientations, the angular histogram is the trained one
+    torch.testing.assert_close(part.alpha_theta[::2], twelve.alpha_theta)
+    torch.testing.assert_close(part.filter, twelve.filter)
+
+
+def test_random_trees_have_the_asked_number_of_parts():
+    assert random_tree_crf(7, 4, torch.device("cpu")).num_parts == 7
+
+
+def test_the_benchmark_writes_its_table_as_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    args = ["--orientations", "6", "--repeat", "1", "--batches", "1", "--no-epoch", "--no-scaling", "--no-memory"]
+    assert main([*args, "--parse-root", str(tmp_path / "absent"), "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["header"]["orientations"] == 6 and "synthetic" in figures["header"]["images"]
+    timed = {row["what"]: row for row in figures["rows"] if "median_s" in row}
+    assert "sum-product (upward + downward)" in timed and "forward + backward, edge model" in timed
+    assert all(row["median_s"] > 0 for row in timed.values())
+    assert figures["matmul_gflops"] > 0
+    assert "full iterative parse from RGB" in capsys.readouterr().out
