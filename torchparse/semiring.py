@@ -256,13 +256,19 @@ class MaxSemiring(Semiring):
         n, length = x.shape[dim], kernel.shape[0]
         ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
-        for q in range(1, length):  # a loop over kernel taps, each a whole-map operation
-            out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
+        if out.requires_grad:
+            for q in range(1, length):
+                out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
+            return out
+        tap = torch.empty_like(out)
+        for q in range(1, length):  # a loop over kernel taps, each a whole-map operation in place
+            torch.add(ext.narrow(dim, q, n), kernel[q], out=tap)
+            torch.maximum(out, tap, out=out)
         return out
 
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
-        out = x + w[0]
-        for d in range(1, x.shape[1]):
-            out = torch.maximum(out, torch.roll(x, -d, 1) + w[d])
-        return out
+        num_t = x.shape[1]
+        # windows[b, j, y, x, d] = x[b, (j + d) mod T, y, x], a view of the orientations wrapped once
+        windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)
+        return (windows + w).amax(-1)
