@@ -94,3 +94,56 @@ def test_correlate_gradient_has_no_nan_on_empty_windows():
     safe_logsumexp(out, (1, 2, 3)).sum().backward()
     assert not x.grad.isnan().any() and not kernel.grad.isnan().any()
     assert x.grad[0, 0, 0, 0] == 1.0
+
+
+def _stages(g, num_t):
+    return [
+        (1, torch.randn(num_t, generator=g, dtype=torch.float64), 0),
+        (2, torch.randn(9, generator=g, dtype=torch.float64), torch.randint(-8, 3, (num_t,), generator=g)),
+        (3, torch.randn(13, generator=g, dtype=torch.float64), torch.randint(-10, 4, (num_t,), generator=g)),
+    ]
+
+
+@pytest.mark.parametrize("case", ["ordinary", "padded", "wide float32", "empty image"])
+def test_fused_log_message_equals_the_stages_one_by_one(case):
+    """LogSemiring.message fuses its stages in the exponential domain; the staged reference is
+    checked against brute force above."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(3, 4, 40, 37, generator=g, dtype=torch.float64) * 3
+    if case == "padded":  # a batch's padding and a forbidden patch
+        x[0, :, 30:] = float("-inf")
+        x[1, :, :, 20:] = float("-inf")
+        x[2, 1, 5:9, 5:9] = float("-inf")
+    if case == "wide float32":
+        x = x * 100
+    if case == "empty image":
+        x[1] = float("-inf")
+    stages = _stages(g, 4)
+    staged = [(d, k, s) for d, k, s in stages]
+    want = LogSemiring.circulant(x, stages[0][1])
+    want = LogSemiring.correlate(want, stages[1][1], 2, stages[1][2])
+    want = LogSemiring.correlate(want, stages[2][1], 3, stages[2][2])
+    dtype = torch.float32 if case == "wide float32" else torch.float64
+    got = LogSemiring.message(x.to(dtype), [(d, k.to(dtype), s) for d, k, s in staged]).double()
+    assert torch.equal(torch.isinf(got), torch.isinf(want))
+    finite = torch.isfinite(want)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(got[finite], want[finite], rtol=tol, atol=tol * float(want[finite].abs().max()))
+    assert torch.equal(MaxSemiring.message(x, staged), _max_staged(x, stages))
+
+
+def _max_staged(x, stages):
+    out = MaxSemiring.circulant(x, stages[0][1])
+    out = MaxSemiring.correlate(out, stages[1][1], 2, stages[1][2])
+    return MaxSemiring.correlate(out, stages[2][1], 3, stages[2][2])
+
+
+def test_fused_log_message_gradient_has_no_nan_over_padding():
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(2, 4, 20, 18, generator=g, dtype=torch.float64)
+    x[0, :, 12:] = float("-inf")
+    x.requires_grad_(True)
+    out = LogSemiring.message(x, _stages(g, 4))
+    safe_logsumexp(out, (1, 2, 3)).sum().backward()
+    assert not x.grad.isnan().any()
+    assert float(x.grad[0, :, 12:].abs().sum()) == 0.0

@@ -152,17 +152,19 @@ class Part(nn.Module):
         """Message to the parent (eq. 4): ``(B, T, H', W')`` over own states -> over parent states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
         offsets = self.offsets()
-        out = semiring.circulant(belief, self.angle_kernel())
-        out = semiring.correlate(out, ky, 2, sy + offsets[:, 0])
-        return semiring.correlate(out, kx, 3, sx + offsets[:, 1])
+        stages = [(1, self.angle_kernel(), 0), (2, ky, sy + offsets[:, 0]), (3, kx, sx + offsets[:, 1])]
+        return semiring.message(belief, stages)
 
     def message_down(self, semiring: type[Semiring], outside: Tensor) -> Tensor:
         """Message from the parent (eq. 6): ``(B, T, H', W')`` over parent states -> over own states."""
         (ky, sy), (kx, sx) = self.spatial_kernels()
         offsets = self.offsets()
-        out = semiring.correlate(outside, kx.flip(0), 3, -(sx + kx.shape[0] - 1) - offsets[:, 1])
-        out = semiring.correlate(out, ky.flip(0), 2, -(sy + ky.shape[0] - 1) - offsets[:, 0])
-        return semiring.circulant(out, torch.roll(self.angle_kernel().flip(0), 1))
+        stages = [
+            (3, kx.flip(0), -(sx + kx.shape[0] - 1) - offsets[:, 1]),
+            (2, ky.flip(0), -(sy + ky.shape[0] - 1) - offsets[:, 0]),
+            (1, torch.roll(self.angle_kernel().flip(0), 1), 0),
+        ]
+        return semiring.message(outside, stages)
 
     def pairwise(self, states: Tensor, parent_states: Tensor) -> Tensor:
         """``psi`` for long ``(N, 3)`` own and parent states ``(t, y, x)``; ``(N,)``, ``-inf`` off-grid."""

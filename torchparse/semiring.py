@@ -14,11 +14,17 @@ tensor (a per-orientation offset). ``circulant(x, w)`` returns
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["LogSemiring", "MaxSemiring", "Semiring", "safe_log", "safe_logsumexp"]
+__all__ = ["LogSemiring", "MaxSemiring", "Semiring", "Stage", "safe_log", "safe_logsumexp"]
+
+Stage = tuple[int, Tensor, "int | Tensor"]
+"""One step of a message: ``(1, w, 0)`` circulant over orientations, ``(dim, kernel, start)`` correlation."""
 
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
@@ -60,28 +66,36 @@ def safe_logsumexp(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     return safe_log(total) + shift.reshape(total.shape)
 
 
+def _finite_range(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """``max - min`` of the finite values over ``dims`` (0 where there are none)."""
+    x = x.detach()
+    high = x.amax(dim=dims)
+    low = torch.nan_to_num(x, neginf=float("inf")).amin(dim=dims)
+    return torch.where(torch.isfinite(high) & torch.isfinite(low), high - low, torch.zeros_like(high))
+
+
 def _starts(start: int | Tensor, num_t: int, device: torch.device) -> Tensor:
     if isinstance(start, Tensor):
         return start.reshape(-1).to(device=device, dtype=torch.long).expand(num_t)
     return torch.full((num_t,), int(start), dtype=torch.long, device=device)
 
 
-def _extend(x: Tensor, dim: int, start: int, length: int) -> Tensor:
-    """``x`` along ``dim`` at positions ``start .. start + length - 1``, ``-inf`` off the grid."""
+def _extend(x: Tensor, dim: int, start: int, length: int, fill: float = float("-inf")) -> Tensor:
+    """``x`` along ``dim`` at positions ``start .. start + length - 1``, ``fill`` off the grid."""
     n = x.shape[dim]
     left, right = max(0, -start), max(0, start + length - n)
     if left or right:
         pad = [0, 0] * (x.dim() - 1 - dim) + [left, right]
-        x = F.pad(x, pad, value=float("-inf"))
+        x = F.pad(x, pad, value=fill)
     return x.narrow(dim, start + left, length)
 
 
-def _aligned(x: Tensor, dim: int, starts: Tensor, length: int) -> Tensor:
-    """Per orientation ``t``: ``x`` along ``dim`` from ``starts[t]``, ``length`` long, ``-inf`` off the grid."""
+def _aligned(x: Tensor, dim: int, starts: Tensor, length: int, fill: float = float("-inf")) -> Tensor:
+    """Per orientation ``t``: ``x`` along ``dim`` from ``starts[t]``, ``length`` long, ``fill`` off the grid."""
     low, high = int(starts.min()), int(starts.max())
     if low == high:
-        return _extend(x, dim, low, length)
-    ext = _extend(x, dim, low, length + high - low)
+        return _extend(x, dim, low, length, fill)
+    ext = _extend(x, dim, low, length + high - low, fill)
     shape = [1, -1, 1, 1]
     shape[dim] = length
     index = (starts - low).view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
@@ -106,6 +120,18 @@ class Semiring:
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
         raise NotImplementedError
+
+    @classmethod
+    def message(cls, x: Tensor, stages: Sequence[Stage]) -> Tensor:
+        """The stages in order: ``(1, w, _)`` a circulant over orientations, ``(dim, kernel, start)``
+        a correlation along ``dim`` 2 (y) or 3 (x)."""
+        return _staged(cls, x, stages)
+
+
+def _staged(semiring: type[Semiring], x: Tensor, stages: Sequence[Stage]) -> Tensor:
+    for dim, kernel, start in stages:
+        x = semiring.circulant(x, kernel) if dim == 1 else semiring.correlate(x, kernel, dim, start)
+    return x
 
 
 class LogSemiring(Semiring):
@@ -156,6 +182,36 @@ class LogSemiring(Semiring):
                 out = _exact_correlate(out, inaccurate, ext, kernel, dim)
         return out
 
+    @classmethod
+    def message(cls, x: Tensor, stages: Sequence[Stage]) -> Tensor:
+        """All stages in the exponential domain at once, shifted by each map's maximum: one ``exp``
+        and one ``log`` for the message. Where some output came out too small to be accurate (a
+        map spanning more than about 60 nats in float32), the message is recomputed stage by
+        stage, each stage exact; outputs with no finite term at all are exactly ``-inf`` already
+        (found by running the stages on the indicator of finite values)."""
+        peak = x.detach().amax((1, 2, 3), keepdim=True)
+        shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+        total, offset, terms = torch.exp(x - shift), shift, 1
+        spread = _finite_range(x, (1, 2, 3)).amax()
+        for dim, kernel, start in stages:
+            kmax = _finite_shift(kernel, 0)
+            total = _linear_stage(total, torch.exp(kernel - kmax).to(x.dtype), dim, start)
+            offset, terms = offset + kmax, terms * kernel.shape[0]
+            spread = spread + _finite_range(kernel, (0,))
+        out = safe_log(total) + offset
+        info = torch.finfo(x.dtype)
+        threshold = terms * info.tiny / info.eps
+        # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
+        # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
+        if bool(spread <= math.log(1 / threshold)) or bool(total.detach().amin() >= threshold):
+            return out
+        count = torch.isfinite(x).to(x.dtype)
+        for dim, kernel, start in stages:
+            count = _linear_stage(count, torch.isfinite(kernel).to(x.dtype), dim, start)
+        if bool(((total.detach() < threshold) & (count > 0)).any()):
+            return _staged(cls, x, stages)
+        return out
+
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
         num_t = x.shape[1]
@@ -177,6 +233,22 @@ class LogSemiring(Semiring):
             exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
             out = out.index_put((b, j, y, xx), exact)
         return out
+
+
+def _linear_stage(e: Tensor, weights: Tensor, dim: int, start: int | Tensor) -> Tensor:
+    """One stage of a message on non-negative values ``e`` ``(B, T, H, W)`` (zero off the grid)."""
+    if dim == 1:
+        matrix = weights[_circulant_index(e.shape[1], e.device)]  # [j, i] = w[(i - j) mod T]
+        return (matrix @ e.flatten(2)).view(e.shape)
+    n, length = e.shape[dim], weights.shape[0]
+    block = min(n, _BLOCK)
+    blocks = -(-n // block)
+    window = block + length - 1
+    ext = _aligned(e, dim, _starts(start, e.shape[1], e.device), (blocks - 1) * block + window, fill=0.0)
+    pieces = ext.unfold(dim, window, block)
+    # one 2-D product: matmul on the strided view itself would loop over its leading dims
+    product = pieces.reshape(-1, window) @ _band(weights, block, window).t()
+    return _join_blocks(product.view(*pieces.shape[:-1], block), dim).narrow(dim, 0, n)
 
 
 def _circulant_index(num_t: int, device: torch.device) -> Tensor:
