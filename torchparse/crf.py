@@ -59,7 +59,8 @@ class TreeCRF(nn.Module):
         angle_bin_size: orientation steps per angular bin.
         part_channels: optionally, for each part the feature channels it reads (a part's filter
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
-        unary_method: ``"direct"`` (conv2d), ``"fft"`` or ``"auto"`` (FFT for large canvases);
+        unary_method: ``"direct"`` (conv2d), ``"fft"`` or ``"auto"`` (FFT for large canvases, and
+            for all when a gradient will be taken);
             they agree to rounding.
 
     Convention:
@@ -193,9 +194,10 @@ class TreeCRF(nn.Module):
         self._check_features(features)
         self._check_unary(unary, features)
         spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by padding, shared by parts
+        backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
         maps = []
         for i, part in enumerate(self.parts):
-            if self._use_fft(part):
+            if self._use_fft(part, backward):
                 if part.reach not in spectra:
                     spectra[part.reach] = self._feature_spectrum(features, part.reach)
                 maps.append(self._fft_unary(i, *spectra[part.reach], features.shape[2:]))
@@ -204,9 +206,11 @@ class TreeCRF(nn.Module):
         phi = torch.stack(maps, 1)
         return phi if unary is None else phi + unary
 
-    def _use_fft(self, part: Part) -> bool:
+    def _use_fft(self, part: Part, backward: bool = False) -> bool:
         if self.unary_method != "auto":
             return self.unary_method == "fft"
+        if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
+            return True
         hc, wc = part.rotator.canvas_size
         return hc * wc >= _FFT_MIN_CANVAS * self.stride**2
 
@@ -330,7 +334,7 @@ class TreeCRF(nn.Module):
             torch.isfinite(log_z), self.score_unaries(phi, poses) - log_z, torch.full_like(log_z, -math.inf)
         )
 
-    @torch.no_grad()
+    @torch.no_grad()  # not inference_mode: the poses may index tensors that autograd tracks
     def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
         """The most likely pose by max-product: long ``(B, K, 3)``.
 
@@ -338,7 +342,7 @@ class TreeCRF(nn.Module):
         """
         return self.map_unaries(self.unaries(features, unary))
 
-    @torch.no_grad()
+    @torch.no_grad()  # not inference_mode: the poses may index tensors that autograd tracks
     def map_unaries(self, phi: Tensor) -> Tensor:
         """:meth:`map` given precomputed unaries ``(B, K, T, H', W')``."""
         self._check_phi(phi)
@@ -347,14 +351,14 @@ class TreeCRF(nn.Module):
         flat = root.flatten(1).argmax(1)
         return self._descend(beliefs, _unravel(flat, root.shape[1:]), lambda s: s.argmax(1))
 
-    @torch.no_grad()
+    @torch.no_grad()  # not inference_mode: the poses may index tensors that autograd tracks
     def sample(
         self, features: Tensor, n: int, unary: Tensor | None = None, generator: torch.Generator | None = None
     ) -> Tensor:
         """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``."""
         return self.sample_unaries(self.unaries(features, unary), n, generator)
 
-    @torch.no_grad()
+    @torch.no_grad()  # not inference_mode: the poses may index tensors that autograd tracks
     def sample_unaries(self, phi: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         """:meth:`sample` given precomputed unaries ``(B, K, T, H', W')``."""
         self._check_phi(phi)

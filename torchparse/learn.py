@@ -342,7 +342,7 @@ def _plain(config: TrainConfig) -> dict:
     return asdict(config)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
     """MAP keypoints and ``log P(L_gt | I)`` of every example.
 

@@ -271,7 +271,7 @@ def region_data(parser: IterativeParser, data: Prepared, batch_size: int = 8) ->
     return Prepared(features, data.joints, data.labelled, data.names, data.images)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> list[dict]:
     """MAP keypoints and ``log P(L_gt | I)`` of every example at every iteration.
 
