@@ -24,12 +24,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from .crf import TreeCRF
 from .data import MirroredDataset, ParseDataset, SyntheticFigures
 from .features import EdgeFeatures
-from .learn import Prepared, TrainConfig, pad_batch, prepare, train
+from .learn import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
 from .model import PoseModel, RegionModel
 from .parser import IterativeParser
 from .pretrained import pretrained_checkpoint
@@ -91,13 +92,16 @@ def human_parser(num_orientations: int = 24, device: str | torch.device = "cpu")
     return parser.requires_grad_(False).to(device).eval()
 
 
-def bench_images(root: str | None, count: int) -> tuple[list[np.ndarray], str]:
-    """``count`` PARSE test images (synthetic figures of PARSE's size when the folder is absent)."""
+def bench_images(root: str | None, count: int, size: tuple[int, int] = (200, 170)) -> tuple[list[np.ndarray], str]:
+    """``count`` PARSE test images resized to ``size`` = ``(H, W)`` (synthetic figures of that size when
+    the folder is absent): one size, so that a batch measures batching and not padding."""
+    height, width = size
     if root and Path(root).is_dir():
         data = ParseDataset(root, "test")
-        return [data[i].image for i in range(count)], f"PARSE test images (from {root})"
-    data = SyntheticFigures(count, image_size=(186, 181), seed=0)
-    return [data[i].image for i in range(count)], "synthetic figures, 186 x 181 (PARSE folder not found)"
+        images = [cv2.resize(data[i].image, (width, height), interpolation=cv2.INTER_AREA) for i in range(count)]
+        return images, f"PARSE test images resized to {height} x {width} (from {root})"
+    data = SyntheticFigures(count, image_size=size, seed=0)
+    return [data[i].image for i in range(count)], f"synthetic figures, {height} x {width} (PARSE folder not found)"
 
 
 def _resized(image: np.ndarray, side: int) -> np.ndarray:
@@ -189,10 +193,27 @@ class Bench:
         note = f"{flops / 1e9:.2f} GFLOP, {rate:.1f} GFLOP/s{share}"
         self.add("parse", "counted FLOPs per image (matmul/conv only)", batch, None, note)
 
+    @torch.inference_mode()
+    def profile(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
+        """The full parse under torch.profiler, by stage (the parser's ``torchparse.*`` ranges)."""
+        parser(images)
+        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.device.type == "cuda" else [])
+        with profile(activities=activities) as prof:
+            parser(images)
+        stages = [e for e in prof.key_averages() if e.key.startswith("torchparse.")]
+        total = sum(e.cpu_time_total for e in stages)
+        self.extra["profile_ms"] = {e.key: e.cpu_time_total / 1e3 for e in stages}
+        for e in sorted(stages, key=lambda e: -e.cpu_time_total):
+            stats = {"median_s": e.cpu_time_total / 1e6, "runs": 1}
+            share = f"{100 * e.cpu_time_total / total:.0f} % of the parse, {e.count} calls (under the profiler)"
+            self.add("profile", e.key, len(images), stats, share)
+
     def training(self, parser: IterativeParser, data: Prepared) -> None:
         edge = parser.edge_model
         model = PoseModel.from_config(edge.config()).to(self.device)
         model.load_state_dict(edge.state_dict())
+        # the shipped geometry was fitted at its own T: leave out the few poses it cannot hold at this T
+        data = subset(data, sorted(set(range(len(data))) - set(unreachable_poses(model, data))))
         index = list(range(min(8, len(data))))
         feats = pad_batch([data.features[i] for i in index]).to(self.device)
         sizes = [data.sizes[i] for i in index]
@@ -204,7 +225,6 @@ class Bench:
 
         self.add("train", "forward + backward, edge model", len(index), self.time(step))
         if self.args.epoch:
-            model.to(self.device)
             start = time.perf_counter()
             train(model, data, TrainConfig(epochs=1, batch_size=8))
             _sync(self.device)
@@ -325,9 +345,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scale-repeat", type=int, default=3, help="timed runs per figure of the scaling rows")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--no-epoch", dest="epoch", action="store_false", help="skip the full training epoch")
+    p.add_argument("--no-parse", dest="parse", action="store_false", help="skip the per-image parse rows")
+    p.add_argument("--no-train", dest="train", action="store_false", help="skip the training rows")
     p.add_argument("--no-scaling", dest="scaling", action="store_false", help="skip the scaling rows")
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
+    p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
     p.add_argument("--memory-probe", choices=["idle", "inference", "train"], help=argparse.SUPPRESS)
     return p
 
@@ -347,16 +370,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"# {key}: {value}")
     print(f"{'section':<10} {'what':<44} {'batch':>5}  {'median':>13} {'per image':>12}  note")
     bench = Bench(args)
+    figures = Path(args.json)
+
+    def save() -> None:  # after every section, so that an interrupted run keeps what it measured
+        figures.write_text(json.dumps({"header": header, "rows": bench.rows, **bench.extra}, indent=1))
+
     bench.yardstick()
     parser = human_parser(args.orientations, bench.device)
-    bench.per_image(parser, images)
-    data = prepare(_examples(args.parse_root), parser.features)
-    bench.training(parser, data)
+    if args.parse:
+        bench.per_image(parser, images)
+        save()
+    if args.profile:
+        bench.profile(parser, images[:1])
+        save()
+    if args.train:
+        bench.training(parser, prepare(_examples(args.parse_root), parser.features))
+        save()
     if args.scaling:
         bench.scaling(images)
+        save()
     if args.memory:
         bench.memory()
-    Path(args.json).write_text(json.dumps({"header": header, "rows": bench.rows, **bench.extra}, indent=1))
+    save()
     print(f"# figures written to {args.json}")
     return 0
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from .crf import CRFOutput
 from .features import EdgeFeatures
@@ -171,41 +172,41 @@ class IterativeParser(nn.Module):
         truth = None if joints is None else self.edge_model.encode(joints, labelled, sizes)
         model: PoseModel = self.edge_model
         # The frozen edge responses serve every iteration: the edge pass and each region pass.
-        edge_phi = model.crf.unaries(edge_features)
-        phi = model.unaries_with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
+        with record_function("torchparse.unaries"):
+            edge_phi = model.crf.unaries(edge_features)
+            phi = model.unaries_with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
         results = []
         for iteration in range(iterations + 1):
-            out = model.crf.forward_unaries(phi)
-            maps = parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:]))
+            with record_function("torchparse.sum_product"):
+                out = model.crf.forward_unaries(phi)
+            with record_function("torchparse.parse_maps"):
+                maps = parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:]))
             results.append(self._result(iteration, model, phi, out, maps, labels, valid, num_samples, truth, generator))
             if iteration == iterations:
                 break
-            labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps)
+            with record_function("torchparse.colour_models"):
+                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps)
             model = self.region_model
             shared = edge_phi if self.region_model.edge_model is self.edge_model else None
-            phi = model.unaries(region_input, sizes, edge_unaries=shared)
+            with record_function("torchparse.unaries"):
+                phi = model.unaries(region_input, sizes, edge_unaries=shared)
         return results
 
     def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, valid, num_samples, truth, generator):
-        best = model.crf.map_unaries(phi)
+        with record_function("torchparse.map"):
+            best = model.crf.map_unaries(phi)
+            joints = model.decode(best)
         samples = None
         if num_samples:
-            samples = model.crf.sample_unaries(phi, num_samples, generator)
+            with record_function("torchparse.samples"):
+                samples = model.crf.sample_unaries(phi, num_samples, generator)
         log_prob = None
         if truth is not None:
             log_prob = -model.nll_unaries(phi, truth[0], truth[1], out.log_partition)
         return ParseResult(
-            iteration,
-            out.log_partition,
-            out.marginals,
-            best,
-            model.decode(best),
-            maps * valid[:, None],
-            labels,
-            samples,
-            log_prob,
+            iteration, out.log_partition, out.marginals, best, joints, maps * valid[:, None], labels, samples, log_prob
         )
 
     # -- plain-data form ---------------------------------------------------------------------------
