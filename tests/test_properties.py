@@ -93,7 +93,7 @@ def test_log_partition_equals_enumeration_on_small_state_spaces(problem):
     crf64 = crf.double()
     _, scores = brute_force(crf64, features[:1].double(), unary[:1].double())
     want = torch.logsumexp(scores, 0) if bool(torch.isfinite(scores).any()) else torch.tensor(-math.inf)
-    got = crf64.log_partition(features[:1].double(), unary[:1].double())[0]
+    got = crf64.log_partition(features[:1].double(), unary[:1].double())[0].detach()
     if math.isinf(float(want)):
         assert float(got) == -math.inf
     else:
