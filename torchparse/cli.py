@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
 
 from .data import CocoKeypoints, FirstImages, LSPDataset, MirroredDataset, ParseDataset, Resized, SyntheticFigures
 from .data.base import JointDataset
-from .data.parse import read_rgb
+from .data.images import ImageFiles, image_paths
 from .features import EdgeFeatures
 from .learn import (
     Prepared,
@@ -505,7 +506,7 @@ def _parse_parser() -> argparse.ArgumentParser:
         description="Parse images: for each, a picture (input, parse map, best pose, samples) and a JSON of the "
         "MAP joints and part poses, named after the image.",
     )
-    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("images", nargs="+", help="image files or folders of them")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--checkpoint", help="a pipeline model.pt from train.py (default: the pretrained PARSE model)")
     p.add_argument("--pretrained", default="parse", choices=PRETRAINED)
@@ -513,6 +514,7 @@ def _parse_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=4, help="sampled poses drawn in the picture")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--workers", type=int, default=2, help="processes that read the images ahead (0: none)")
     p.add_argument("--verbose", action="store_true")
     return p
 
@@ -556,29 +558,45 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"{args.checkpoint} is an edge model only; parse needs a pipeline model.pt")
     else:
         parser = pretrained(args.pretrained, args.device)
+    if args.workers < 0:
+        raise SystemExit(f"--workers must be >= 0, got {args.workers}")
+    try:
+        paths = image_paths(args.images)
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     generator = torch.Generator(parser.edge_model._device).manual_seed(args.seed)
+    # images are read (and bad files found) in worker processes while the models parse
+    loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
     skipped = []
-    for path in _progress(args.images, len(args.images), "parsing", always=True):
+    for path, image, error in _progress(loader, len(paths), "parsing", always=True):
         try:
-            image = read_rgb(path)
-        except FileNotFoundError as err:
+            if error is not None:
+                raise ValueError(error)
+            _parse_and_write(parser, path, image, out, args, generator)
+        except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
-            continue
-        results = parser([image], args.iterations, num_samples=args.samples, generator=generator)
-        model = parser.region_model if len(results) > 1 else parser.edge_model
-        final = results[-1]
-        lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
-        best = part_axes(final.map_poses[0].cpu().numpy(), lengths, t, s)
-        samples = None if final.samples is None else part_axes(final.samples[:, 0].cpu().numpy(), lengths, t, s)
-        stem = Path(path).stem
-        save_rgb(parse_figure(image, final.parse_maps[0], best, samples), out / f"{stem}_parse.png")
-        (out / f"{stem}.json").write_text(json.dumps(_parse_record(parser, Path(path).name, results), indent=1))
-    done = len(args.images) - len(skipped)
-    print(f"parsed {done} of {len(args.images)} images into {out}" + (f"; skipped {len(skipped)}" if skipped else ""))
+    done = len(paths) - len(skipped)
+    print(f"parsed {done} of {len(paths)} images into {out}" + (f"; skipped {len(skipped)}" if skipped else ""))
     return 1 if skipped else 0
+
+
+def _as_read(item: tuple) -> tuple:
+    return item  # (DataLoader would turn the NumPy image into a tensor)
+
+
+def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+    results = parser([image], args.iterations, num_samples=args.samples, generator=generator)
+    model = parser.region_model if len(results) > 1 else parser.edge_model
+    final = results[-1]
+    lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
+    best = part_axes(final.map_poses[0].cpu().numpy(), lengths, t, s)
+    samples = None if final.samples is None else part_axes(final.samples[:, 0].cpu().numpy(), lengths, t, s)
+    stem = Path(path).stem
+    save_rgb(parse_figure(image, final.parse_maps[0], best, samples), out / f"{stem}_parse.png")
+    (out / f"{stem}.json").write_text(json.dumps(_parse_record(parser, Path(path).name, results), indent=1))
 
 
 # -- export ----------------------------------------------------------------------------------------

@@ -61,6 +61,10 @@ def _to_chw(image: np.ndarray | Tensor) -> Tensor:
     array = image.cpu().numpy() if isinstance(image, Tensor) else np.asarray(image)
     if array.ndim != 3 or array.shape[2] != 3:
         raise ValueError(f"images must be RGB (H, W, 3), got shape {array.shape}")
+    if array.dtype != np.uint8:
+        raise ValueError(
+            f"images must be uint8 RGB (0..255), got {array.dtype} (read files with torchparse.data.read_rgb)"
+        )
     return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)
 
 
@@ -103,8 +107,19 @@ class IterativeParser(nn.Module):
         if len(images) == 0:
             raise ValueError("no images to parse")
         rgb = [_to_chw(im) for im in images]
+        for i, im in enumerate(rgb):
+            self._check_size(i, tuple(im.shape[-2:]))
         feats = pad_batch([self.features(im) for im in images])
         return feats, pad_batch(rgb), [tuple(im.shape[-2:]) for im in rgb]
+
+    def _check_size(self, index: int, size: tuple[int, int]) -> None:
+        lengths, widths = zip(*self.edge_model.crf.skeleton.part_sizes, strict=True)
+        if max(size) < max(lengths) or min(size) < max(widths):
+            raise ValueError(
+                f"image {index} is {size[0]} x {size[1]} pixels, smaller than the model's parts (the longest is "
+                f"{max(lengths)} pixels long, the widest {max(widths)} wide): resize it to the scale the model "
+                "was trained at"
+            )
 
     def region_features(
         self,

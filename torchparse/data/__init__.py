@@ -2,6 +2,7 @@
 
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
 from .coco import CocoKeypoints
+from .images import ImageFiles, ImageReadError, image_paths, read_rgb
 from .lsp import LSPDataset
 from .matfile import load_mat
 from .parse import ParseDataset
@@ -14,14 +15,18 @@ __all__ = [
     "CocoKeypoints",
     "Example",
     "FirstImages",
+    "ImageFiles",
+    "ImageReadError",
     "JointDataset",
     "LSPDataset",
     "MirroredDataset",
     "ParseDataset",
     "Resized",
     "SyntheticFigures",
+    "image_paths",
     "load_mat",
     "mirror_example",
     "mirror_map_from_names",
+    "read_rgb",
     "resize_example",
 ]

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from .base import Example, JointDataset
-from .parse import check_index, read_rgb
+from .images import read_rgb
+from .parse import check_index
 from .transforms import mirror_map_from_names
 
 __all__ = ["CocoKeypoints"]

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
+from .images import read_rgb
 from .matfile import load_mat
-from .parse import check_index, read_rgb
+from .parse import check_index
 
 __all__ = ["LSPDataset"]
 

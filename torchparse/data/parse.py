@@ -6,30 +6,16 @@ import operator
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
+from .images import read_rgb
 from .matfile import load_mat
 
-__all__ = ["ParseDataset", "read_rgb"]
+__all__ = ["ParseDataset"]
 
 # Standard protocol: train on images 1..100, test on 101..305 (1-based, inclusive).
 _SPLITS = {"train": (1, 100), "test": (101, 305), "all": (1, 305)}
-
-
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as ``(H, W, 3)`` uint8 RGB.
-
-    Raises:
-        FileNotFoundError: if the file is missing or cannot be decoded.
-    """
-    path = os.fspath(path)
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
-    if image is None:
-        what = "cannot be decoded as an image" if os.path.isfile(path) else "not found"
-        raise FileNotFoundError(f"image {what}: {path}")
-    return np.ascontiguousarray(image[:, :, ::-1])
 
 
 def check_index(index: int, length: int) -> int:

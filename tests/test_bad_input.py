@@ -1,0 +1,121 @@
+"""Users' image files: what can be read is converted (and said so), what cannot is a clear error,
+and a batch run skips the bad files, processes the others and says so in its exit status."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+import torchparse as tp
+from torchparse.cli import parse_main
+from torchparse.data import ImageFiles, ImageReadError, image_paths, read_rgb
+
+
+def _write(path, image):
+    assert cv2.imwrite(str(path), image)
+    return path
+
+
+@pytest.fixture
+def colour_image():
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, (90, 70, 3), dtype=np.uint8)
+
+
+def test_rgb_comes_back_in_rgb_order(tmp_path, colour_image):
+    path = _write(tmp_path / "a.png", colour_image)  # OpenCV writes BGR
+    np.testing.assert_array_equal(read_rgb(path), colour_image[:, :, ::-1])
+
+
+def test_grayscale_rgba_and_16_bit_images_are_converted_and_said_so(tmp_path, colour_image, caplog):
+    gray = _write(tmp_path / "gray.png", colour_image[:, :, 0])
+    rgba = _write(tmp_path / "rgba.png", np.dstack([colour_image, np.full((90, 70), 128, np.uint8)]))
+    deep = _write(tmp_path / "deep.png", colour_image.astype(np.uint16) * 257)
+    with caplog.at_level(logging.WARNING):
+        g, a, d = read_rgb(gray), read_rgb(rgba), read_rgb(deep)
+    assert g.shape == a.shape == d.shape == (90, 70, 3) and g.dtype == a.dtype == d.dtype == np.uint8
+    np.testing.assert_array_equal(g[:, :, 0], colour_image[:, :, 0])
+    np.testing.assert_array_equal(g[:, :, 1], g[:, :, 2])
+    np.testing.assert_array_equal(a, colour_image[:, :, ::-1])
+    np.testing.assert_array_equal(d, colour_image[:, :, ::-1])
+    text = caplog.text
+    assert "grayscale" in text and "alpha" in text and "16-bit" in text and "gray.png" in text
+
+
+def test_missing_truncated_empty_and_non_image_files_are_named_errors(tmp_path, colour_image):
+    with pytest.raises(FileNotFoundError, match=r"not found.*nothing\.jpg"):
+        read_rgb(tmp_path / "nothing.jpg")
+    with pytest.raises(FileNotFoundError, match="folder"):
+        read_rgb(tmp_path)
+    _, data = cv2.imencode(".jpg", colour_image)
+    (tmp_path / "cut.jpg").write_bytes(data.tobytes()[: len(data) // 2])
+    with pytest.raises(ImageReadError, match=r"cut\.jpg: truncated JPEG"):
+        read_rgb(tmp_path / "cut.jpg")
+    _, data = cv2.imencode(".png", colour_image)
+    (tmp_path / "cut.png").write_bytes(data.tobytes()[: len(data) // 2])
+    with pytest.raises(ImageReadError, match="truncated PNG"):
+        read_rgb(tmp_path / "cut.png")
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    with pytest.raises(ImageReadError, match="empty"):
+        read_rgb(tmp_path / "empty.jpg")
+    (tmp_path / "notes.jpg").write_text("not an image at all")
+    with pytest.raises(ImageReadError, match=r"notes\.jpg: not an image"):
+        read_rgb(tmp_path / "notes.jpg")
+
+
+def test_folders_expand_to_their_images_and_an_empty_folder_is_an_error(tmp_path, colour_image):
+    _write(tmp_path / "b.png", colour_image)
+    _write(tmp_path / "a.jpg", colour_image)
+    (tmp_path / "readme.txt").write_text("x")
+    assert [p.name for p in image_paths([tmp_path])] == ["a.jpg", "b.png"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"no image files.*empty"):
+        image_paths([tmp_path / "empty"])
+
+
+def test_image_files_pass_failures_on_as_values(tmp_path, colour_image):
+    files = ImageFiles([_write(tmp_path / "a.png", colour_image), tmp_path / "gone.png"])
+    path, image, error = files[0]
+    assert image.shape == (90, 70, 3) and error is None
+    path, image, error = files[1]
+    assert image is None and "gone.png" in error and path.endswith("gone.png")
+
+
+def test_the_parser_refuses_images_it_cannot_use():
+    parser = tp.pretrained("parse")
+    with pytest.raises(ValueError, match="image 0 is 20 x 30 pixels, smaller than the model's parts"):
+        parser([np.zeros((20, 30, 3), np.uint8)])
+    with pytest.raises(ValueError, match="uint8"):
+        parser([np.zeros((100, 100, 3), np.float32)])
+    with pytest.raises(ValueError, match=r"RGB \(H, W, 3\)"):
+        parser([np.zeros((100, 100), np.uint8)])
+
+
+def test_a_batch_run_skips_bad_images_reports_them_and_parses_the_rest(tmp_path, capsys, caplog):
+    from torchparse.data.synthetic import SyntheticFigures
+
+    images = tmp_path / "images"
+    images.mkdir()
+    figure = SyntheticFigures(1, image_size=(120, 100), seed=3)[0].image
+    _write(images / "good.png", figure[:, :, ::-1])
+    _write(images / "gray.png", figure[:, :, 0])
+    (images / "broken.jpg").write_text("garbage")
+    _write(images / "tiny.png", figure[:10, :10])
+    out = tmp_path / "out"
+    args = [str(images), str(tmp_path / "missing.png"), "--out", str(out), "--samples", "1", "--iterations", "1"]
+    with caplog.at_level(logging.ERROR):
+        status = parse_main([*args, "--workers", "2"])
+    assert status == 1
+    assert sorted(p.name for p in out.iterdir()) == ["good.json", "good_parse.png", "gray.json", "gray_parse.png"]
+    assert json.loads((out / "good.json").read_text())["image"] == "good.png"
+    for name in ("broken.jpg", "tiny.png", "missing.png"):
+        assert name in caplog.text
+    assert "smaller than the model's parts" in caplog.text
+    assert "parsed 2 of 5 images" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no image files"):
+        (tmp_path / "none").mkdir()
+        parse_main([str(tmp_path / "none"), "--out", str(out)])
