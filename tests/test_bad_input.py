@@ -119,3 +119,77 @@ def test_a_batch_run_skips_bad_images_reports_them_and_parses_the_rest(tmp_path,
     with pytest.raises(SystemExit, match="no image files"):
         (tmp_path / "none").mkdir()
         parse_main([str(tmp_path / "none"), "--out", str(out)])
+
+
+# -- checkpoints -----------------------------------------------------------------------------------
+
+
+class _Payload:
+    """Any Python object: unpickling it could run code."""
+
+
+@pytest.fixture
+def saved_model(tmp_path):
+    from torchparse.learn import save_checkpoint
+
+    parser = tp.pretrained("parse")
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, parser.checkpoint())
+    return path
+
+
+def test_a_saved_pipeline_loads_and_says_its_format(saved_model):
+    import torch
+
+    from torchparse.learn import CHECKPOINT_FORMAT, load_checkpoint
+
+    model, saved = load_checkpoint(saved_model)
+    assert isinstance(model, tp.RegionModel) and saved["format"] == CHECKPOINT_FORMAT
+    assert torch.load(saved_model, weights_only=True)["format"] == CHECKPOINT_FORMAT
+
+
+def test_bad_checkpoints_are_refused_with_the_reason(saved_model, tmp_path):
+    import torch
+
+    from torchparse.learn import load_checkpoint
+
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        load_checkpoint(tmp_path / "none.pt")
+    data = saved_model.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or not a torch checkpoint"):
+        load_checkpoint(tmp_path / "cut.pt")
+    (tmp_path / "text.pt").write_text("hello")
+    with pytest.raises(ValueError, match="truncated or not a torch checkpoint"):
+        load_checkpoint(tmp_path / "text.pt")
+    saved = torch.load(saved_model, weights_only=True)
+    torch.save({**saved, "extra": _Payload()}, tmp_path / "pickled.pt")
+    with pytest.raises(ValueError, match=r"refusing .*pickled Python objects.*weights_only=True"):
+        load_checkpoint(tmp_path / "pickled.pt")
+    torch.save({**saved, "format": 99}, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="newer torchparse"):
+        load_checkpoint(tmp_path / "future.pt")
+    torch.save({"state_dict": saved["state_dict"]}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a torchparse checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    # the weights of one skeleton under the settings of another
+    edge = tp.PoseModel(tp.PartTree.human10(), tp.fit_geometry(tp.PartTree.human10(), _joints(), None, 6, 4), 6, 4)
+    torch.save({"model_config": edge.config(), "state_dict": saved["state_dict"]}, tmp_path / "mixed.pt")
+    with pytest.raises(ValueError, match="weights do not fit"):
+        load_checkpoint(tmp_path / "mixed.pt")
+
+
+def _joints():
+    from torchparse.data.synthetic import SyntheticFigures
+
+    return np.stack([e.joints for e in SyntheticFigures(8, seed=0)])
+
+
+def test_scripts_end_with_the_reason_for_a_bad_checkpoint(tmp_path):
+    from torchparse.cli import eval_main
+
+    (tmp_path / "cut.pt").write_bytes(b"PK\x03\x04 not really")
+    with pytest.raises(SystemExit, match=r"error: cannot read .*cut\.pt"):
+        eval_main(["--checkpoint", str(tmp_path / "cut.pt")])
+    with pytest.raises(SystemExit, match="error: checkpoint not found"):
+        parse_main(["x.jpg", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "none.pt")])

@@ -357,12 +357,12 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     if args.resume:
         if not edge_path.exists():
             raise SystemExit(f"--resume: no checkpoint at {edge_path}")
-        edge_model, edge_resume = load_checkpoint(edge_path, args.device)
+        edge_model, edge_resume = _load(edge_path, args.device)
         keep = {"epochs": config.epochs, "region_epochs": config.region_epochs, "out": config.out}
         config = _config_from(edge_resume.get("run_config", {}), **keep)
         logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
         if pipeline_path.exists():
-            region_model, region_resume = load_checkpoint(pipeline_path, args.device)
+            region_model, region_resume = _load(pipeline_path, args.device)
     features = featurizer(config)
     train_data = _training_data(config, features)
     if edge_resume is None:
@@ -454,13 +454,21 @@ def _eval_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _load(path: str | Path, device: str) -> tuple[PoseModel, dict]:
+    """:func:`load_checkpoint` for a script: a bad file ends the run with its reason, not a traceback."""
+    try:
+        return load_checkpoint(path, device)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+
+
 def load_any(
     checkpoint: str | None, pretrained_name: str | None, device: str
 ) -> tuple[PoseModel | IterativeParser, dict]:
     """A parser (pipeline checkpoint or a shipped model) or an edge model, with its checkpoint dict."""
     if pretrained_name is not None:
         return pretrained(pretrained_name, device), pretrained_checkpoint(pretrained_name)
-    model, saved = load_checkpoint(checkpoint, device)
+    model, saved = _load(checkpoint, device)
     if isinstance(model, RegionModel):
         return IterativeParser.from_checkpoint(saved).to(device), saved
     return model, saved
@@ -611,7 +619,7 @@ def export_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
     p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
     args = p.parse_args(argv)
-    model, saved = load_checkpoint(args.checkpoint)
+    model, saved = _load(args.checkpoint, "cpu")
     if not isinstance(model, RegionModel):
         raise SystemExit(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
     parser = IterativeParser.from_checkpoint(saved)
