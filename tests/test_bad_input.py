@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 
 import cv2
 import numpy as np
@@ -193,3 +194,44 @@ def test_scripts_end_with_the_reason_for_a_bad_checkpoint(tmp_path):
         eval_main(["--checkpoint", str(tmp_path / "cut.pt")])
     with pytest.raises(SystemExit, match="error: checkpoint not found"):
         parse_main(["x.jpg", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "none.pt")])
+
+
+# -- options ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (["--orientations", "0"], "--orientations must be >= 1, got 0"),
+        (["--lr", "-0.1"], "learning rate must be positive"),
+        (["--epochs", "-1"], "epochs must be a whole number >= 0"),
+        (["--batch-size", "0"], "batch_size must be a whole number >= 1"),
+        (["--bin-coverage", "1.5"], "--bin-coverage must be in"),
+        (["--stride", "500"], "--stride 500 is larger than the smallest training image side"),
+    ],
+)
+def test_nonsensical_training_options_end_the_run_naming_them(option, message, tmp_path):
+    from torchparse.cli import train_main
+
+    args = ["--out", str(tmp_path), "--train-images", "4", "--test-images", "2", "--epochs", "1", *option]
+    with pytest.raises(SystemExit, match=re.escape(message)):
+        train_main(args)
+    assert not (tmp_path / "edge.pt").exists()
+
+
+def test_negative_iterations_are_refused(tmp_path):
+    from torchparse.cli import eval_main
+
+    with pytest.raises(SystemExit, match="--iterations must be >= 0"):
+        eval_main(["--pretrained", "parse", "--iterations", "-1"])
+    with pytest.raises(SystemExit, match="--iterations must be >= 0"):
+        parse_main(["x.jpg", "--out", str(tmp_path), "--iterations", "-2"])
+
+
+def test_train_config_checks_its_values():
+    from torchparse.learn import TrainConfig
+
+    with pytest.raises(ValueError, match="learning rate"):
+        TrainConfig(lr=float("nan"))
+    with pytest.raises(ValueError, match="optimizer"):
+        TrainConfig(optimizer="lbfgs")

@@ -331,6 +331,23 @@ def _config_from(saved: dict, **overrides) -> RunConfig:
     return config
 
 
+def _check_settings(config: RunConfig) -> None:
+    """Nonsensical options end the run before any work, each named."""
+    problems = [
+        f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}"
+        for name, low in (("orientations", 1), ("stride", 1), ("region_epochs", 0), ("iterations", 0), ("bin_size", 1))
+        if getattr(config, name) < low
+    ]
+    if not 0 < config.bin_coverage <= 1:
+        problems.append(f"--bin-coverage must be in (0, 1], got {config.bin_coverage}")
+    try:
+        TrainConfig(config.epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+    except ValueError as err:
+        problems.append(str(err))
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
 def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
     mirror = config.mirror and config.dataset != "synthetic"
     parts = [load_split(config, "train", mirror=mirror, features=features)]
@@ -363,8 +380,12 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
         if pipeline_path.exists():
             region_model, region_resume = _load(pipeline_path, args.device)
+    _check_settings(config)
     features = featurizer(config)
     train_data = _training_data(config, features)
+    smallest = min(min(size) for size in train_data.sizes)
+    if config.stride > smallest:
+        raise SystemExit(f"--stride {config.stride} is larger than the smallest training image side ({smallest} px)")
     if edge_resume is None:
         tree = part_tree_for(config)
         geometry = fit_geometry(
@@ -477,6 +498,8 @@ def load_any(
 def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _eval_parser().parse_args(argv)
     _setup_logging(args.verbose)
+    if args.iterations is not None and args.iterations < 0:
+        raise SystemExit(f"--iterations must be >= 0, got {args.iterations}")
     model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
     if args.dataset and args.dataset != saved.get("dataset"):
@@ -560,6 +583,8 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
     _setup_logging(args.verbose)
     if args.samples < 0:
         raise SystemExit(f"--samples must be >= 0, got {args.samples}")
+    if args.iterations is not None and args.iterations < 0:
+        raise SystemExit(f"--iterations must be >= 0, got {args.iterations}")
     if args.checkpoint:
         parser, _ = load_any(args.checkpoint, None, args.device)
         if not isinstance(parser, IterativeParser):

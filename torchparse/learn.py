@@ -117,6 +117,21 @@ class TrainConfig:
     optimizer: str = "adam"
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        problems = []
+        if not isinstance(self.epochs, int) or self.epochs < 0:
+            problems.append(f"epochs must be a whole number >= 0, got {self.epochs!r}")
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            problems.append(f"batch_size must be a whole number >= 1, got {self.batch_size!r}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            problems.append(f"the learning rate must be positive and finite, got {self.lr!r}")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            problems.append(f"weight_decay must be >= 0 and finite, got {self.weight_decay!r}")
+        if self.optimizer not in ("adam", "sgd"):
+            problems.append(f"optimizer must be 'adam' or 'sgd', got {self.optimizer!r}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
 
 def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
     params = [p for p in model.parameters() if p.requires_grad]  # frozen stages stay as they are
