@@ -7,6 +7,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
@@ -364,9 +365,30 @@ def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
+    """``train.py``; under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains on its share of
+    each batch with DistributedDataParallel (gloo on CPU, nccl on GPU), rank 0 writes the files."""
     args = _train_parser().parse_args(argv)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        cuda = args.device.startswith("cuda")
+        if cuda:
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+            torch.cuda.set_device(args.device)
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    rank = torch.distributed.get_rank() if distributed else 0
     _setup_logging(args.verbose)
+    if rank != 0:  # one process speaks for the run
+        logging.getLogger().setLevel(logging.WARNING)
+    try:
+        return _train_run(args, rank)
+    finally:
+        if distributed:
+            torch.distributed.destroy_process_group()
+
+
+def _train_run(args: argparse.Namespace, rank: int) -> int:
     config = _config_from(vars(args))
+    progress = _progress if rank == 0 else None
     torch.manual_seed(config.seed)
     out = Path(config.out)
     edge_path, pipeline_path = out / "edge.pt", out / "model.pt"
@@ -409,9 +431,10 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     def train_config(epochs: int) -> TrainConfig:
         return TrainConfig(epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
 
-    history = train(edge_model, train_data, train_config(config.epochs), edge_path, edge_resume, _progress, payload)
+    history = train(edge_model, train_data, train_config(config.epochs), edge_path, edge_resume, progress, payload)
     logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in history))
-    save_filter_image(edge_model.crf, out / "filters-edge.png")
+    if rank == 0:
+        save_filter_image(edge_model.crf, out / "filters-edge.png")
     model: PoseModel | IterativeParser = edge_model
     if config.region_epochs > 0:
         colour = ColourSettings(config.colour_bins, config.colour_prior, config.labels == "soft")
@@ -427,15 +450,18 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             train_config(config.region_epochs),
             pipeline_path,
             region_resume,
-            _progress,
+            progress,
             payload,
         )
         logger.info("region model: %s (losses per epoch: %s)", pipeline_path, ", ".join(f"{h:.3f}" for h in history))
         logger.info(
             "learned edge-feature weights per part: %s", [round(float(w), 3) for w in region_model.edge_weight.detach()]
         )
-        save_filter_image(region_model.crf, out / "filters-region.png")
+        if rank == 0:
+            save_filter_image(region_model.crf, out / "filters-region.png")
         model = parser
+    if rank != 0:
+        return 0
     try:
         test_data = load_split(config, "test", features=features)
     except ValueError as err:  # e.g. LSP's test half is not in this copy

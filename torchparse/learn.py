@@ -35,6 +35,7 @@ __all__ = [
     "prepare",
     "read_checkpoint",
     "save_checkpoint",
+    "shard_batch",
     "train",
 ]
 
@@ -341,6 +342,11 @@ def train(
     """
     check_training_poses(model, data)
     optimizer = _optimizer(model, config)
+    rank, world = _rank_and_world()
+    net = _SummedLoss(model)
+    if world > 1:  # gradients averaged over the processes by DistributedDataParallel
+        device = model._device
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device] if device.type == "cuda" else None)
     history: list[float] = []
     start_epoch = 0
     if resume is not None:
@@ -354,31 +360,39 @@ def train(
             iterator = (
                 chunks if progress is None else progress(chunks, len(chunks), f"epoch {epoch + 1}/{config.epochs}")
             )
-            total, count = 0.0, 0
+            total, count, stopping = 0.0, 0, False
             for index in iterator:
-                feats, poses, known, sizes = _batch_inputs(model, data, index)
-                loss = model.nll(feats, poses, sizes, known=known).mean()
-                if not bool(torch.isfinite(loss)):
+                shard, weight = shard_batch(index, rank, world)
+                feats, poses, known, sizes = _batch_inputs(model, data, shard)
+                shard_sum = net(feats, poses, sizes, known) * weight
+                # every process sees the whole batch's loss and anyone's stop request
+                stats = torch.stack([shard_sum.detach().double().cpu(), torch.tensor(float(stop.requested))])
+                if world > 1:
+                    stats = _all_reduce(stats, model._device)
+                loss = float(stats[0]) / len(index)
+                if not math.isfinite(loss):
                     raise FloatingPointError(
-                        f"loss became {loss.item()} at step {step} (epoch {epoch + 1}); the last checkpoint is kept"
+                        f"loss became {loss} at step {step} (epoch {epoch + 1}); the last checkpoint is kept"
                     )
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                # DistributedDataParallel averages over processes: scale so that the mean is the batch's
+                (shard_sum * (world / len(index))).backward()
                 optimizer.step()
                 step += 1
-                total += loss.item() * len(index)
+                total += loss * len(index)
                 count += len(index)
                 if hasattr(iterator, "set_postfix"):
-                    iterator.set_postfix(loss=f"{loss.item():.3f}")
-                logger.debug("epoch %d step %d: loss %.4f", epoch + 1, step, loss.item())
-                if stop.requested:
+                    iterator.set_postfix(loss=f"{loss:.3f}")
+                logger.debug("epoch %d step %d: loss %.4f", epoch + 1, step, loss)
+                if float(stats[1]) > 0:
+                    stopping = True
                     break
-            if stop.requested:
+            if stopping:
                 logger.warning("stopped during epoch %d; the checkpoint keeps the last finished epoch", epoch + 1)
                 break
             history.append(total / max(count, 1))
             logger.info("epoch %d: mean -log P(L_gt | I) = %.4f", epoch + 1, history[-1])
-            if checkpoint is not None:
+            if checkpoint is not None and rank == 0:
                 save_checkpoint(
                     checkpoint,
                     {
@@ -392,7 +406,44 @@ def train(
                         **(extra_payload or {}),
                     },
                 )
+            if world > 1:
+                torch.distributed.barrier()
     return history
+
+
+class _SummedLoss(torch.nn.Module):
+    """The sum of -log P(L_gt | I) over a batch as a module's forward (what DistributedDataParallel wraps)."""
+
+    def __init__(self, model: PoseModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, features: Tensor, poses: Tensor, sizes: list, known: Tensor) -> Tensor:
+        return self.model.nll(features, poses, sizes, known=known).sum()
+
+
+def _rank_and_world() -> tuple[int, int]:
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _all_reduce(stats: Tensor, device: torch.device) -> Tensor:
+    backend_device = device if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
+    stats = stats.to(backend_device)
+    torch.distributed.all_reduce(stats)
+    return stats.cpu()
+
+
+def shard_batch(index: Sequence[int], rank: int, world: int) -> tuple[list[int], float]:
+    """This process's share of a batch (every ``world``-th example from ``rank``) and its weight.
+
+    A process whose share would be empty (a batch smaller than the number of processes) takes the
+    batch's first example with weight 0, so that every process still runs a step.
+    """
+    shard = list(index)[rank::world]
+    return (shard, 1.0) if shard else ([index[0]], 0.0)
 
 
 def _epoch_batches(data: Prepared, batch_size: int, seed: int, pool: int = 8) -> list[list[int]]:
