@@ -235,3 +235,27 @@ def test_train_config_checks_its_values():
         TrainConfig(lr=float("nan"))
     with pytest.raises(ValueError, match="optimizer"):
         TrainConfig(optimizer="lbfgs")
+
+
+def test_a_data_set_with_an_unreadable_image_is_evaluated_without_it(tmp_path, colour_image, caplog):
+    from torchparse.cli import RunConfig, load_split
+
+    (tmp_path / "images").mkdir()
+    _write(tmp_path / "images" / "a.png", colour_image)
+    (tmp_path / "images" / "b.jpg").write_text("not a picture")
+    coco = {
+        "images": [
+            {"id": 1, "file_name": "a.png", "width": 70, "height": 90},
+            {"id": 2, "file_name": "b.jpg", "width": 70, "height": 90},
+        ],
+        "annotations": [
+            {"id": i, "image_id": i, "category_id": 1, "num_keypoints": 2, "keypoints": [10, 10, 2, 30, 40, 2]}
+            for i in (1, 2)
+        ],
+        "categories": [{"id": 1, "name": "thing", "keypoints": ["top", "bottom"], "skeleton": [[1, 2]]}],
+    }
+    (tmp_path / "test.json").write_text(json.dumps(coco))
+    with caplog.at_level(logging.ERROR):
+        data = load_split(RunConfig(dataset="coco", root=str(tmp_path)), "test")
+    assert data.names == ["a.png"] and len(data.skipped) == 1 and "b.jpg" in data.skipped[0]
+    assert "b.jpg" in caplog.text

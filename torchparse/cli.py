@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 
 from .data import CocoKeypoints, FirstImages, LSPDataset, MirroredDataset, ParseDataset, Resized, SyntheticFigures
 from .data.base import JointDataset
-from .data.images import ImageFiles, image_paths
+from .data.images import ImageFiles, ImageReadError, image_paths
 from .features import EdgeFeatures
 from .learn import (
     Prepared,
@@ -152,8 +152,18 @@ def load_split(
         data = FirstImages(data, limit)
     if mirror:
         data = MirroredDataset(data)
-    examples = list(_progress(data, len(data), f"features ({split})"))
-    return prepare(examples, features or featurizer(config), keep_images=True)
+    examples, skipped = [], []
+    for i in _progress(range(len(data)), len(data), f"features ({split})"):
+        try:
+            examples.append(data[i])
+        except (OSError, ImageReadError) as err:  # one bad file is reported and left out, not fatal
+            logger.error("skipped example %d of the %s split: %s", i, split, err)
+            skipped.append(str(err))
+    if not examples:
+        raise SystemExit(f"none of the {len(data)} images of the {split} split could be read")
+    prepared = prepare(examples, features or featurizer(config), keep_images=True)
+    prepared.skipped = skipped
+    return prepared
 
 
 def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
@@ -551,6 +561,9 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         ]
         Path(args.predictions).write_text(json.dumps(entries, indent=1))
         print(f"MAP joints of {len(entries)} images (iteration {len(metrics) - 1}) written to {args.predictions}")
+    if data.skipped:
+        print(f"skipped {len(data.skipped)} images that could not be read (see the log above)")
+        return 1
     return 0
 
 

@@ -14,7 +14,7 @@ import pickle
 import signal
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,7 @@ class Prepared:
         joints: ``(N, J, 2)`` float64 keypoints; labelled: ``(N, J)`` bool.
         names: image names.
         images: the RGB uint8 images ``(h, w, 3)`` when kept (the region model needs them).
+        skipped: why examples of the source were left out (e.g. an image file that cannot be read).
     """
 
     features: list[Tensor]
@@ -58,6 +59,7 @@ class Prepared:
     labelled: np.ndarray
     names: list[str]
     images: list[np.ndarray] | None = None
+    skipped: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.features)
