@@ -255,7 +255,40 @@ def test_a_data_set_with_an_unreadable_image_is_evaluated_without_it(tmp_path, c
         "categories": [{"id": 1, "name": "thing", "keypoints": ["top", "bottom"], "skeleton": [[1, 2]]}],
     }
     (tmp_path / "test.json").write_text(json.dumps(coco))
+    tree = {
+        "keypoints": ["top", "bottom"],
+        "keypoint_mirror": [0, 1],
+        "parts": [{"name": "stick", "parent": None, "proximal": ["top"], "distal": ["bottom"]}],
+    }
+    (tmp_path / "tree.json").write_text(json.dumps(tree))
+    config = RunConfig(dataset="coco", root=str(tmp_path), part_tree=str(tmp_path / "tree.json"))
     with caplog.at_level(logging.ERROR):
-        data = load_split(RunConfig(dataset="coco", root=str(tmp_path)), "test")
+        data = load_split(config, "test")
     assert data.names == ["a.png"] and len(data.skipped) == 1 and "b.jpg" in data.skipped[0]
     assert "b.jpg" in caplog.text
+    # a part tree over other keypoint names than the file's is refused, naming them
+    stick = {"name": "stick", "parent": None, "proximal": ["top"], "distal": ["tail"]}
+    (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["top", "tail"], "parts": [stick]}))
+    with pytest.raises(SystemExit, match=r"the data set has no \['tail'\]"):
+        load_split(config, "test")
+    (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["top", "tail"]}))
+    with pytest.raises(SystemExit, match=r"--part-tree .*tree\.json: part 'stick' uses keypoint 'bottom'"):
+        load_split(config, "test")
+    (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["bottom", "top"]}))
+    with pytest.raises(SystemExit, match="another order"):
+        load_split(config, "test")
+
+
+def test_a_joint_without_coordinates_is_unlabelled():
+    from pathlib import Path
+
+    from torchparse.data import ParseDataset
+
+    root = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "PARSE"
+    if not root.is_dir():
+        pytest.skip(f"the PARSE data set is not at {root}")
+    data = ParseDataset(root, "train")
+    data._joints[data.indices[0], 3] = np.nan  # as a label file with a missing joint would hold
+    example = data[0]
+    assert not example.labelled[3] and not example.visible[3] and np.isnan(example.joints[3]).all()
+    assert example.labelled.sum() == 13

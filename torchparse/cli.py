@@ -98,7 +98,10 @@ class RunConfig:
 
 def part_tree_for(config: RunConfig) -> PartTree:
     if config.part_tree:
-        return PartTree.from_dict(json.loads(Path(config.part_tree).read_text()))
+        try:
+            return PartTree.from_dict(json.loads(Path(config.part_tree).read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise SystemExit(f"--part-tree {config.part_tree}: {err}") from None
     if config.dataset == "coco":
         raise SystemExit("--dataset coco needs --part-tree FILE.json (parts over the data set's keypoint names)")
     return PartTree.human10()
@@ -137,6 +140,18 @@ def featurizer(config: RunConfig) -> EdgeFeatures:
         raise SystemExit(f"--features / --edge-blur: {err}") from None
 
 
+def _check_keypoints(data: JointDataset, tree: PartTree) -> None:
+    """The part tree's keypoints must be the data set's joints, in its order (joints are read by index)."""
+    names = list(getattr(data, "joint_names", ()))
+    if names and names != list(tree.keypoints):
+        missing = [k for k in tree.keypoints if k not in names]
+        detail = f"the data set has no {missing}" if missing else "they are in another order"
+        raise SystemExit(
+            f"the part tree's keypoints {list(tree.keypoints)} do not match the data set's {names}: {detail}; "
+            "list the data set's keypoints in its own order in the part tree"
+        )
+
+
 def load_split(
     config: RunConfig,
     split: str,
@@ -146,6 +161,7 @@ def load_split(
     limit: int | None = None,
 ) -> Prepared:
     data = dataset_split(config, split, root)
+    _check_keypoints(data, part_tree_for(config))
     if config.longest_side:
         data = Resized(data, config.longest_side)
     if limit is not None:

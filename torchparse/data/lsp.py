@@ -87,11 +87,13 @@ class LSPDataset(JointDataset):
     def __getitem__(self, index: int) -> Example:
         i = check_index(index, len(self))
         k = self.indices[i]
+        joints = self._joints[k].copy()
+        labelled = np.isfinite(joints).all(-1)  # a NaN coordinate: the joint is not labelled
         return Example(
             image=read_rgb(self._image_dir / self.names[i]),
-            joints=self._joints[k].copy(),
-            visible=self._visible[k].copy(),
-            labelled=np.ones(len(self.joint_names), dtype=bool),
+            joints=np.where(labelled[:, None], joints, np.nan),
+            visible=self._visible[k] & labelled,
+            labelled=labelled,
             name=self.names[i],
             meta={"index": k},
         )

@@ -84,12 +84,13 @@ class ParseDataset(JointDataset):
     def __getitem__(self, index: int) -> Example:
         i = check_index(index, len(self))
         k = self.indices[i]
-        J = len(self.joint_names)
+        joints = self._joints[k].copy()
+        labelled = np.isfinite(joints).all(-1)  # a NaN coordinate: the joint is not labelled
         return Example(
             image=read_rgb(self.root / self.names[i]),
-            joints=self._joints[k].copy(),
-            visible=np.ones(J, dtype=bool),
-            labelled=np.ones(J, dtype=bool),
+            joints=np.where(labelled[:, None], joints, np.nan),
+            visible=labelled.copy(),
+            labelled=labelled,
             name=self.names[i],
             meta={"index": k},
         )
