@@ -258,3 +258,44 @@ def test_bins_can_cover_a_central_fraction_of_the_deviations(tree, synthetic):
     _, poses, _, _ = _inputs(model, train_set, outside)
     with pytest.raises(UnsupportedPoseError):
         model.check_supported(poses)
+
+
+@pytest.mark.parametrize("stop_after", [1, 3])
+def test_ctrl_c_saves_inside_an_epoch_and_resume_gives_the_straight_result(tree, synthetic, tmp_path, stop_after):
+    """Train 2 epochs straight, or stop (as Ctrl-C does) after a few steps and resume from the save."""
+    import torchparse.learn as learn
+
+    train_set, _ = synthetic
+    geometry = fit_geometry(tree, train_set.joints, None, 6, 4)
+    config = TrainConfig(epochs=2, batch_size=16, seed=5)  # 64 images: 4 batches an epoch
+    straight = PoseModel(tree, geometry, 6, 4)
+    straight_history = train(straight, train_set, config)
+
+    class StopAfter(learn._StopRequested):
+        calls = 0
+
+        @property
+        def requested(self):  # read once per step, before the step
+            StopAfter.calls += 1
+            return StopAfter.calls >= stop_after
+
+        @requested.setter
+        def requested(self, value):
+            pass
+
+    path = tmp_path / "model.pt"
+    interrupted = PoseModel(tree, geometry, 6, 4)
+    original = learn._StopRequested
+    learn._StopRequested = StopAfter
+    try:
+        with pytest.raises(learn.TrainingInterruptedError, match=f"after batch {stop_after} of 4 in epoch 1"):
+            train(interrupted, train_set, config, checkpoint=path)
+    finally:
+        learn._StopRequested = original
+    saved = torch.load(path, weights_only=True)
+    assert saved["epoch"] == 0 and saved["partial"]["batches"] == stop_after
+    resumed, checkpoint = load_checkpoint(path)
+    history = train(resumed, train_set, config, checkpoint=path, resume=checkpoint)
+    np.testing.assert_allclose(history, straight_history, rtol=1e-6)
+    for a, b in zip(straight.parameters(), resumed.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)

@@ -24,6 +24,7 @@ from .features import EdgeFeatures
 from .learn import (
     Prepared,
     TrainConfig,
+    TrainingInterruptedError,
     concat_prepared,
     evaluate,
     load_checkpoint,
@@ -407,6 +408,9 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         logging.getLogger().setLevel(logging.WARNING)
     try:
         return _train_run(args, rank)
+    except TrainingInterruptedError as stopped:
+        print(f"{stopped}; run the same command with --resume to continue")
+        return 130
     finally:
         if distributed:
             torch.distributed.destroy_process_group()

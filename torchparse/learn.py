@@ -28,6 +28,7 @@ from .model import PoseModel, UnsupportedPoseError, model_from_config
 __all__ = [
     "Prepared",
     "TrainConfig",
+    "TrainingInterruptedError",
     "batches",
     "concat_prepared",
     "evaluate",
@@ -287,6 +288,15 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return model, checkpoint
 
 
+class TrainingInterruptedError(Exception):
+    """Training was interrupted (Ctrl-C) and its state saved: ``checkpoint`` resumes it exactly."""
+
+    def __init__(self, message: str, checkpoint: str | Path | None) -> None:
+        where = f"; saved to {checkpoint} (resume from it to continue)" if checkpoint is not None else ""
+        super().__init__(message + where)
+        self.checkpoint = checkpoint
+
+
 class _StopRequested:
     """Turns Ctrl-C into a flag checked between steps, so the epoch's state can be saved."""
 
@@ -341,6 +351,9 @@ def train(
         UnsupportedPoseError, ValueError: before any step, for a pose the model cannot hold.
         FloatingPointError: when a loss turns NaN or infinite, naming the step; the last
             checkpoint is kept.
+        TrainingInterruptedError: after Ctrl-C, once the step in progress is done and the state (also
+            inside an epoch) is saved to ``checkpoint``; resuming from it gives the same result
+            as training straight through.
     """
     check_training_poses(model, data)
     optimizer = _optimizer(model, config)
@@ -355,14 +368,30 @@ def train(
         optimizer.load_state_dict(resume["optimizer"])
         history = list(resume.get("history", []))
         start_epoch = int(resume["epoch"])
-    step = start_epoch * math.ceil(len(data) / config.batch_size)
+    partial = (resume or {}).get("partial")  # stopped inside an epoch: where, and its loss so far
+    step = start_epoch * math.ceil(len(data) / config.batch_size) + (partial["batches"] if partial else 0)
+
+    def payload(epoch: int, **more) -> dict:
+        return {
+            "model_config": model.config(),
+            "state_dict": model.state_dict(),
+            "skeleton": model.crf.skeleton.to_dict(),
+            "optimizer": optimizer.state_dict(),
+            "epoch": epoch,
+            "history": history,
+            "train_config": _plain(config),
+            **(extra_payload or {}),
+            **more,
+        }
+
     with _StopRequested() as stop:
         for epoch in range(start_epoch, config.epochs):
             chunks = _epoch_batches(data, config.batch_size, config.seed * 1000 + epoch)
-            iterator = (
-                chunks if progress is None else progress(chunks, len(chunks), f"epoch {epoch + 1}/{config.epochs}")
-            )
-            total, count, stopping = 0.0, 0, False
+            done, total, count, stop_seen = 0, 0.0, 0, False
+            if partial and epoch == start_epoch:  # the batches of this epoch done before the stop
+                done, total, count = partial["batches"], partial["total"], partial["count"]
+            todo = chunks[done:]
+            iterator = todo if progress is None else progress(todo, len(todo), f"epoch {epoch + 1}/{config.epochs}")
             for index in iterator:
                 shard, weight = shard_batch(index, rank, world)
                 feats, poses, known, sizes = _batch_inputs(model, data, shard)
@@ -386,30 +415,26 @@ def train(
                 if hasattr(iterator, "set_postfix"):
                     iterator.set_postfix(loss=f"{loss:.3f}")
                 logger.debug("epoch %d step %d: loss %.4f", epoch + 1, step, loss)
+                done += 1
                 if float(stats[1]) > 0:
-                    stopping = True
+                    stop_seen = True
                     break
-            if stopping:
-                logger.warning("stopped during epoch %d; the checkpoint keeps the last finished epoch", epoch + 1)
-                break
+            if stop_seen and done < len(chunks):
+                if checkpoint is not None and rank == 0:
+                    save_checkpoint(
+                        checkpoint, payload(epoch, partial={"batches": done, "total": total, "count": count})
+                    )
+                raise TrainingInterruptedError(
+                    f"stopped after batch {done} of {len(chunks)} in epoch {epoch + 1}", checkpoint
+                )
             history.append(total / max(count, 1))
             logger.info("epoch %d: mean -log P(L_gt | I) = %.4f", epoch + 1, history[-1])
             if checkpoint is not None and rank == 0:
-                save_checkpoint(
-                    checkpoint,
-                    {
-                        "model_config": model.config(),
-                        "state_dict": model.state_dict(),
-                        "skeleton": model.crf.skeleton.to_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "epoch": epoch + 1,
-                        "history": history,
-                        "train_config": _plain(config),
-                        **(extra_payload or {}),
-                    },
-                )
+                save_checkpoint(checkpoint, payload(epoch + 1))
             if world > 1:
                 torch.distributed.barrier()
+            if stop_seen and epoch + 1 < config.epochs:
+                raise TrainingInterruptedError(f"stopped at the end of epoch {epoch + 1}", checkpoint)
     return history
 
 
