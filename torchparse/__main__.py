@@ -8,6 +8,7 @@ COMMANDS = {"train": train_main, "eval": eval_main, "parse": parse_main, "export
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``python -m torchparse train|eval|parse|export ...`` to its command."""
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] not in COMMANDS:
         print(

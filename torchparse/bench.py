@@ -139,6 +139,7 @@ class Bench:
         self.extra: dict = {}
 
     def add(self, section: str, what: str, batch: int, stats: dict | None, note: str = "", **more) -> None:
+        """Record one row and print it (times in ms, total and per image)."""
         row = {"section": section, "what": what, "batch": batch, **(stats or {}), "note": note, **more}
         self.rows.append(row)
         seconds = row.get("median_s")
@@ -146,9 +147,11 @@ class Bench:
         print(f"{section:<10} {what:<44} {batch:>5}  {shown:<24} {note}", flush=True)
 
     def time(self, fn: Callable[[], object], repeat: int | None = None) -> dict:
+        """Median timing of ``fn`` on this bench's device (see :func:`timed`)."""
         return timed(fn, self.device, repeat or self.args.repeat)
 
     def yardstick(self) -> None:
+        """The machine's own float32 matmul and conv2d rates, GFLOP/s."""
         n = 2048
         a = torch.randn(n, n, device=self.device)
         stats = self.time(lambda: a @ a)
@@ -163,6 +166,7 @@ class Bench:
         self.add("machine", "float32 conv2d 8x64x128x128, 64 3x3", 1, stats, f"{gflops:.1f} GFLOP/s")
 
     def per_image(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
+        """Stage-by-stage parse timings at every batch size in ``--batches``."""
         for batch in self.args.batches:
             self._per_batch(parser, (images * (-(-batch // len(images))))[:batch], batch == self.args.batches[0])
 
@@ -209,6 +213,7 @@ class Bench:
             self.add("profile", e.key, len(images), stats, share)
 
     def training(self, parser: IterativeParser, data: Prepared) -> None:
+        """One training step (forward + backward, batch 8) and, unless ``--no-epoch``, one epoch."""
         edge = parser.edge_model
         model = PoseModel.from_config(edge.config()).to(self.device)
         model.load_state_dict(edge.state_dict())
@@ -233,6 +238,7 @@ class Bench:
             self.add("train", f"one epoch, {len(data)} images (Adam, batch 8)", len(data), stats, "one run")
 
     def scaling(self, images: list[np.ndarray]) -> None:
+        """Full-parse time against image area and orientations, sum-product against parts."""
         side_parser = human_parser(self.args.orientations, self.device)
         sides = [100, 200, 300, 400]
         seconds = []
@@ -263,6 +269,7 @@ class Bench:
         self.add("parts", "fitted exponent of time vs parts", 1, None, f"{self.extra['parts_exponent']:.2f}")
 
     def memory(self) -> None:
+        """Peak memory of loading, inference (batch 1) and a training step (batch 8), each in a fresh process."""
         for what in ("idle", "inference", "train"):
             command = [sys.executable, "-m", "torchparse.bench", "--memory-probe", what, "--device", self.args.device]
             command += ["--orientations", str(self.args.orientations), "--parse-root", str(self.args.parse_root)]
@@ -356,6 +363,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark (see the module docstring); returns the exit status."""
     args = _parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

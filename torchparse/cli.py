@@ -98,6 +98,7 @@ class RunConfig:
 
 
 def part_tree_for(config: RunConfig) -> PartTree:
+    """The part tree of a run: ``--part-tree FILE.json`` or the 10-part human."""
     if config.part_tree:
         try:
             return PartTree.from_dict(json.loads(Path(config.part_tree).read_text()))
@@ -135,6 +136,7 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
 
 
 def featurizer(config: RunConfig) -> EdgeFeatures:
+    """The edge features of a run (``--features``, ``--edge-blur``)."""
     try:
         return EdgeFeatures(config.features, config.edge_blur)
     except ValueError as err:
@@ -161,6 +163,8 @@ def load_split(
     features: EdgeFeatures | None = None,
     limit: int | None = None,
 ) -> Prepared:
+    """One split's examples with features computed (and images kept); unreadable images are left
+    out with the reason in ``skipped``."""
     data = dataset_split(config, split, root)
     _check_keypoints(data, part_tree_for(config))
     if config.longest_side:
@@ -281,6 +285,7 @@ def print_report(metrics: list[dict], title: str) -> None:
 
 
 def metrics_json(metrics: list[dict]) -> list[dict]:
+    """The report of every iteration as plain data (for ``--metrics`` and ``test_metrics.json``)."""
     return [{"iteration": i, **{k: v for k, v in m.items() if k != "predictions"}} for i, m in enumerate(metrics)]
 
 
@@ -552,6 +557,7 @@ def load_any(
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
+    """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split."""
     args = _eval_parser().parse_args(argv)
     _setup_logging(args.verbose)
     if args.iterations is not None and args.iterations < 0:
@@ -638,6 +644,7 @@ def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
 
 
 def parse_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m torchparse parse``: a Fig. 4-style picture and a JSON per image."""
     args = _parse_parser().parse_args(argv)
     _setup_logging(args.verbose)
     if args.samples < 0:
@@ -695,6 +702,7 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
 
 
 def export_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m torchparse export``: a pipeline checkpoint's weights and settings alone."""
     p = argparse.ArgumentParser(
         prog="python -m torchparse export",
         description="Write a pipeline checkpoint's weights and settings alone (no optimiser state): "

@@ -126,6 +126,7 @@ class TreeCRF(nn.Module):
 
     @property
     def num_parts(self) -> int:
+        """``K``, the number of parts."""
         return len(self.skeleton)
 
     def grid_size(self, height: int, width: int) -> tuple[int, int]:

@@ -258,6 +258,7 @@ class EdgeFeatures:
 
     @property
     def channels(self) -> int:
+        """``C``, the number of feature channels."""
         return 1 if self.kind == "edges" else int(self.kind[8:])
 
     def __call__(self, image: np.ndarray | Tensor) -> Tensor:
@@ -265,4 +266,5 @@ class EdgeFeatures:
         return soften(raw, self.blur)
 
     def to_dict(self) -> dict:
+        """Plain-data form (for checkpoints)."""
         return {"kind": self.kind, "blur": float(self.blur)}

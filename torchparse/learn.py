@@ -67,6 +67,7 @@ class Prepared:
 
     @property
     def sizes(self) -> list[tuple[int, int]]:
+        """Each example's real ``(h, w)``."""
         return [tuple(f.shape[-2:]) for f in self.features]
 
 

@@ -82,10 +82,12 @@ class PoseModel(nn.Module):
 
     @property
     def num_orientations(self) -> int:
+        """``T``."""
         return self.crf.num_orientations
 
     @property
     def stride(self) -> int:
+        """State-grid step in pixels."""
         return self.crf.stride
 
     # -- plain-data form ---------------------------------------------------------------------------
@@ -96,6 +98,7 @@ class PoseModel(nn.Module):
 
     @classmethod
     def from_config(cls, config: dict) -> PoseModel:
+        """Rebuild from :meth:`config` (the weights are loaded separately)."""
         return cls(
             PartTree.from_dict(config["tree"]),
             PartGeometry.from_dict(config["geometry"]),
@@ -282,17 +285,21 @@ class RegionModel(PoseModel):
 
     @property
     def edge_channels(self) -> int:
+        """``C_e``, the edge model's feature channels (the first of the region model's features)."""
         return self.edge_model.settings["in_channels"]
 
     @property
     def num_groups(self) -> int:
+        """``G``, the number of colour-model groups (label images)."""
         return max(self.groups) + 1
 
     def config(self) -> dict:
+        """Everything but the weights, as plain data (the edge model's included)."""
         return {"kind": "region", "edge": self.edge_model.config(), "colour": self.colour.to_dict()}
 
     @classmethod
     def from_config(cls, config: dict) -> RegionModel:
+        """Rebuild from :meth:`config` (the weights are loaded separately)."""
         return cls(PoseModel.from_config(config["edge"]), ColourSettings(**config["colour"]))
 
     def unaries(

@@ -95,10 +95,12 @@ class Part(nn.Module):
 
     @property
     def size(self) -> tuple[int, int]:
+        """``(h, w)`` of the part's filter in feature-map pixels."""
         return self.rotator.size
 
     @property
     def in_channels(self) -> int:
+        """``C``, the feature channels this part reads."""
         return self.filter.shape[0]
 
     @property

@@ -93,6 +93,7 @@ class PartTree:
 
     @property
     def symmetric_pairs(self) -> list[tuple[int, int]]:
+        """Index pairs of left/right mirror-image parts."""
         return [(i, j) for i, j in enumerate(self.mirror_parts) if i < j]
 
     def __len__(self) -> int:
@@ -137,6 +138,7 @@ class PartTree:
             return np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], np.nan)
 
     def to_dict(self) -> dict:
+        """Plain-data form (JSON-able; the inverse of ``from_dict``)."""
         return {
             "keypoints": list(self.keypoints),
             "keypoint_mirror": list(self.keypoint_mirror),
@@ -229,6 +231,7 @@ class PartGeometry:
         return [(max(1, round(length) + 1), w) for length, w in zip(self.lengths, self.widths, strict=True)]
 
     def to_dict(self) -> dict:
+        """Plain-data form (JSON-able; the inverse of ``from_dict``)."""
         return {
             "lengths": list(self.lengths),
             "widths": list(self.widths),
@@ -239,6 +242,7 @@ class PartGeometry:
 
     @classmethod
     def from_dict(cls, data: dict) -> PartGeometry:
+        """Rebuild from :meth:`to_dict`."""
         return cls(
             [float(v) for v in data["lengths"]],
             [int(v) for v in data["widths"]],

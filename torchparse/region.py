@@ -156,6 +156,7 @@ class ColourSettings:
             raise ValueError(f"the log-ratio clip must be positive, got {self.clip}")
 
     def to_dict(self) -> dict:
+        """Plain-data form (for checkpoints)."""
         return asdict(self)
 
 

@@ -111,14 +111,17 @@ class Semiring:
 
     @staticmethod
     def sum(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+        """The semiring sum of ``x`` over ``dims``."""
         raise NotImplementedError
 
     @staticmethod
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
         raise NotImplementedError
 
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
+        """A circular semiring correlation over orientations (see the module docstring)."""
         raise NotImplementedError
 
     @classmethod
@@ -148,10 +151,12 @@ class LogSemiring(Semiring):
 
     @staticmethod
     def sum(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+        """The semiring sum of ``x`` over ``dims``."""
         return safe_logsumexp(x, dims)
 
     @staticmethod
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
         dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
         block = min(n, _BLOCK)
@@ -214,6 +219,7 @@ class LogSemiring(Semiring):
 
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
+        """A circular semiring correlation over orientations (see the module docstring)."""
         num_t = x.shape[1]
         peak = x.detach().amax(1, keepdim=True)
         supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
@@ -320,10 +326,12 @@ class MaxSemiring(Semiring):
 
     @staticmethod
     def sum(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+        """The semiring sum of ``x`` over ``dims``."""
         return x.amax(dim=dims)
 
     @staticmethod
     def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+        """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
         dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
         ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), n + length - 1)
@@ -340,6 +348,7 @@ class MaxSemiring(Semiring):
 
     @staticmethod
     def circulant(x: Tensor, w: Tensor) -> Tensor:
+        """A circular semiring correlation over orientations (see the module docstring)."""
         num_t = x.shape[1]
         # windows[b, j, y, x, d] = x[b, (j + d) mod T, y, x], a view of the orientations wrapped once
         windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)

@@ -125,9 +125,11 @@ class Skeleton:
 
     @property
     def num_parts(self) -> int:
+        """``K``, the number of parts."""
         return len(self.names)
 
     def children(self, part: int) -> list[int]:
+        """The parts whose parent is part ``i``, in part order."""
         return [i for i, p in enumerate(self.parents) if p == part]
 
     def mirror(self, part: int) -> int:
@@ -155,6 +157,7 @@ class Skeleton:
 
     @classmethod
     def from_dict(cls, data: dict) -> Skeleton:
+        """Rebuild from :meth:`to_dict`."""
         return cls(
             data["names"],
             data["parents"],

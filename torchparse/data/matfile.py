@@ -79,6 +79,7 @@ class _Reader:
         self.endian = "<"
 
     def read_file(self) -> dict[str, object]:
+        """Every variable of the file by name."""
         data = self.data
         if data[:10] == b"MATLAB 7.3" or data[512:520] == _HDF5_SIGNATURE:
             raise ValueError(
