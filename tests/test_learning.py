@@ -299,3 +299,24 @@ def test_ctrl_c_saves_inside_an_epoch_and_resume_gives_the_straight_result(tree,
     np.testing.assert_allclose(history, straight_history, rtol=1e-6)
     for a, b in zip(straight.parameters(), resumed.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_the_readme_custom_object_example_runs(tmp_path):
+    """The README's "your own articulated object" quick start, smaller."""
+    import torchparse as tp
+
+    tree = tp.PartTree.from_dict(
+        {
+            "keypoints": ["hip", "knee", "ankle"],
+            "keypoint_mirror": [0, 1, 2],
+            "parts": [
+                {"name": "thigh", "parent": None, "proximal": ["hip"], "distal": ["knee"]},
+                {"name": "shin", "parent": "thigh", "proximal": ["knee"], "distal": ["ankle"]},
+            ],
+        }
+    )
+    data = prepare(list(tp.data.SyntheticFigures(16, part_tree=tree)), tp.EdgeFeatures())
+    geometry = tp.fit_geometry(tree, data.joints, data.labelled, num_orientations=12, stride=2)
+    model = tp.PoseModel(tree, geometry, num_orientations=12, stride=2)
+    history = train(model, data, TrainConfig(epochs=2), checkpoint=tmp_path / "edge.pt")
+    assert len(history) == 2 and history[1] < history[0] and (tmp_path / "edge.pt").exists()
