@@ -10,6 +10,7 @@ import re
 import cv2
 import numpy as np
 import pytest
+import torch
 
 import torchparse as tp
 from torchparse.cli import parse_main
@@ -292,3 +293,21 @@ def test_a_joint_without_coordinates_is_unlabelled():
     example = data[0]
     assert not example.labelled[3] and not example.visible[3] and np.isnan(example.joints[3]).all()
     assert example.labelled.sum() == 13
+
+
+def test_joints_outside_the_image_are_reported_and_joints_without_coordinates_unlabelled(caplog):
+    from torchparse.data import Example
+    from torchparse.learn import prepare
+
+    image = np.zeros((40, 30, 3), np.uint8)
+    inside = np.array([[5.0, 5.0], [10.0, 20.0]])
+    outside = np.array([[5.0, 5.0], [45.0, 20.0]])  # x beyond the 30-pixel width
+    missing = np.array([[5.0, np.nan], [10.0, 20.0]])
+    examples = [
+        Example(image, j, np.ones(2, bool), np.ones(2, bool), name)
+        for j, name in ((inside, "in.png"), (outside, "out.png"), (missing, "nan.png"))
+    ]
+    with caplog.at_level(logging.WARNING):
+        data = prepare(examples, lambda im: torch.zeros(1, *im.shape[:2]))
+    assert "1 of 3 images have labelled joints outside the image, e.g. out.png: joint 1 at (45.0, 20.0)" in caplog.text
+    assert data.labelled.tolist() == [[True, True], [True, True], [False, True]]

@@ -79,8 +79,30 @@ def prepare(
     feats = [featurize(e.image) for e in examples]
     joints = np.stack([e.joints for e in examples]) if examples else np.zeros((0, 0, 2))
     labelled = np.stack([e.labelled for e in examples]) if examples else np.zeros((0, 0), bool)
+    labelled = labelled & np.isfinite(joints).all(-1)  # a joint without coordinates cannot be labelled
+    _report_joints_outside(examples, joints, labelled)
     images = [e.image for e in examples] if keep_images else None
     return Prepared(feats, joints, labelled, [e.name for e in examples], images)
+
+
+def _report_joints_outside(examples: Sequence[Example], joints: np.ndarray, labelled: np.ndarray) -> None:
+    """Warn (naming an example) about labelled joints outside their image: their parts' anchors
+    are clamped into the image when poses are encoded."""
+    outside = []
+    for i, example in enumerate(examples):
+        height, width = example.image.shape[:2]
+        x, y = joints[i, :, 0], joints[i, :, 1]
+        off = labelled[i] & ((x < -0.5) | (y < -0.5) | (x > width - 0.5) | (y > height - 0.5))
+        if off.any():
+            j = int(np.flatnonzero(off)[0])
+            outside.append(f"{example.name}: joint {j} at ({x[j]:.1f}, {y[j]:.1f}) in a {width} x {height} image")
+    if outside:
+        logger.warning(
+            "%d of %d images have labelled joints outside the image, e.g. %s; their parts are clamped into the image",
+            len(outside),
+            len(examples),
+            outside[0],
+        )
 
 
 def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
