@@ -391,8 +391,24 @@ def test_wrong_roots(tmp_path):
 @needs(PARSE_DIR)
 def test_parse_missing_image(tmp_path):
     (tmp_path / "labels.mat").write_bytes((PARSE_DIR / "labels.mat").read_bytes())
-    with pytest.raises(FileNotFoundError, match=r"im0001\.jpg"):
+    with pytest.raises(FileNotFoundError, match=r"none of the 100 PARSE image\(s\).*im0001\.jpg"):
         ParseDataset(tmp_path)
+
+
+@needs(PARSE_DIR)
+def test_parse_with_fewer_images_than_labels_and_the_reverse(tmp_path, caplog):
+    import logging
+
+    (tmp_path / "labels.mat").write_bytes((PARSE_DIR / "labels.mat").read_bytes())
+    for name in ("im0001.jpg", "im0002.jpg", "im0306.jpg"):
+        (tmp_path / name).symlink_to(PARSE_DIR / ("im0001.jpg" if name == "im0306.jpg" else name))
+    with caplog.at_level(logging.WARNING):
+        data = ParseDataset(tmp_path)
+    assert "98 PARSE image(s) of split 'train' not found, first: " in caplog.text and "im0003.jpg" in caplog.text
+    assert "1 PARSE image(s) in" in caplog.text and "have no labels and are not used, first: im0306.jpg" in caplog.text
+    assert len(data) == 100 and data[1].image.shape[2] == 3
+    with pytest.raises(FileNotFoundError, match=r"im0003\.jpg"):  # batch runs skip it with this reason
+        data[2]
 
 
 def test_resized_and_first_images_scale_joints_with_the_image():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -10,9 +11,11 @@ import numpy as np
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
 from .images import read_rgb
 from .matfile import load_mat
-from .parse import check_index
+from .parse import check_index, report_unlabelled_images
 
 __all__ = ["LSPDataset"]
+
+logger = logging.getLogger(__name__)
 
 # Standard protocol: train on images 1..1000, test on 1001..2000 (1-based, inclusive).
 _SPLITS = {"train": (1, 1000), "test": (1001, 2000), "all": (1, 2000)}
@@ -68,11 +71,17 @@ class LSPDataset(JointDataset):
             )
         self.names = [f"im{i + 1:04d}.jpg" for i in self.indices]
         image_dir = self.root / "images"
+        n_labels = n_labelled
         missing = [n for n in self.names if not (image_dir / n).is_file()]
-        if missing:
+        if len(missing) == len(self.names):
             raise FileNotFoundError(
-                f"{len(missing)} LSP image(s) of split {split!r} not found, first: {image_dir / missing[0]}"
+                f"none of the {len(missing)} LSP image(s) of split {split!r} found, first: {image_dir / missing[0]}"
             )
+        if missing:  # reported here, skipped by batch runs when read
+            logger.warning(
+                "%d LSP image(s) of split %r not found, first: %s", len(missing), split, image_dir / missing[0]
+            )
+        report_unlabelled_images(image_dir, n_labels, "LSP")
         self._image_dir = image_dir
         arr = np.asarray(joints, dtype=np.float64).transpose(2, 1, 0)  # (N, 14, 3)
         flags = arr[:, :, 2]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import operator
 import os
 from pathlib import Path
@@ -14,8 +15,19 @@ from .matfile import load_mat
 
 __all__ = ["ParseDataset"]
 
+logger = logging.getLogger(__name__)
+
 # Standard protocol: train on images 1..100, test on 101..305 (1-based, inclusive).
 _SPLITS = {"train": (1, 100), "test": (101, 305), "all": (1, 305)}
+
+
+def report_unlabelled_images(folder: Path, n_labels: int, what: str) -> None:
+    """Warn about ``imNNNN.jpg`` files beyond the labelled ones (they are not used)."""
+    extra = sorted(p.name for p in folder.glob("im*.jpg") if p.stem[2:].isdigit() and int(p.stem[2:]) > n_labels)
+    if extra:
+        logger.warning(
+            "%d %s image(s) in %s have no labels and are not used, first: %s", len(extra), what, folder, extra[0]
+        )
 
 
 def check_index(index: int, length: int) -> int:
@@ -70,11 +82,17 @@ class ParseDataset(JointDataset):
             raise ValueError(f"{labels}: ptsAll labels {pts.shape[2]} images, split {split!r} needs {first}..{last}")
         self.indices = list(range(first - 1, last))
         self.names = [f"im{i + 1:04d}.jpg" for i in self.indices]
+        n_labels = pts.shape[2]
         missing = [n for n in self.names if not (self.root / n).is_file()]
-        if missing:
+        if len(missing) == len(self.names):
             raise FileNotFoundError(
-                f"{len(missing)} PARSE image(s) of split {split!r} not found, first: {self.root / missing[0]}"
+                f"none of the {len(missing)} PARSE image(s) of split {split!r} found, first: {self.root / missing[0]}"
             )
+        if missing:  # reported here, skipped by batch runs when read
+            logger.warning(
+                "%d PARSE image(s) of split %r not found, first: %s", len(missing), split, self.root / missing[0]
+            )
+        report_unlabelled_images(self.root, n_labels, "PARSE")
         # (14, 2, N) -> (N, 14, 2), 1-based -> 0-based
         self._joints = np.ascontiguousarray(pts.transpose(2, 0, 1), dtype=np.float64) - 1.0
 
