@@ -311,3 +311,59 @@ def test_joints_outside_the_image_are_reported_and_joints_without_coordinates_un
         data = prepare(examples, lambda im: torch.zeros(1, *im.shape[:2]))
     assert "1 of 3 images have labelled joints outside the image, e.g. out.png: joint 1 at (45.0, 20.0)" in caplog.text
     assert data.labelled.tolist() == [[True, True], [True, True], [False, True]]
+
+
+# -- labels ----------------------------------------------------------------------------------------
+
+
+def test_label_files_of_the_wrong_shape_are_named_errors(tmp_path):
+    scipy_io = pytest.importorskip("scipy.io", reason="writing .mat files needs scipy (a dev dependency)")
+    from torchparse.data import LSPDataset, ParseDataset
+
+    scipy_io.savemat(tmp_path / "labels.mat", {"ptsAll": np.zeros((13, 2, 305))})
+    with pytest.raises(ValueError, match=r"expected a variable 'ptsAll' of shape \(14, 2, N\), got \(13, 2, 305\)"):
+        ParseDataset(tmp_path)
+    scipy_io.savemat(tmp_path / "labels.mat", {"ptsAll": np.zeros((14, 2, 50))})
+    with pytest.raises(ValueError, match=r"ptsAll labels 50 images, split 'train' needs 1\.\.100"):
+        ParseDataset(tmp_path)
+    scipy_io.savemat(tmp_path / "joints.mat", {"joints": np.zeros((2, 14, 10))})
+    with pytest.raises(ValueError, match=r"expected a variable 'joints' of shape \(3, 14, N\)"):
+        LSPDataset(tmp_path)
+
+
+# -- a training process killed at any moment -------------------------------------------------------
+
+
+def test_killing_training_at_any_moment_leaves_a_loadable_checkpoint(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from torchparse.learn import load_checkpoint
+
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--train-images", "24", "--test-images", "2", "--orientations", "6"]
+    args += ["--epochs", "200", "--region-epochs", "0", "--batch-size", "4"]
+    process = subprocess.Popen(
+        [sys.executable, "-m", "torchparse", "train", *args],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "edge.pt").exists():  # the first epoch's checkpoint
+            assert process.poll() is None and time.monotonic() < deadline, "training ended or stalled"
+            time.sleep(0.05)
+        for delay in (0.37, 0.11, 0.23):  # kill while it trains and writes later epochs
+            time.sleep(delay)
+            _, saved = load_checkpoint(out / "edge.pt")  # loadable while being rewritten
+            assert saved["epoch"] >= 1
+        assert process.poll() is None, "training ended before it could be killed"
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+    _, saved = load_checkpoint(out / "edge.pt")
+    assert saved["epoch"] >= 1 and saved["epoch"] == len(saved["history"])
