@@ -219,16 +219,8 @@ class Bench:
         model.load_state_dict(edge.state_dict())
         # the shipped geometry was fitted at its own T: leave out the few poses it cannot hold at this T
         data = subset(data, sorted(set(range(len(data))) - set(unreachable_poses(model, data))))
-        index = list(range(min(8, len(data))))
-        feats = pad_batch([data.features[i] for i in index]).to(self.device)
-        sizes = [data.sizes[i] for i in index]
-        poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
-
-        def step() -> None:
-            model.zero_grad(set_to_none=True)
-            model.nll(feats, poses, sizes, known=known).mean().backward()
-
-        self.add("train", "forward + backward, edge model", len(index), self.time(step))
+        step = training_step(model, data, 8)
+        self.add("train", "forward + backward, edge model", min(8, len(data)), self.time(step))
         if self.args.epoch:
             start = time.perf_counter()
             train(model, data, TrainConfig(epochs=1, batch_size=8))
@@ -286,6 +278,21 @@ class Bench:
             self.add("memory", label[what], 1 if what != "train" else 8, None, note)
 
 
+def training_step(model: PoseModel, data: Prepared, batch: int) -> Callable[[], None]:
+    """One forward + backward of the training loss on the first ``batch`` examples, as a call."""
+    index = list(range(min(batch, len(data))))
+    device = model._device
+    feats = pad_batch([data.features[i] for i in index]).to(device)
+    sizes = [data.sizes[i] for i in index]
+    poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
+
+    def step() -> None:
+        model.zero_grad(set_to_none=True)
+        model.nll(feats, poses, sizes, known=known).mean().backward()
+
+    return step
+
+
 def memory_probe(what: str, args: argparse.Namespace) -> dict:
     """Peak memory of one parse (batch 1) or one training step (batch 8) in this fresh process."""
     device = torch.device(args.device)
@@ -295,10 +302,7 @@ def memory_probe(what: str, args: argparse.Namespace) -> dict:
         parser(images[:1])
     elif what == "train":
         data = prepare(_examples(args.parse_root, 8), parser.features)
-        model = parser.edge_model.requires_grad_(True)
-        feats = pad_batch(data.features).to(device)
-        poses, known = model.encode(data.joints, data.labelled, data.sizes)
-        model.nll(feats, poses, data.sizes, known=known).mean().backward()
+        training_step(parser.edge_model.requires_grad_(True), data, 8)()
     _sync(device)
     rss = _peak_rss_mib()
     cuda = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None

@@ -536,6 +536,13 @@ def _eval_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _require_non_negative(args: argparse.Namespace, *names: str) -> None:
+    """End a script naming any of these options that is negative (``None``: not given)."""
+    bad = [f"--{n} must be >= 0, got {getattr(args, n)}" for n in names if (getattr(args, n) or 0) < 0]
+    if bad:
+        raise SystemExit("; ".join(bad))
+
+
 def _load(path: str | Path, device: str) -> tuple[PoseModel, dict]:
     """:func:`load_checkpoint` for a script: a bad file ends the run with its reason, not a traceback."""
     try:
@@ -560,8 +567,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split."""
     args = _eval_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    if args.iterations is not None and args.iterations < 0:
-        raise SystemExit(f"--iterations must be >= 0, got {args.iterations}")
+    _require_non_negative(args, "iterations")
     model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
     if args.dataset and args.dataset != saved.get("dataset"):
@@ -647,18 +653,13 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
     """``python -m torchparse parse``: a Fig. 4-style picture and a JSON per image."""
     args = _parse_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    if args.samples < 0:
-        raise SystemExit(f"--samples must be >= 0, got {args.samples}")
-    if args.iterations is not None and args.iterations < 0:
-        raise SystemExit(f"--iterations must be >= 0, got {args.iterations}")
+    _require_non_negative(args, "samples", "iterations", "workers")
     if args.checkpoint:
         parser, _ = load_any(args.checkpoint, None, args.device)
         if not isinstance(parser, IterativeParser):
             raise SystemExit(f"{args.checkpoint} is an edge model only; parse needs a pipeline model.pt")
     else:
         parser = pretrained(args.pretrained, args.device)
-    if args.workers < 0:
-        raise SystemExit(f"--workers must be >= 0, got {args.workers}")
     try:
         paths = image_paths(args.images)
     except FileNotFoundError as err:

@@ -303,10 +303,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         model.load_state_dict(checkpoint["state_dict"])
     except (KeyError, RuntimeError) as err:
-        first = str(err).strip().splitlines()[0]
         raise ValueError(
             f"{path}: the weights do not fit the model its settings describe (edited, or from another skeleton "
-            f"or version?): {first}"
+            f"or version?): {_first_line(err)}"
         ) from None
     return model, checkpoint
 

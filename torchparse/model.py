@@ -185,13 +185,7 @@ class PoseModel(nn.Module):
 
     def unaries(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
         """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it)."""
-        return self.crf.unaries(features, self._with_support(unary, sizes, features))
-
-    def unaries_with_support(self, phi: Tensor, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]) -> Tensor:
-        """Filter responses ``phi`` ``(B, K, T, H', W')`` of feature maps padded to ``shape`` = ``(H, W)``
-        with each image's support applied (``-inf`` at states outside its real size)."""
-        support = self.support(sizes, shape)
-        return phi if support is None else phi + support
+        return self.crf.unaries(features, self.with_support(unary, sizes, tuple(features.shape[-2:])))
 
     def nll(
         self,
@@ -226,8 +220,12 @@ class PoseModel(nn.Module):
         """MAP poses, long ``(B, K, 3)``."""
         return self.crf.map_unaries(self.unaries(features, sizes, unary))
 
-    def _with_support(self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], features: Tensor) -> Tensor | None:
-        support = self.support(sizes, tuple(features.shape[-2:]))
+    def with_support(
+        self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]
+    ) -> Tensor | None:
+        """``unary`` ``(B, K, T, H', W')`` (or ``None``) plus each image's support for feature maps
+        padded to ``shape`` = ``(H, W)``: ``-inf`` at states outside an image's real size."""
+        support = self.support(sizes, shape)
         if unary is None or support is None:
             return support if unary is None else unary
         return unary + support
@@ -322,7 +320,8 @@ class RegionModel(PoseModel):
             with torch.no_grad():
                 edge_unaries = self.edge_model.crf.unaries(edges)
         extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype) * edge_unaries
-        return self.crf.unaries(labels, self._with_support(extra if unary is None else extra + unary, sizes, features))
+        extra = extra if unary is None else extra + unary
+        return self.crf.unaries(labels, self.with_support(extra, sizes, tuple(features.shape[-2:])))
 
 
 def model_from_config(config: dict) -> PoseModel:

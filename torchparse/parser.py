@@ -189,7 +189,7 @@ class IterativeParser(nn.Module):
         # The frozen edge responses serve every iteration: the edge pass and each region pass.
         with record_function("torchparse.unaries"):
             edge_phi = model.crf.unaries(edge_features)
-            phi = model.unaries_with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
+            phi = model.with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
         results = []

@@ -159,13 +159,9 @@ class LogSemiring(Semiring):
         """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
         dim = _check_dim(dim)
         n, length = x.shape[dim], kernel.shape[0]
-        block = min(n, _BLOCK)
-        blocks = -(-n // block)
-        window = block + length - 1
-        starts = _starts(start, x.shape[1], x.device)
-        ext = _aligned(x, dim, starts, (blocks - 1) * block + window)
+        ext, pieces = _block_windows(x, dim, start, length, float("-inf"))
+        block, window = min(n, _BLOCK), pieces.shape[-1]
         # Each block of outputs is computed from its own window, shifted by that window's maximum.
-        pieces = ext.unfold(dim, window, block)  # blocks at ``dim``, each window along the last dim
         peak = pieces.detach().amax(-1, keepdim=True)
         supported = torch.isfinite(peak)
         shift = torch.where(supported, peak, torch.zeros_like(peak))
@@ -177,14 +173,11 @@ class LogSemiring(Semiring):
         threshold = length * info.tiny / info.eps
         if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
             return out
-        inaccurate = (total.detach() < threshold) & supported
-        # a window wholly off the grid sums to exactly 0: its -inf is already exact
-        inaccurate = _join_blocks(inaccurate, dim).narrow(dim, 0, n) & _on_grid(starts, n, length, dim)
+        inaccurate = _join_blocks((total.detach() < threshold) & supported, dim).narrow(dim, 0, n)
+        # windows holding only -inf (off the grid, over a batch's padding) are exactly -inf already
+        inaccurate &= _supported_windows(ext, dim, n, length)
         if bool(inaccurate.any()):
-            # e.g. outputs over the padding of a batch, whose windows hold only -inf: exact already
-            inaccurate &= _supported_windows(ext, dim, n, length)
-            if bool(inaccurate.any()):
-                out = _exact_correlate(out, inaccurate, ext, kernel, dim)
+            out = _exact_correlate(out, inaccurate, ext, kernel, dim)
         return out
 
     @classmethod
@@ -225,8 +218,7 @@ class LogSemiring(Semiring):
         supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
         shift = torch.where(supported, peak, torch.zeros_like(peak))
         wmax = _finite_shift(w, 0)
-        matrix = torch.exp(w - wmax)[_circulant_index(num_t, x.device)].to(x.dtype)  # [j, i] = w[(i - j) mod T]
-        total = (matrix @ torch.exp(x - shift).flatten(2)).view(x.shape)
+        total = _linear_stage(torch.exp(x - shift), torch.exp(w - wmax).to(x.dtype), 1, 0)
         out = safe_log(total) + shift + wmax
         info = torch.finfo(x.dtype)
         threshold = num_t * info.tiny / info.eps
@@ -246,15 +238,23 @@ def _linear_stage(e: Tensor, weights: Tensor, dim: int, start: int | Tensor) -> 
     if dim == 1:
         matrix = weights[_circulant_index(e.shape[1], e.device)]  # [j, i] = w[(i - j) mod T]
         return (matrix @ e.flatten(2)).view(e.shape)
-    n, length = e.shape[dim], weights.shape[0]
-    block = min(n, _BLOCK)
-    blocks = -(-n // block)
-    window = block + length - 1
-    ext = _aligned(e, dim, _starts(start, e.shape[1], e.device), (blocks - 1) * block + window, fill=0.0)
-    pieces = ext.unfold(dim, window, block)
+    n = e.shape[dim]
+    _, pieces = _block_windows(e, dim, start, weights.shape[0], 0.0)
+    block, window = min(n, _BLOCK), pieces.shape[-1]
     # one 2-D product: matmul on the strided view itself would loop over its leading dims
     product = pieces.reshape(-1, window) @ _band(weights, block, window).t()
     return _join_blocks(product.view(*pieces.shape[:-1], block), dim).narrow(dim, 0, n)
+
+
+def _block_windows(x: Tensor, dim: int, start: int | Tensor, length: int, fill: float) -> tuple[Tensor, Tensor]:
+    """The line along ``dim`` aligned per orientation (``fill`` off the grid) and its windows for
+    blocks of ``_BLOCK`` outputs: ``(ext, pieces)``, ``pieces`` with the blocks at ``dim`` and
+    each window (``block + length - 1`` long) along the last dim."""
+    n = x.shape[dim]
+    block = min(n, _BLOCK)
+    window = block + length - 1
+    ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), (-(-n // block) - 1) * block + window, fill)
+    return ext, ext.unfold(dim, window, block)
 
 
 def _circulant_index(num_t: int, device: torch.device) -> Tensor:
@@ -274,14 +274,6 @@ def _band(kernel: Tensor, rows: int, cols: int) -> Tensor:
     q = torch.arange(cols, device=kernel.device)[None, :] - torch.arange(rows, device=kernel.device)[:, None]
     inside = (q >= 0) & (q < kernel.shape[0])
     return torch.where(inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros_like(kernel[:1]))
-
-
-def _on_grid(starts: Tensor, n: int, length: int, dim: int) -> Tensor:
-    """Whether output ``p``'s window ``p + starts[t] + (0 .. length - 1)`` meets the grid ``0 .. n - 1``,
-    shaped to broadcast over a ``(B, T, H, W)`` map along ``dim``."""
-    p = torch.arange(n, device=starts.device)[None, :] + starts[:, None]  # (T, n)
-    meets = (p + length - 1 >= 0) & (p < n)
-    return meets[None, :, :, None] if dim == 2 else meets[None, :, None, :]
 
 
 def _join_blocks(blocked: Tensor, dim: int) -> Tensor:
