@@ -8,6 +8,7 @@ import torch
 from helpers import brute_force, make_crf
 
 import torchparse as tp
+from torchparse.crf import TreeCRF
 from torchparse.data import SyntheticFigures
 from torchparse.features import EdgeFeatures
 from torchparse.learn import prepare
@@ -239,6 +240,29 @@ def test_iterative_parser_outputs_and_checkpoint_round_trip():
         parser([data[0].image[:, :, 0]])
     with pytest.raises(ValueError, match="no images"):
         parser([])
+
+
+def test_parse_results_compute_the_pose_and_parse_maps_when_read_and_equal_the_direct_calls(monkeypatch):
+    edge, region, data = _tiny_models(torch.float32)
+    parser = IterativeParser(edge, region, iterations=2, features=EdgeFeatures(blur=1.0))
+    images = [data[0].image, data[1].image[:30, :33]]
+    calls = []
+    real_map = TreeCRF.map_unaries
+    monkeypatch.setattr(TreeCRF, "map_unaries", lambda crf, phi: calls.append(crf) or real_map(crf, phi))
+    out = parser(images)
+    assert calls == []  # nothing read yet: no max-product pass has run
+    final = out[-1].map_poses
+    assert calls == [region.crf] and torch.equal(out[-1].map_poses, final) and len(calls) == 1
+    feats, _, sizes = parser.prepare(images)
+    with torch.inference_mode():
+        edge_phi = edge.unaries(feats, sizes)
+        torch.testing.assert_close(out[0].marginals, edge.crf.forward_unaries(edge_phi).marginals)
+        assert torch.equal(out[0].map_poses, edge.crf.map_unaries(edge_phi))
+        maps = parse_maps(out[0].marginals, edge.crf, tuple(feats.shape[-2:]))
+        torch.testing.assert_close(out[0].parse_maps[0], maps[0])
+        region_phi = region.unaries(torch.cat([feats, out[2].label_images], 1), sizes)
+        assert torch.equal(final, region.crf.map_unaries(region_phi))
+    assert out[0].map_joints.shape == (2, 14, 2) and "iteration=2" in repr(out[2])
 
 
 def test_the_region_iteration_improves_on_the_edge_model_on_synthetic_figures():

@@ -32,7 +32,7 @@ from .data import MirroredDataset, ParseDataset, SyntheticFigures
 from .features import EdgeFeatures
 from .learn import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
 from .model import PoseModel, RegionModel
-from .parser import IterativeParser
+from .parser import IterativeParser, ParseResult
 from .pretrained import pretrained_checkpoint
 from .skeleton import Skeleton
 
@@ -181,14 +181,16 @@ class Bench:
         self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.forward_unaries(phi)))
         self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
         self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
-        full = self.time(lambda: parser.parse_features(feats, rgb, sizes))
-        self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features")
-        whole = self.time(lambda: parser(chunk))
+        full = self.time(lambda: final_parse(parser.parse_features(feats, rgb, sizes)))
+        self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose")
+        every = self.time(lambda: every_parse(parser.parse_features(feats, rgb, sizes)))
+        self.add("parse", "  with every iteration's pose and maps", batch, every, "from features, as eval.py")
+        whole = self.time(lambda: final_parse(parser(chunk)))
         self.add("parse", "full iterative parse from RGB", batch, whole, f"{batch / whole['median_s']:.1f} images/s")
         if not count_flops:
             return
         with FlopCounterMode(display=False) as counter:
-            parser.parse_features(feats, rgb, sizes)
+            final_parse(parser.parse_features(feats, rgb, sizes))
         flops = counter.get_total_flops() / batch
         rate = flops / (full["median_s"] / batch) / 1e9
         self.extra["parse_counted_gflop_per_image"] = flops / 1e9
@@ -200,10 +202,10 @@ class Bench:
     @torch.inference_mode()
     def profile(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
         """The full parse under torch.profiler, by stage (the parser's ``torchparse.*`` ranges)."""
-        parser(images)
+        final_parse(parser(images))
         activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.device.type == "cuda" else [])
         with profile(activities=activities) as prof:
-            parser(images)
+            final_parse(parser(images))
         stages = [e for e in prof.key_averages() if e.key.startswith("torchparse.")]
         total = sum(e.cpu_time_total for e in stages)
         self.extra["profile_ms"] = {e.key: e.cpu_time_total / 1e3 for e in stages}
@@ -236,7 +238,7 @@ class Bench:
         seconds = []
         for side in sides:
             image = [_resized(images[0], side)]
-            stats = self.time(lambda image=image: side_parser(image), self.args.scale_repeat)
+            stats = self.time(lambda image=image: final_parse(side_parser(image)), self.args.scale_repeat)
             seconds.append(stats["median_s"])
             self.add("area", f"full parse, {side} x {side}", 1, stats)
         self.extra["area_exponent"] = fitted_exponent([s * s for s in sides], seconds)
@@ -244,7 +246,7 @@ class Bench:
         counts, seconds = [12, 24, 48], []
         for t in counts:
             t_parser = human_parser(t, self.device)
-            stats = self.time(lambda t_parser=t_parser: t_parser(images[:1]), self.args.scale_repeat)
+            stats = self.time(lambda t_parser=t_parser: final_parse(t_parser(images[:1])), self.args.scale_repeat)
             seconds.append(stats["median_s"])
             self.add("orient", f"full parse, T = {t}", 1, stats)
         self.extra["orientation_exponent"] = fitted_exponent(counts, seconds)
@@ -278,6 +280,21 @@ class Bench:
             self.add("memory", label[what], 1 if what != "train" else 8, None, note)
 
 
+def final_parse(results: list[ParseResult]) -> ParseResult:
+    """What a parse delivers: the last iteration's most likely pose and parse maps (the earlier
+    iterations' are computed only when read)."""
+    final = results[-1]
+    _ = final.map_joints, final.parse_maps  # read, so that both are computed
+    return final
+
+
+def every_parse(results: list[ParseResult]) -> list[ParseResult]:
+    """Every iteration's pose and parse maps, as ``eval.py`` reads them."""
+    for result in results:
+        final_parse([result])
+    return results
+
+
 def training_step(model: PoseModel, data: Prepared, batch: int) -> Callable[[], None]:
     """One forward + backward of the training loss on the first ``batch`` examples, as a call."""
     index = list(range(min(batch, len(data))))
@@ -299,7 +316,7 @@ def memory_probe(what: str, args: argparse.Namespace) -> dict:
     parser = human_parser(args.orientations, device)
     images, _ = bench_images(args.parse_root, 8)
     if what == "inference":
-        parser(images[:1])
+        every_parse(parser(images[:1]))
     elif what == "train":
         data = prepare(_examples(args.parse_root, 8), parser.features)
         training_step(parser.edge_model.requires_grad_(True), data, 8)()

@@ -9,8 +9,7 @@ P(L | I) is returned: log Z, marginals, the MAP pose, samples, parse maps and la
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +28,12 @@ __all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "
 logger = logging.getLogger(__name__)
 
 
-@dataclass
 class ParseResult:
     """One iteration's parse of a batch of ``B`` images (iteration 0: the edge model).
+
+    The most likely pose and the parse maps are computed when first read (each is a whole
+    max-product pass or a convolution of every marginal), so that a parse whose intermediate
+    iterations only feed the next one pays for them only where they are used.
 
     Attributes:
         iteration: 0 for the edge model, ``r >= 1`` for the r-th region re-parse.
@@ -46,15 +48,54 @@ class ParseResult:
             not labelled are marginalised.
     """
 
-    iteration: int
-    log_partition: Tensor
-    marginals: Tensor
-    map_poses: Tensor
-    map_joints: np.ndarray
-    parse_maps: Tensor
-    label_images: Tensor | None = None
-    samples: Tensor | None = None
-    log_prob: Tensor | None = None
+    def __init__(
+        self,
+        iteration: int,
+        log_partition: Tensor,
+        marginals: Tensor,
+        map_poses: Tensor | Callable[[], Tensor],
+        decode: Callable[[Tensor], np.ndarray],
+        parse_maps: Tensor | Callable[[], Tensor],
+        label_images: Tensor | None = None,
+        samples: Tensor | None = None,
+        log_prob: Tensor | None = None,
+    ) -> None:
+        self.iteration = iteration
+        self.log_partition = log_partition
+        self.marginals = marginals
+        self.label_images = label_images
+        self.samples = samples
+        self.log_prob = log_prob
+        self._pending = {"map_poses": map_poses, "parse_maps": parse_maps}
+        self._decode = decode
+
+    def _value(self, name: str) -> Tensor:
+        value = self._pending[name]
+        if callable(value):
+            with torch.inference_mode():
+                value = self._pending[name] = value()
+        return value
+
+    @property
+    def map_poses(self) -> Tensor:
+        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access)."""
+        return self._value("map_poses")
+
+    @property
+    def map_joints(self) -> np.ndarray:
+        """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels."""
+        if "map_joints" not in self._pending:
+            self._pending["map_joints"] = self._decode(self.map_poses)
+        return self._pending["map_joints"]
+
+    @property
+    def parse_maps(self) -> Tensor:
+        """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image."""
+        return self._value("parse_maps")
+
+    def __repr__(self) -> str:
+        shape = tuple(self.marginals.shape)
+        return f"ParseResult(iteration={self.iteration}, marginals={shape}, log_partition={self.log_partition})"
 
 
 def _to_chw(image: np.ndarray | Tensor) -> Tensor:
@@ -196,23 +237,19 @@ class IterativeParser(nn.Module):
         for iteration in range(iterations + 1):
             with record_function("torchparse.sum_product"):
                 out = model.crf.forward_unaries(phi)
-            with record_function("torchparse.parse_maps"):
-                maps = parse_maps(out.marginals, model.crf, tuple(valid.shape[-2:]))
-            results.append(self._result(iteration, model, phi, out, maps, labels, valid, num_samples, truth, generator))
+            maps = _ParseMaps(out.marginals, model, valid)
+            results.append(self._result(iteration, model, phi, out, maps, labels, num_samples, truth, generator))
             if iteration == iterations:
                 break
             with record_function("torchparse.colour_models"):
-                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps)
+                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps())
             model = self.region_model
             shared = edge_phi if self.region_model.edge_model is self.edge_model else None
             with record_function("torchparse.unaries"):
                 phi = model.unaries(region_input, sizes, edge_unaries=shared)
         return results
 
-    def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, valid, num_samples, truth, generator):
-        with record_function("torchparse.map"):
-            best = model.crf.map_unaries(phi)
-            joints = model.decode(best)
+    def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, num_samples, truth, generator):
         samples = None
         if num_samples:
             with record_function("torchparse.samples"):
@@ -220,8 +257,14 @@ class IterativeParser(nn.Module):
         log_prob = None
         if truth is not None:
             log_prob = -model.nll_unaries(phi, truth[0], truth[1], out.log_partition)
+
+        def most_likely() -> Tensor:
+            with record_function("torchparse.map"):
+                return model.crf.map_unaries(phi)
+
+        lazy = {"map_poses": most_likely, "decode": model.decode, "parse_maps": maps.inside}
         return ParseResult(
-            iteration, out.log_partition, out.marginals, best, joints, maps * valid[:, None], labels, samples, log_prob
+            iteration, out.log_partition, out.marginals, **lazy, label_images=labels, samples=samples, log_prob=log_prob
         )
 
     # -- plain-data form ---------------------------------------------------------------------------
@@ -242,6 +285,24 @@ class IterativeParser(nn.Module):
         settings = checkpoint.get("parser", {})
         features = EdgeFeatures(**settings.get("features", {}))
         return cls(region.edge_model, region, int(settings.get("iterations", 2)), features)
+
+
+class _ParseMaps:
+    """The parse maps of one iteration's marginals, computed once: ``maps()`` as the colour
+    models need them, ``maps.inside()`` zeroed outside each image."""
+
+    def __init__(self, marginals: Tensor, model: PoseModel, valid: Tensor) -> None:
+        self.marginals, self.model, self.valid = marginals, model, valid
+        self.maps: Tensor | None = None
+
+    def __call__(self) -> Tensor:
+        if self.maps is None:
+            with record_function("torchparse.parse_maps"):
+                self.maps = parse_maps(self.marginals, self.model.crf, tuple(self.valid.shape[-2:]))
+        return self.maps
+
+    def inside(self) -> Tensor:
+        return self() * self.valid[:, None]
 
 
 def _valid_mask(sizes: Sequence[tuple[int, int]], shape: tuple[int, int], device: torch.device) -> Tensor:
