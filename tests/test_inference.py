@@ -199,3 +199,33 @@ def test_no_supported_pose_gives_minus_inf_and_no_nan():
     assert crf.score(feats, crf.map(feats))[0] == float("-inf")
     with pytest.raises(ValueError, match="no pose is supported"):
         crf.sample(feats, 3)
+
+
+def test_kept_message_stages_follow_every_change_of_the_parameters():
+    """Without a gradient the parts keep their message stages; any change to an offset weight,
+    a mean offset, the dtype or the device must rebuild them (compared with fresh ones)."""
+    crf = make_crf("branch", 4, num_bins=3, bin_size=2)
+    feats = torch.randn(1, 2, 7, 6, dtype=torch.float64)
+
+    def both() -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            kept = crf(feats).log_partition
+        fresh = crf(feats).log_partition.detach()  # parameters require grad: stages built anew
+        return kept, fresh
+
+    kept, fresh = both()
+    torch.testing.assert_close(kept, fresh, rtol=0, atol=0)
+    part = crf.parts[2]
+    assert part._stage_cache, "stages were not kept under no_grad"
+    with torch.no_grad():
+        part.alpha_x[0] += 2.0
+    changed, fresh = both()
+    torch.testing.assert_close(changed, fresh, rtol=0, atol=0)
+    assert not torch.equal(changed, kept)
+    part.set_mean_offset(part.mu + torch.tensor([1.0, 0.0], dtype=part.mu.dtype))
+    moved, fresh = both()
+    torch.testing.assert_close(moved, fresh, rtol=0, atol=0)
+    assert not torch.equal(moved, changed)
+    crf.float()
+    with torch.no_grad():
+        assert crf(feats.float()).log_partition.dtype == torch.float32

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchparse.semiring import LogSemiring, MaxSemiring, safe_logsumexp
+from torchparse.semiring import LogSemiring, MaxSemiring, Stage, safe_logsumexp
 
 
 def _reference_correlate(x, kernel, dim, starts, reduce):
@@ -104,12 +104,13 @@ def _stages(g, num_t):
     ]
 
 
-@pytest.mark.parametrize("case", ["ordinary", "padded", "wide float32", "empty image"])
+@pytest.mark.parametrize("case", ["ordinary", "padded", "wide float32", "empty image", "long lines"])
 def test_fused_log_message_equals_the_stages_one_by_one(case):
     """LogSemiring.message fuses its stages in the exponential domain; the staged reference is
-    checked against brute force above."""
+    checked against brute force above. Long lines take several banded products per stage."""
     g = torch.Generator().manual_seed(5)
-    x = torch.randn(3, 4, 40, 37, generator=g, dtype=torch.float64) * 3
+    shape = (1, 4, 300, 261) if case == "long lines" else (3, 4, 40, 37)
+    x = torch.randn(shape, generator=g, dtype=torch.float64) * 3
     if case == "padded":  # a batch's padding and a forbidden patch
         x[0, :, 30:] = float("-inf")
         x[1, :, :, 20:] = float("-inf")
@@ -130,6 +131,18 @@ def test_fused_log_message_equals_the_stages_one_by_one(case):
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(got[finite], want[finite], rtol=tol, atol=tol * float(want[finite].abs().max()))
     assert torch.equal(MaxSemiring.message(x, staged), _max_staged(x, stages))
+
+
+def test_stages_take_one_start_or_one_per_orientation():
+    x = torch.randn(1, 3, 6, 5, dtype=torch.float64)
+    kernel = torch.randn(4, dtype=torch.float64)
+    per_t = LogSemiring.message(x, [Stage(2, kernel, [1, 1, 1])])
+    torch.testing.assert_close(per_t, LogSemiring.correlate(x, kernel, 2, 1), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(per_t, LogSemiring.correlate(x, kernel, 2, torch.tensor([1, 1, 1])))
+    with pytest.raises(ValueError, match="one start or one per orientation"):
+        LogSemiring.message(x, [(2, kernel, [0, 1])])
+    with pytest.raises(ValueError, match="y \\(2\\) or x \\(3\\)"):
+        Stage(0, kernel)
 
 
 def _max_staged(x, stages):

@@ -11,7 +11,7 @@ from kornia.geometry.conversions import angle_to_rotation_matrix
 from torch import Tensor, nn
 
 from .rotation import FilterRotator, orientation_angles
-from .semiring import Semiring
+from .semiring import Semiring, Stage
 
 __all__ = ["Part"]
 
@@ -92,6 +92,7 @@ class Part(nn.Module):
             self.alpha_x = nn.Parameter(torch.zeros(bins[1]))
             self.alpha_theta = nn.Parameter(torch.zeros(num_orientations // angle_bin_size))
         self.register_buffer("mu", torch.zeros(2))
+        self._stage_cache: dict[str, tuple] = {}
 
     @property
     def size(self) -> tuple[int, int]:
@@ -152,21 +153,47 @@ class Part(nn.Module):
 
     def message_up(self, semiring: type[Semiring], belief: Tensor) -> Tensor:
         """Message to the parent (eq. 4): ``(B, T, H', W')`` over own states -> over parent states."""
-        (ky, sy), (kx, sx) = self.spatial_kernels()
-        offsets = self.offsets()
-        stages = [(1, self.angle_kernel(), 0), (2, ky, sy + offsets[:, 0]), (3, kx, sx + offsets[:, 1])]
-        return semiring.message(belief, stages)
+        return semiring.message(belief, self.message_stages("up"))
 
     def message_down(self, semiring: type[Semiring], outside: Tensor) -> Tensor:
         """Message from the parent (eq. 6): ``(B, T, H', W')`` over parent states -> over own states."""
+        return semiring.message(outside, self.message_stages("down"))
+
+    def message_stages(self, direction: str) -> list[Stage]:
+        """The stages of the message ``"up"`` to the parent or ``"down"`` from it.
+
+        Where no gradient is taken they are kept (with what the semirings derive from them)
+        until a parameter or ``mu`` changes, so that repeated passes rebuild none of them.
+        """
+        if direction not in ("up", "down"):
+            raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
+        weights = (self.alpha_y, self.alpha_x, self.alpha_theta, self.mu)
+        if torch.is_grad_enabled() and any(w.requires_grad for w in weights):
+            return self._build_stages(direction)
+        try:
+            key = tuple((w._version, w.data_ptr(), w.dtype, w.device) for w in weights)
+        except RuntimeError:  # tensors made under inference_mode keep no version counter
+            return self._build_stages(direction)
+        cached = self._stage_cache.get(direction)
+        if cached is None or cached[0] != key:
+            cached = self._stage_cache[direction] = (key, self._build_stages(direction))
+        return cached[1]
+
+    def _build_stages(self, direction: str) -> list[Stage]:
         (ky, sy), (kx, sx) = self.spatial_kernels()
-        offsets = self.offsets()
-        stages = [
-            (3, kx.flip(0), -(sx + kx.shape[0] - 1) - offsets[:, 1]),
-            (2, ky.flip(0), -(sy + ky.shape[0] - 1) - offsets[:, 0]),
-            (1, torch.roll(self.angle_kernel().flip(0), 1), 0),
+        offsets = self.offsets().tolist()
+        oy, ox = [o[0] for o in offsets], [o[1] for o in offsets]
+        if direction == "up":
+            return [
+                Stage(1, self.angle_kernel()),
+                Stage(2, ky, [sy + o for o in oy]),
+                Stage(3, kx, [sx + o for o in ox]),
+            ]
+        return [
+            Stage(3, kx.flip(0), [-(sx + kx.shape[0] - 1) - o for o in ox]),
+            Stage(2, ky.flip(0), [-(sy + ky.shape[0] - 1) - o for o in oy]),
+            Stage(1, torch.roll(self.angle_kernel().flip(0), 1)),
         ]
-        return semiring.message(outside, stages)
 
     def pairwise(self, states: Tensor, parent_states: Tensor) -> Tensor:
         """``psi`` for long ``(N, 3)`` own and parent states ``(t, y, x)``; ``(N,)``, ``-inf`` off-grid."""

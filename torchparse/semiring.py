@@ -23,12 +23,98 @@ from torch import Tensor
 
 __all__ = ["LogSemiring", "MaxSemiring", "Semiring", "Stage", "safe_log", "safe_logsumexp"]
 
-Stage = tuple[int, Tensor, "int | Tensor"]
-"""One step of a message: ``(1, w, 0)`` circulant over orientations, ``(dim, kernel, start)`` correlation."""
-
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
 _BLOCK = 32
+# Outputs per banded product of a fused message stage (one shift for the whole map): long enough
+# that the product runs near the machine's matmul rate, short enough that the band's zeros
+# (``block * (block + L - 1)`` entries for ``block * L`` taps) stay a small overhead.
+_LINEAR_BLOCK = 128
+
+
+class Stage:
+    """One step of a message: ``Stage(1, w)`` a circulant over orientations with log-weights ``w``
+    ``(T,)``; ``Stage(dim, kernel, start)`` a correlation along ``dim`` 2 (y) or 3 (x) with
+    log-kernel ``kernel`` ``(L,)`` from ``start`` (an int, or one per orientation: a sequence or
+    a long ``(T,)`` tensor). A tuple ``(dim, kernel, start)`` is accepted wherever a stage is.
+
+    What the semirings derive from a stage (its starts and taps on the host, exponentiated
+    weights, band matrices, gather indices) is computed once and kept on the object, so a part
+    that keeps its stages while its parameters are unchanged rebuilds none of it, and message
+    passing reads no value back from the device.
+    """
+
+    def __init__(self, dim: int, kernel: Tensor, start: int | Sequence[int] | Tensor = 0) -> None:
+        self.dim = 1 if dim % 4 == 1 else _check_dim(dim)
+        self.kernel = kernel
+        self._start = start
+        self._cache: dict = {}
+
+    @classmethod
+    def of(cls, stage: Stage | tuple) -> Stage:
+        """``stage`` itself, or the stage of a tuple ``(dim, kernel, start)``."""
+        return stage if isinstance(stage, Stage) else cls(*stage)
+
+    def __len__(self) -> int:
+        return self.kernel.shape[0]
+
+    def cached(self, key: tuple, make):
+        """``make()``, computed once per ``key``."""
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
+    def starts(self, num_t: int) -> tuple[int, ...]:
+        """The first offset of every orientation's window, host ints."""
+
+        def make() -> tuple[int, ...]:
+            start = self._start
+            if isinstance(start, Tensor):
+                start = start.reshape(-1).tolist()
+            elif isinstance(start, int) or not isinstance(start, Sequence):
+                start = [int(start)]
+            values = tuple(int(v) for v in start)
+            if len(values) == 1:
+                return values * num_t
+            if len(values) != num_t:
+                raise ValueError(f"a stage needs one start or one per orientation ({num_t}), got {len(values)}")
+            return values
+
+        return self.cached(("starts", num_t), make)
+
+    @property
+    def shift(self) -> Tensor:
+        """The largest finite log-weight (0 if none): weights are exponentiated relative to it."""
+        return self.cached(("shift",), lambda: _finite_shift(self.kernel, 0))
+
+    @property
+    def spread(self) -> Tensor:
+        """``max - min`` of the finite log-weights."""
+        return self.cached(("spread",), lambda: _finite_range(self.kernel, (0,)))
+
+    @property
+    def taps(self) -> list[float]:
+        """The log-weights on the host (max-plus loops over them)."""
+        return self.cached(("taps",), lambda: self.kernel.detach().tolist())
+
+    def weights(self, kind: str, dtype: torch.dtype) -> Tensor:
+        """``"exp"``: ``exp(kernel - shift)``; ``"finite"``: 1 where the kernel is finite, else 0."""
+
+        def make() -> Tensor:
+            if kind == "exp":
+                return torch.exp(self.kernel - self.shift).to(dtype)
+            return torch.isfinite(self.kernel).to(dtype)
+
+        return self.cached(("weights", kind, dtype), make)
+
+    def band(self, kind: str, dtype: torch.dtype, rows: int, cols: int) -> Tensor:
+        """``band[p, r] = weights[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
+        return self.cached(("band", kind, dtype, rows, cols), lambda: _band(self.weights(kind, dtype), rows, cols))
+
+    def circulant_matrix(self, kind: str, dtype: torch.dtype) -> Tensor:
+        """``matrix[j, i] = weights[(i - j) mod T]``, ``(T, T)``."""
+        weights = self.weights(kind, dtype)
+        return self.cached(("circulant", kind, dtype), lambda: weights[_circulant_index(len(self), weights.device)])
 
 
 class _SafeLog(torch.autograd.Function):
@@ -74,12 +160,6 @@ def _finite_range(x: Tensor, dims: tuple[int, ...]) -> Tensor:
     return torch.where(torch.isfinite(high) & torch.isfinite(low), high - low, torch.zeros_like(high))
 
 
-def _starts(start: int | Tensor, num_t: int, device: torch.device) -> Tensor:
-    if isinstance(start, Tensor):
-        return start.reshape(-1).to(device=device, dtype=torch.long).expand(num_t)
-    return torch.full((num_t,), int(start), dtype=torch.long, device=device)
-
-
 def _extend(x: Tensor, dim: int, start: int, length: int, fill: float = float("-inf")) -> Tensor:
     """``x`` along ``dim`` at positions ``start .. start + length - 1``, ``fill`` off the grid."""
     n = x.shape[dim]
@@ -90,15 +170,22 @@ def _extend(x: Tensor, dim: int, start: int, length: int, fill: float = float("-
     return x.narrow(dim, start + left, length)
 
 
-def _aligned(x: Tensor, dim: int, starts: Tensor, length: int, fill: float = float("-inf")) -> Tensor:
-    """Per orientation ``t``: ``x`` along ``dim`` from ``starts[t]``, ``length`` long, ``fill`` off the grid."""
-    low, high = int(starts.min()), int(starts.max())
+def _aligned(x: Tensor, stage: Stage, length: int, fill: float = float("-inf")) -> Tensor:
+    """Per orientation ``t``: ``x`` along the stage's dim from its start for ``t``, ``length``
+    long, ``fill`` off the grid."""
+    dim, starts = stage.dim, stage.starts(x.shape[1])
+    low, high = min(starts), max(starts)
     if low == high:
         return _extend(x, dim, low, length, fill)
     ext = _extend(x, dim, low, length + high - low, fill)
-    shape = [1, -1, 1, 1]
-    shape[dim] = length
-    index = (starts - low).view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
+
+    def make() -> Tensor:
+        shape = [1, -1, 1, 1]
+        shape[dim] = length
+        offsets = torch.tensor(starts, device=x.device) - low
+        return offsets.view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
+
+    index = stage.cached(("index", length, x.device), make)
     sizes = list(ext.shape)
     sizes[dim] = length
     return ext.gather(dim, index.expand(sizes))
@@ -114,26 +201,30 @@ class Semiring:
         """The semiring sum of ``x`` over ``dims``."""
         raise NotImplementedError
 
-    @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
+    @classmethod
+    def correlate(cls, x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
         """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
-        raise NotImplementedError
+        return cls.stage(x, Stage(dim, kernel, start))
+
+    @classmethod
+    def circulant(cls, x: Tensor, w: Tensor) -> Tensor:
+        """A circular semiring correlation over orientations (see the module docstring)."""
+        return cls.stage(x, Stage(1, w))
 
     @staticmethod
-    def circulant(x: Tensor, w: Tensor) -> Tensor:
-        """A circular semiring correlation over orientations (see the module docstring)."""
+    def stage(x: Tensor, stage: Stage) -> Tensor:
+        """One stage, a circulant or a correlation, exact."""
         raise NotImplementedError
 
     @classmethod
-    def message(cls, x: Tensor, stages: Sequence[Stage]) -> Tensor:
-        """The stages in order: ``(1, w, _)`` a circulant over orientations, ``(dim, kernel, start)``
-        a correlation along ``dim`` 2 (y) or 3 (x)."""
-        return _staged(cls, x, stages)
+    def message(cls, x: Tensor, stages: Sequence[Stage | tuple]) -> Tensor:
+        """The stages in order (:class:`Stage` objects or tuples ``(dim, kernel, start)``)."""
+        return _staged(cls, x, [Stage.of(stage) for stage in stages])
 
 
 def _staged(semiring: type[Semiring], x: Tensor, stages: Sequence[Stage]) -> Tensor:
-    for dim, kernel, start in stages:
-        x = semiring.circulant(x, kernel) if dim == 1 else semiring.correlate(x, kernel, dim, start)
+    for stage in stages:
+        x = semiring.stage(x, stage)
     return x
 
 
@@ -155,105 +246,109 @@ class LogSemiring(Semiring):
         return safe_logsumexp(x, dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
-        """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
-        dim = _check_dim(dim)
-        n, length = x.shape[dim], kernel.shape[0]
-        ext, pieces = _block_windows(x, dim, start, length, float("-inf"))
-        block, window = min(n, _BLOCK), pieces.shape[-1]
-        # Each block of outputs is computed from its own window, shifted by that window's maximum.
-        peak = pieces.detach().amax(-1, keepdim=True)
-        supported = torch.isfinite(peak)
-        shift = torch.where(supported, peak, torch.zeros_like(peak))
-        kmax = _finite_shift(kernel, 0)
-        band = _band(torch.exp(kernel - kmax).to(x.dtype), block, window)  # (block, window)
-        total = torch.exp(pieces - shift) @ band.t()  # (..., block) per block
-        out = _join_blocks(safe_log(total) + shift + kmax, dim).narrow(dim, 0, n)
-        info = torch.finfo(x.dtype)
-        threshold = length * info.tiny / info.eps
-        if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
-            return out
-        inaccurate = _join_blocks((total.detach() < threshold) & supported, dim).narrow(dim, 0, n)
-        # windows holding only -inf (off the grid, over a batch's padding) are exactly -inf already
-        inaccurate &= _supported_windows(ext, dim, n, length)
-        if bool(inaccurate.any()):
-            out = _exact_correlate(out, inaccurate, ext, kernel, dim)
-        return out
+    def stage(x: Tensor, stage: Stage) -> Tensor:
+        """One stage, a circulant or a correlation, exact."""
+        return _log_circulant(x, stage) if stage.dim == 1 else _log_correlate(x, stage)
 
     @classmethod
-    def message(cls, x: Tensor, stages: Sequence[Stage]) -> Tensor:
+    def message(cls, x: Tensor, stages: Sequence[Stage | tuple]) -> Tensor:
         """All stages in the exponential domain at once, shifted by each map's maximum: one ``exp``
         and one ``log`` for the message. Where some output came out too small to be accurate (a
         map spanning more than about 60 nats in float32), the message is recomputed stage by
         stage, each stage exact; outputs with no finite term at all are exactly ``-inf`` already
         (found by running the stages on the indicator of finite values)."""
+        stages = [Stage.of(stage) for stage in stages]
         peak = x.detach().amax((1, 2, 3), keepdim=True)
         shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
-        total, offset, terms = torch.exp(x - shift), shift, 1
-        spread = _finite_range(x, (1, 2, 3)).amax()
-        for dim, kernel, start in stages:
-            kmax = _finite_shift(kernel, 0)
-            total = _linear_stage(total, torch.exp(kernel - kmax).to(x.dtype), dim, start)
-            offset, terms = offset + kmax, terms * kernel.shape[0]
-            spread = spread + _finite_range(kernel, (0,))
+        total, offset = torch.exp(x - shift), shift
+        for stage in stages:
+            total = _linear_stage(total, stage, "exp")
+            offset = offset + stage.shift
         out = safe_log(total) + offset
         info = torch.finfo(x.dtype)
-        threshold = terms * info.tiny / info.eps
+        threshold = math.prod(len(stage) for stage in stages) * info.tiny / info.eps
         # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
         # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
+        spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
         if bool(spread <= math.log(1 / threshold)) or bool(total.detach().amin() >= threshold):
             return out
         count = torch.isfinite(x).to(x.dtype)
-        for dim, kernel, start in stages:
-            count = _linear_stage(count, torch.isfinite(kernel).to(x.dtype), dim, start)
+        for stage in stages:
+            count = _linear_stage(count, stage, "finite")
         if bool(((total.detach() < threshold) & (count > 0)).any()):
             return _staged(cls, x, stages)
         return out
 
-    @staticmethod
-    def circulant(x: Tensor, w: Tensor) -> Tensor:
-        """A circular semiring correlation over orientations (see the module docstring)."""
-        num_t = x.shape[1]
-        peak = x.detach().amax(1, keepdim=True)
-        supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
-        shift = torch.where(supported, peak, torch.zeros_like(peak))
-        wmax = _finite_shift(w, 0)
-        total = _linear_stage(torch.exp(x - shift), torch.exp(w - wmax).to(x.dtype), 1, 0)
-        out = safe_log(total) + shift + wmax
-        info = torch.finfo(x.dtype)
-        threshold = num_t * info.tiny / info.eps
-        if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
-            return out
-        inaccurate = (total.detach() < threshold) & supported
-        if bool(inaccurate.any()):
-            b, j, y, xx = inaccurate.nonzero().unbind(1)
-            windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
-            exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
-            out = out.index_put((b, j, y, xx), exact)
-        return out
 
-
-def _linear_stage(e: Tensor, weights: Tensor, dim: int, start: int | Tensor) -> Tensor:
-    """One stage of a message on non-negative values ``e`` ``(B, T, H, W)`` (zero off the grid)."""
-    if dim == 1:
-        matrix = weights[_circulant_index(e.shape[1], e.device)]  # [j, i] = w[(i - j) mod T]
-        return (matrix @ e.flatten(2)).view(e.shape)
-    n = e.shape[dim]
-    _, pieces = _block_windows(e, dim, start, weights.shape[0], 0.0)
+def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
+    dim, kernel = stage.dim, stage.kernel
+    n, length = x.shape[dim], len(stage)
+    ext, pieces = _block_windows(x, stage, float("-inf"))
     block, window = min(n, _BLOCK), pieces.shape[-1]
-    # one 2-D product: matmul on the strided view itself would loop over its leading dims
-    product = pieces.reshape(-1, window) @ _band(weights, block, window).t()
-    return _join_blocks(product.view(*pieces.shape[:-1], block), dim).narrow(dim, 0, n)
+    # Each block of outputs is computed from its own window, shifted by that window's maximum.
+    peak = pieces.detach().amax(-1, keepdim=True)
+    supported = torch.isfinite(peak)
+    shift = torch.where(supported, peak, torch.zeros_like(peak))
+    band = stage.band("exp", x.dtype, block, window)
+    total = torch.exp(pieces - shift) @ band.t()  # (..., block) per block
+    out = _join_blocks(safe_log(total) + shift + stage.shift, dim).narrow(dim, 0, n)
+    info = torch.finfo(x.dtype)
+    threshold = length * info.tiny / info.eps
+    if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+        return out
+    inaccurate = _join_blocks((total.detach() < threshold) & supported, dim).narrow(dim, 0, n)
+    # windows holding only -inf (off the grid, over a batch's padding) are exactly -inf already
+    inaccurate &= _supported_windows(ext, dim, n, length)
+    if bool(inaccurate.any()):
+        out = _exact_correlate(out, inaccurate, ext, kernel, dim)
+    return out
 
 
-def _block_windows(x: Tensor, dim: int, start: int | Tensor, length: int, fill: float) -> tuple[Tensor, Tensor]:
-    """The line along ``dim`` aligned per orientation (``fill`` off the grid) and its windows for
-    blocks of ``_BLOCK`` outputs: ``(ext, pieces)``, ``pieces`` with the blocks at ``dim`` and
-    each window (``block + length - 1`` long) along the last dim."""
-    n = x.shape[dim]
-    block = min(n, _BLOCK)
+def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
+    num_t, w = x.shape[1], stage.kernel
+    peak = x.detach().amax(1, keepdim=True)
+    supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
+    shift = torch.where(supported, peak, torch.zeros_like(peak))
+    total = _linear_stage(torch.exp(x - shift), stage, "exp")
+    out = safe_log(total) + shift + stage.shift
+    info = torch.finfo(x.dtype)
+    threshold = num_t * info.tiny / info.eps
+    if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+        return out
+    inaccurate = (total.detach() < threshold) & supported
+    if bool(inaccurate.any()):
+        b, j, y, xx = inaccurate.nonzero().unbind(1)
+        windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
+        exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
+        out = out.index_put((b, j, y, xx), exact)
+    return out
+
+
+def _linear_stage(e: Tensor, stage: Stage, kind: str) -> Tensor:
+    """One stage on non-negative values ``e`` ``(B, T, H, W)`` (zero off the grid) with the
+    stage's ``kind`` of weights (see :meth:`Stage.weights`)."""
+    if stage.dim == 1:
+        return (stage.circulant_matrix(kind, e.dtype) @ e.flatten(2)).view(e.shape)
+    dim, n, length = stage.dim, e.shape[stage.dim], len(stage)
+    count = -(-n // _LINEAR_BLOCK)
+    block = -(-n // count)  # equal blocks, the last one possibly overhanging the line
     window = block + length - 1
-    ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), (-(-n // block) - 1) * block + window, fill)
+    ext = _aligned(e, stage, (count - 1) * block + window, 0.0)
+    band = stage.band(kind, e.dtype, block, window)
+    # products on views of ext (each window's rows are contiguous): no copy of overlapping windows
+    pieces = [ext.narrow(dim, j * block, window) for j in range(count)]
+    out = [piece @ band.t() if dim == 3 else band @ piece for piece in pieces]
+    return (out[0] if count == 1 else torch.cat(out, dim)).narrow(dim, 0, n)
+
+
+def _block_windows(x: Tensor, stage: Stage, fill: float) -> tuple[Tensor, Tensor]:
+    """The line along the stage's dim aligned per orientation (``fill`` off the grid) and its
+    windows for blocks of ``_BLOCK`` outputs: ``(ext, pieces)``, ``pieces`` with the blocks at
+    the dim and each window (``block + L - 1`` long) along the last dim."""
+    dim, n = stage.dim, x.shape[stage.dim]
+    block = min(n, _BLOCK)
+    window = block + len(stage) - 1
+    ext = _aligned(x, stage, (-(-n // block) - 1) * block + window, fill)
     return ext, ext.unfold(dim, window, block)
 
 
@@ -322,26 +417,31 @@ class MaxSemiring(Semiring):
         return x.amax(dim=dims)
 
     @staticmethod
-    def correlate(x: Tensor, kernel: Tensor, dim: int, start: int | Tensor) -> Tensor:
-        """A 1-D semiring correlation along ``dim`` (see the module docstring)."""
-        dim = _check_dim(dim)
-        n, length = x.shape[dim], kernel.shape[0]
-        ext = _aligned(x, dim, _starts(start, x.shape[1], x.device), n + length - 1)
-        out = ext.narrow(dim, 0, n) + kernel[0]
-        if out.requires_grad:
-            for q in range(1, length):
-                out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
-            return out
-        tap = torch.empty_like(out)
-        for q in range(1, length):  # a loop over kernel taps, each a whole-map operation in place
-            torch.add(ext.narrow(dim, q, n), kernel[q], out=tap)
-            torch.maximum(out, tap, out=out)
-        return out
+    def stage(x: Tensor, stage: Stage) -> Tensor:
+        """One stage, a circulant or a correlation."""
+        return _max_circulant(x, stage.kernel) if stage.dim == 1 else _max_correlate(x, stage)
 
-    @staticmethod
-    def circulant(x: Tensor, w: Tensor) -> Tensor:
-        """A circular semiring correlation over orientations (see the module docstring)."""
-        num_t = x.shape[1]
-        # windows[b, j, y, x, d] = x[b, (j + d) mod T, y, x], a view of the orientations wrapped once
-        windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)
-        return (windows + w).amax(-1)
+
+def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
+    dim, kernel = stage.dim, stage.kernel
+    n, length = x.shape[dim], len(stage)
+    ext = _aligned(x, stage, n + length - 1)
+    if x.requires_grad or kernel.requires_grad:
+        out = ext.narrow(dim, 0, n) + kernel[0]
+        for q in range(1, length):
+            out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
+        return out
+    taps = stage.taps
+    out = ext.narrow(dim, 0, n) + taps[0]
+    tap = torch.empty_like(out)
+    for q in range(1, length):  # a loop over kernel taps, each a whole-map operation in place
+        torch.add(ext.narrow(dim, q, n), taps[q], out=tap)
+        torch.maximum(out, tap, out=out)
+    return out
+
+
+def _max_circulant(x: Tensor, w: Tensor) -> Tensor:
+    num_t = x.shape[1]
+    # windows[b, j, y, x, d] = x[b, (j + d) mod T, y, x], a view of the orientations wrapped once
+    windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)
+    return (windows + w).amax(-1)
