@@ -205,12 +205,13 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     """Without a gradient the parts keep their message stages; any change to an offset weight,
     a mean offset, the dtype or the device must rebuild them (compared with fresh ones)."""
     crf = make_crf("branch", 4, num_bins=3, bin_size=2)
-    feats = torch.randn(1, 2, 7, 6, dtype=torch.float64)
+    with torch.no_grad():
+        phi = crf.unaries(torch.randn(1, 2, 7, 6, dtype=torch.float64))
 
     def both() -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
-            kept = crf(feats).log_partition
-        fresh = crf(feats).log_partition.detach()  # parameters require grad: stages built anew
+            kept = crf.forward_unaries(phi).log_partition
+        fresh = crf.forward_unaries(phi).log_partition.detach()  # parameters require grad: stages built anew
         return kept, fresh
 
     kept, fresh = both()
@@ -228,4 +229,4 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     assert not torch.equal(moved, changed)
     crf.float()
     with torch.no_grad():
-        assert crf(feats.float()).log_partition.dtype == torch.float32
+        assert crf.forward_unaries(phi.float()).log_partition.dtype == torch.float32

@@ -73,7 +73,7 @@ def test_forbidden_states_give_no_nan_values_or_gradients(dtype, device):
         assert not p.grad.isnan().any()
 
 
-@pytest.mark.parametrize("stride", [1, 2, 3])
+@pytest.mark.parametrize("stride", [1, 2, 3, 8])
 @pytest.mark.parametrize("channels", [1, 3])
 def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channels):
     """direct, FFT and auto (which mixes them where the long part crosses the FFT threshold)."""
@@ -88,8 +88,8 @@ def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channel
             p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
     for crf in crfs.values():
         crf.load_state_dict(crfs["direct"].state_dict())
-    # the long part's canvas (69 x 69) is past the threshold at strides 1 and 2, not at 3
-    assert [crfs["auto"]._use_fft(p) for p in crfs["auto"].parts] == [False, False, False, stride < 3]
+    # the long part's canvas (69 x 69) is past the threshold at strides 1 to 3, not at 8
+    assert [crfs["auto"]._use_fft(p) for p in crfs["auto"].parts] == [False, False, False, stride < 8]
     feats = torch.randn(2, channels, 45, 37, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-45 // stride), -(-37 // stride), generator=g, dtype=torch.float64)
     results = {}
@@ -120,3 +120,26 @@ def test_cuda_matches_cpu():
     gpu = crf.cuda()(feats.cuda())
     torch.testing.assert_close(gpu.log_partition.cpu(), cpu.log_partition)
     torch.testing.assert_close(gpu.marginals.cpu(), cpu.marginals)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_kept_filter_spectra_follow_the_filters_and_the_image_size(stride):
+    """Without a gradient the FFT keeps each part's filter spectra for the next image of the same
+    size; a changed filter or another size must give fresh ones (checked against conv2d)."""
+    sk = tp.Skeleton(["a", "b"], [-1, 0], [(9, 5), (12, 3)])
+    fft = tp.TreeCRF(sk, in_channels=2, num_orientations=4, stride=stride, unary_method="fft").double()
+    direct = tp.TreeCRF(sk, in_channels=2, num_orientations=4, stride=stride, unary_method="direct").double()
+    g = torch.Generator().manual_seed(stride)
+
+    def check(feats: torch.Tensor) -> None:
+        direct.load_state_dict(fft.state_dict())
+        with torch.no_grad():
+            torch.testing.assert_close(fft.unaries(feats), direct.unaries(feats), rtol=1e-9, atol=1e-9)
+
+    small = torch.randn(1, 2, 13, 11, generator=g, dtype=torch.float64)  # smaller than the filter canvases
+    check(small)
+    assert fft._filter_spectra, "spectra were not kept under no_grad"
+    with torch.no_grad():
+        fft.parts[1].filter[0, 2, 1] += 3.0
+    check(small)
+    check(torch.randn(2, 2, 30, 21, generator=g, dtype=torch.float64))

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .part import Part
-from .semiring import LogSemiring, MaxSemiring, Semiring, safe_logsumexp
+from .semiring import LogSemiring, MaxSemiring, Semiring, exp_normal, safe_logsumexp
 from .skeleton import Skeleton
 
 __all__ = ["CRFOutput", "TreeCRF"]
@@ -20,10 +20,11 @@ __all__ = ["CRFOutput", "TreeCRF"]
 logger = logging.getLogger(__name__)
 
 _STATE_DIMS = (1, 2, 3)
-# Under unary_method="auto", canvases of at least this many pixels per stride^2 are correlated
-# through the FFT (direct convolution costs canvas / stride^2 per state; measured crossover on
-# PARSE-size images at stride 2: canvases near 60 x 60).
-_FFT_MIN_CANVAS = 900
+# Under unary_method="auto", canvases of at least this many pixels per unit of stride are
+# correlated through the (polyphase) FFT, its filter spectra computed afresh; measured on a
+# 200 x 170 image at T = 24: the FFT is as fast as conv2d near 31 x 31 canvases at stride 1 and
+# 35 x 35 at stride 2, faster beyond (at stride 4 conv2d stays faster up to 51 x 51 at least).
+_FFT_MIN_CANVAS = 600
 
 
 @dataclass
@@ -107,6 +108,7 @@ class TreeCRF(nn.Module):
         for i, ch in enumerate(channels):
             self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
         self._children = [skeleton.children(i) for i in range(len(skeleton))]
+        self._filter_spectra: dict[int, tuple] = {}
 
     def _check_channels(self, part_channels: Sequence[Sequence[int]] | None) -> list[tuple[int, ...]]:
         k = len(self.skeleton)
@@ -194,7 +196,7 @@ class TreeCRF(nn.Module):
         """Unary potentials ``phi`` (eq. 3) plus the optional additive ``unary``: ``(B, K, T, H', W')``."""
         self._check_features(features)
         self._check_unary(unary, features)
-        spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by padding, shared by parts
+        spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by reach, shared by parts
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
         maps = []
         for i, part in enumerate(self.parts):
@@ -213,35 +215,71 @@ class TreeCRF(nn.Module):
         if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
             return True
         hc, wc = part.rotator.canvas_size
-        return hc * wc >= _FFT_MIN_CANVAS * self.stride**2
+        return hc * wc >= _FFT_MIN_CANVAS * self.stride
 
     def _own_channels(self, i: int, x: Tensor) -> Tensor:
         if self.part_channels[i] == tuple(range(self.in_channels)):
             return x
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
-    def _feature_spectrum(self, features: Tensor, pad: int) -> tuple[Tensor, tuple[int, int]]:
-        """Real half spectrum of the features zero-padded by ``pad``: ``(B, C, P, Q//2 + 1)`` and ``(P, Q)``."""
-        size = tuple(fast_length(n + 2 * pad) for n in features.shape[2:])
-        return torch.fft.rfft2(F.pad(features, (pad, pad, pad, pad)), s=size), size
+    def _fft_size(self, image_size: Sequence[int], reach: int) -> tuple[int, int]:
+        """The circular grid ``(P, Q)`` of the strided correlation of parts reaching ``reach`` pixels:
+        at least the state grid plus ``reach // stride + 1`` cells (so no wrapped value reaches a
+        state) and ``2 * reach + 1`` pixels (so a filter canvas does not overlap itself)."""
+        grid = self.grid_size(*image_size)
+        least = -(-(2 * reach + 1) // self.stride)
+        return tuple(fast_length(max(n + reach // self.stride + 1, least)) for n in grid)  # type: ignore[return-value]
 
-    def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
-        """Correlation by real FFTs at full resolution, read off on the state grid.
+    def _feature_spectrum(self, features: Tensor, reach: int) -> tuple[Tensor, tuple[int, int]]:
+        """Real spectra of the features' ``s x s`` polyphase components, zero-padded to the
+        circular grid: ``(B, C, s, s, P, Q//2 + 1)`` and ``(P, Q)``."""
+        step, (height, width) = self.stride, features.shape[2:]
+        size = self._fft_size((height, width), reach)
+        padded = F.pad(features, (0, step * size[1] - width, 0, step * size[0] - height))
+        return torch.fft.rfft2(_phases(padded, step)), size
 
-        With the features padded by the part's reach, the response anchored at pixel ``(y, x)``
-        sits at ``(reach - ay + y, reach - ax + x)`` of the circular correlation, and no wrapped
-        value reaches those positions. (Folding the spectrum's aliases instead, to invert a
-        stride^2 smaller transform, needs the complex spectrum of every filter: slower on CPU.)
+    def _filter_spectrum(self, i: int, size: tuple[int, int]) -> Tensor:
+        """Conjugate spectra of part ``i``'s rotated filters, polyphase as the features, each canvas
+        rolled so that its anchor sits at the origin: ``(T, C, s, s, P, Q//2 + 1)``.
+
+        Where no gradient is taken the spectra are kept for the next call at the same size
+        (the region passes of a parse, images of one size) until the filter changes.
         """
         part, step = self.parts[i], self.stride
-        pad, (ay, ax) = part.reach, part.rotator.anchor
+
+        def compute() -> Tensor:
+            bank = part.filter_bank()
+            (hc, wc), (ay, ax) = bank.shape[-2:], part.rotator.anchor
+            canvas = F.pad(bank, (0, step * size[1] - wc, 0, step * size[0] - hc))
+            canvas = torch.roll(canvas, (-ay, -ax), (2, 3))
+            return torch.fft.rfft2(_phases(canvas, step)).conj()
+
+        weight = part.filter
+        if torch.is_grad_enabled() and weight.requires_grad:
+            return compute()
+        try:
+            key = (size, weight._version, weight.data_ptr(), weight.dtype, weight.device)
+        except RuntimeError:  # made under inference_mode: no version counter to watch
+            return compute()
+        kept = self._filter_spectra.get(i)
+        if kept is None or kept[0] != key:
+            kept = self._filter_spectra[i] = (key, compute())
+        return kept[1]
+
+    def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
+        """Strided correlation by real FFTs on the state grid (polyphase): with both the features
+        and the anchored filter split into their ``s x s`` phases, the response on the grid is the
+        sum over phases of circular correlations ``s^2`` times smaller than at full resolution,
+        read at ``[:H', :W']`` (the grid ``(P, Q)`` leaves no wrapped value there)."""
         height, width = self.grid_size(*image_size)
-        kernel = torch.fft.rfft2(part.filter_bank(), s=size).conj()  # (T, C, P, Q//2 + 1)
-        own = self._own_channels(i, spectrum)
-        # one channel (edges, a label image): a broadcast product, no sum over channels
-        product = own * kernel[:, 0] if own.shape[1] == 1 else torch.einsum("bcpq,tcpq->btpq", own, kernel)
-        response = torch.fft.irfft2(product, s=size)
-        return response[:, :, pad - ay :: step, pad - ax :: step][:, :, :height, :width]
+        kernel = self._filter_spectrum(i, size)  # (T, C, s, s, P, Q//2 + 1)
+        own = self._own_channels(i, spectrum)  # (B, C, s, s, P, Q//2 + 1)
+        own, kernel = own.flatten(1, 3)[:, None], kernel.flatten(1, 3)[None]
+        # summed over channels and phases in place (a broadcast product then a sum is 7x slower)
+        product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
+        for c in range(1, own.shape[2]):
+            product.addcmul_(own[:, :, c], kernel[:, :, c])
+        return torch.fft.irfft2(product, s=size)[:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
@@ -295,7 +333,8 @@ class TreeCRF(nn.Module):
         # An image without any supported pose (log Z = -inf) gets all-zero marginals, not NaN.
         norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
         log_marginals = full - norm
-        return CRFOutput(log_z, log_marginals.exp(), log_marginals, phi)
+        # probabilities below float's normal range are 0 (subnormals would slow every later use)
+        return CRFOutput(log_z, exp_normal(log_marginals), log_marginals, phi)
 
     def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
         """``(B,)`` log Z from the upward pass alone (cheaper than :meth:`forward`)."""
@@ -417,6 +456,14 @@ def _draw(scores: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
     u = torch.rand(scores.shape[0], n, generator=generator, dtype=torch.float64, device=scores.device)
     index = torch.searchsorted(cdf, u * cdf[:, -1:], right=True)
     return index.clamp_max(scores.shape[1] - 1)
+
+
+def _phases(x: Tensor, step: int) -> Tensor:
+    """``(..., s*P, s*Q) -> (..., s, s, P, Q)``: ``out[..., i, j, p, q] = x[..., s*p + i, s*q + j]``."""
+    *lead, height, width = x.shape
+    split = x.reshape(*lead, height // step, step, width // step, step)
+    n = len(lead)
+    return split.permute(*range(n), n + 1, n + 3, n, n + 2)
 
 
 def _unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:

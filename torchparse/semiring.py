@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["LogSemiring", "MaxSemiring", "Semiring", "Stage", "safe_log", "safe_logsumexp"]
+__all__ = ["LogSemiring", "MaxSemiring", "Semiring", "Stage", "exp_normal", "safe_log", "safe_logsumexp"]
 
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
@@ -102,7 +102,7 @@ class Stage:
 
         def make() -> Tensor:
             if kind == "exp":
-                return torch.exp(self.kernel - self.shift).to(dtype)
+                return exp_normal((self.kernel - self.shift).to(dtype))
             return torch.isfinite(self.kernel).to(dtype)
 
         return self.cached(("weights", kind, dtype), make)
@@ -140,6 +140,16 @@ def safe_log(s: Tensor) -> Tensor:
     return _SafeLog.apply(s)
 
 
+def exp_normal(z: Tensor) -> Tensor:
+    """``exp(z)``, exactly 0 where it would be subnormal (below ``finfo.tiny``).
+
+    Subnormal arithmetic runs tens of times slower on CPUs (a matrix product with a third of its
+    entries subnormal: 34x); the sums built from these values treat anything they lose (less
+    than ``tiny`` per term) in their accuracy threshold.
+    """
+    return torch.exp(F.threshold(z, math.log(torch.finfo(z.dtype).tiny), float("-inf")))
+
+
 def _finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     shift = x.detach().amax(dim=dims, keepdim=True)
     return torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
@@ -148,7 +158,7 @@ def _finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
 def safe_logsumexp(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     """``logsumexp`` over ``dims`` that returns ``-inf`` (with zero gradient) for all ``-inf`` input."""
     shift = _finite_shift(x, dims)
-    total = torch.exp(x - shift).sum(dim=dims)
+    total = exp_normal(x - shift).sum(dim=dims)
     return safe_log(total) + shift.reshape(total.shape)
 
 
@@ -254,30 +264,45 @@ class LogSemiring(Semiring):
     def message(cls, x: Tensor, stages: Sequence[Stage | tuple]) -> Tensor:
         """All stages in the exponential domain at once, shifted by each map's maximum: one ``exp``
         and one ``log`` for the message. Where some output came out too small to be accurate (a
-        map spanning more than about 60 nats in float32), the message is recomputed stage by
-        stage, each stage exact; outputs with no finite term at all are exactly ``-inf`` already
-        (found by running the stages on the indicator of finite values)."""
+        map spanning more than about 60 nats in float32), the message is computed again in
+        float64 (accurate up to about 660 nats), and beyond that stage by stage, each stage
+        exact; outputs with no finite term at all are exactly ``-inf`` already (found by running
+        the stages on the indicator of finite values)."""
         stages = [Stage.of(stage) for stage in stages]
-        peak = x.detach().amax((1, 2, 3), keepdim=True)
-        shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
-        total, offset = torch.exp(x - shift), shift
-        for stage in stages:
-            total = _linear_stage(total, stage, "exp")
-            offset = offset + stage.shift
-        out = safe_log(total) + offset
-        info = torch.finfo(x.dtype)
-        threshold = math.prod(len(stage) for stage in stages) * info.tiny / info.eps
-        # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
-        # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
-        spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
-        if bool(spread <= math.log(1 / threshold)) or bool(total.detach().amin() >= threshold):
-            return out
-        count = torch.isfinite(x).to(x.dtype)
-        for stage in stages:
-            count = _linear_stage(count, stage, "finite")
-        if bool(((total.detach() < threshold) & (count > 0)).any()):
-            return _staged(cls, x, stages)
+        wider = x.dtype != torch.float64
+        out = _fused_message(x, stages, zeros_may_be_exact=not wider)
+        if out is None and wider:
+            wide = _fused_message(x.double(), stages, zeros_may_be_exact=True)
+            out = None if wide is None else wide.to(x.dtype)
+        return _staged(cls, x, stages) if out is None else out
+
+
+def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
+    """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
+    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
+    peak = x.detach().amax((1, 2, 3), keepdim=True)
+    shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+    info = torch.finfo(x.dtype)
+    total, offset = exp_normal(x - shift), shift
+    for stage in stages:
+        # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
+        total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
+        offset = offset + stage.shift.to(x.dtype)
+    out = safe_log(total) + offset
+    threshold = 2 * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
+    # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
+    spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
+    if bool(spread <= math.log(1 / threshold)) or bool(total.detach().amin() >= threshold):
         return out
+    if not zeros_may_be_exact:
+        return None
+    count = torch.isfinite(x).to(x.dtype)
+    for stage in stages:
+        count = _linear_stage(count, stage, "finite")
+    if bool(((total.detach() < threshold) & (count > 0)).any()):
+        return None
+    return out
 
 
 def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
@@ -290,7 +315,7 @@ def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
     supported = torch.isfinite(peak)
     shift = torch.where(supported, peak, torch.zeros_like(peak))
     band = stage.band("exp", x.dtype, block, window)
-    total = torch.exp(pieces - shift) @ band.t()  # (..., block) per block
+    total = exp_normal(pieces - shift) @ band.t()  # (..., block) per block
     out = _join_blocks(safe_log(total) + shift + stage.shift, dim).narrow(dim, 0, n)
     info = torch.finfo(x.dtype)
     threshold = length * info.tiny / info.eps
@@ -309,7 +334,7 @@ def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
     peak = x.detach().amax(1, keepdim=True)
     supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
     shift = torch.where(supported, peak, torch.zeros_like(peak))
-    total = _linear_stage(torch.exp(x - shift), stage, "exp")
+    total = _linear_stage(exp_normal(x - shift), stage, "exp")
     out = safe_log(total) + shift + stage.shift
     info = torch.finfo(x.dtype)
     threshold = num_t * info.tiny / info.eps
