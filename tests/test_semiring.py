@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
-from torchparse.semiring import LogSemiring, MaxSemiring, Stage, safe_logsumexp
+from torchparse.semiring import LogSemiring, MaxSemiring, Stage, exp_normal, safe_logsumexp
 
 
 def _reference_correlate(x, kernel, dim, starts, reduce):
@@ -160,3 +162,14 @@ def test_fused_log_message_gradient_has_no_nan_over_padding():
     safe_logsumexp(out, (1, 2, 3)).sum().backward()
     assert not x.grad.isnan().any()
     assert float(x.grad[0, :, 12:].abs().sum()) == 0.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_exp_normal_is_exp_except_below_the_normal_range(dtype):
+    info = torch.finfo(dtype)
+    floor = math.log(info.tiny)
+    z = torch.tensor([0.0, -1.0, -50.0, floor + 3.0, floor + 0.5, floor - 5.0, -1e4, float("-inf")], dtype=dtype)
+    got = exp_normal(z)
+    torch.testing.assert_close(got[:4], torch.exp(z[:4]), rtol=4 * info.eps, atol=0)
+    assert torch.equal(got[4:], torch.zeros(4, dtype=dtype))  # subnormal or near it: exactly 0
+    assert bool((got[got > 0] >= info.tiny).all())

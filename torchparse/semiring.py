@@ -30,6 +30,10 @@ _BLOCK = 32
 # that the product runs near the machine's matmul rate, short enough that the band's zeros
 # (``block * (block + L - 1)`` entries for ``block * L`` taps) stay a small overhead.
 _LINEAR_BLOCK = 128
+# Lines up to this long are multiplied by one dense ``(n, n)`` matrix per orientation instead
+# (``n`` multiply-adds per output against ``block + L - 1``, and no aligned copy of the line:
+# 3-4x faster on PARSE-size grids).
+_DENSE_LINE = 160
 
 
 class Stage:
@@ -111,6 +115,22 @@ class Stage:
         """``band[p, r] = weights[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
         return self.cached(("band", kind, dtype, rows, cols), lambda: _band(self.weights(kind, dtype), rows, cols))
 
+    def line_matrix(self, kind: str, dtype: torch.dtype, n: int, num_t: int) -> Tensor:
+        """The correlation along a line of ``n`` cells as one matrix per orientation, ``(T, n, n)``:
+        ``[t, p, r] = weights[r - p - start_t]`` for dim 2 (left-multiplies the line), its
+        transpose for dim 3 (right-multiplies); 0 off the kernel. Only the last ``n`` is kept."""
+        key = ("line", kind, dtype)
+        kept = self._cache.get(key)
+        if kept is None or kept[0] != n:
+            weights = self.weights(kind, dtype)
+            starts = torch.tensor(self.starts(num_t), device=weights.device)
+            cells = torch.arange(n, device=weights.device)
+            q = cells[None, None, :] - cells[None, :, None] - starts[:, None, None]  # (T, p, r)
+            inside = (q >= 0) & (q < len(self))
+            matrix = torch.where(inside, weights[q.clamp(0, len(self) - 1)], torch.zeros_like(weights[:1]))
+            kept = self._cache[key] = (n, matrix if self.dim == 2 else matrix.transpose(1, 2).contiguous())
+        return kept[1]
+
     def circulant_matrix(self, kind: str, dtype: torch.dtype) -> Tensor:
         """``matrix[j, i] = weights[(i - j) mod T]``, ``(T, T)``."""
         weights = self.weights(kind, dtype)
@@ -140,14 +160,22 @@ def safe_log(s: Tensor) -> Tensor:
     return _SafeLog.apply(s)
 
 
+# Values that the semirings' exponentials flush to 0 are below _FLUSH * tiny; each accuracy
+# threshold below counts what that loses (a term, a kernel weight or a stage's sum each lose
+# less than that), so it is _FLUSH times larger than for exact arithmetic.
+_FLUSH = 16
+
+
 def exp_normal(z: Tensor) -> Tensor:
-    """``exp(z)``, exactly 0 where it would be subnormal (below ``finfo.tiny``).
+    """``exp(z)``, exactly 0 where it would be below ``4 * finfo.tiny`` (subnormal or near it).
 
     Subnormal arithmetic runs tens of times slower on CPUs (a matrix product with a third of its
-    entries subnormal: 34x); the sums built from these values treat anything they lose (less
-    than ``tiny`` per term) in their accuracy threshold.
+    entries subnormal: 34x), and so does ``exp`` of ``-inf`` or of values it underflows on (6-80x
+    on this build): the arguments are clamped to a normal result and the clamped ones zeroed.
+    The sums built from these values count what they lose in their accuracy thresholds.
     """
-    return torch.exp(F.threshold(z, math.log(torch.finfo(z.dtype).tiny), float("-inf")))
+    tiny = torch.finfo(z.dtype).tiny
+    return F.threshold(torch.exp(z.clamp_min(math.log(4 * tiny))), 4.5 * tiny, 0.0)
 
 
 def _finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
@@ -289,7 +317,7 @@ def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> 
         total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
         offset = offset + stage.shift.to(x.dtype)
     out = safe_log(total) + offset
-    threshold = 2 * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
     # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
     # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
@@ -318,7 +346,7 @@ def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
     total = exp_normal(pieces - shift) @ band.t()  # (..., block) per block
     out = _join_blocks(safe_log(total) + shift + stage.shift, dim).narrow(dim, 0, n)
     info = torch.finfo(x.dtype)
-    threshold = length * info.tiny / info.eps
+    threshold = _FLUSH * length * info.tiny / info.eps
     if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
         return out
     inaccurate = _join_blocks((total.detach() < threshold) & supported, dim).narrow(dim, 0, n)
@@ -337,7 +365,7 @@ def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
     total = _linear_stage(exp_normal(x - shift), stage, "exp")
     out = safe_log(total) + shift + stage.shift
     info = torch.finfo(x.dtype)
-    threshold = num_t * info.tiny / info.eps
+    threshold = _FLUSH * num_t * info.tiny / info.eps
     if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
         return out
     inaccurate = (total.detach() < threshold) & supported
@@ -355,6 +383,9 @@ def _linear_stage(e: Tensor, stage: Stage, kind: str) -> Tensor:
     if stage.dim == 1:
         return (stage.circulant_matrix(kind, e.dtype) @ e.flatten(2)).view(e.shape)
     dim, n, length = stage.dim, e.shape[stage.dim], len(stage)
+    if n <= _DENSE_LINE:  # one matrix per orientation, the shift inside it: no padding, no gather
+        matrix = stage.line_matrix(kind, e.dtype, n, e.shape[1])
+        return matrix @ e if dim == 2 else e @ matrix
     count = -(-n // _LINEAR_BLOCK)
     block = -(-n // count)  # equal blocks, the last one possibly overhanging the line
     window = block + length - 1
