@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .part import Part
-from .semiring import LogSemiring, MaxSemiring, Semiring, exp_normal, safe_logsumexp
+from .semiring import LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
 from .skeleton import Skeleton
 
 __all__ = ["CRFOutput", "TreeCRF"]
@@ -329,12 +329,8 @@ class TreeCRF(nn.Module):
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
         outside = self._downward(phi, messages)
         full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
-        norm = safe_logsumexp(full, (2, 3, 4))[:, :, None, None, None]
-        # An image without any supported pose (log Z = -inf) gets all-zero marginals, not NaN.
-        norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
-        log_marginals = full - norm
-        # probabilities below float's normal range are 0 (subnormals would slow every later use)
-        return CRFOutput(log_z, exp_normal(log_marginals), log_marginals, phi)
+        marginals, log_marginals = _normalised(full)
+        return CRFOutput(log_z, marginals, log_marginals, phi)
 
     def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
         """``(B,)`` log Z from the upward pass alone (cheaper than :meth:`forward`)."""
@@ -433,6 +429,21 @@ class TreeCRF(nn.Module):
             local = _unravel(choose(scores.flatten(1)), scores.shape[1:])
             states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
         return torch.stack(states, 1)
+
+
+def _normalised(full: Tensor) -> tuple[Tensor, Tensor]:
+    """Each part's log-beliefs ``(B, K, T, H', W')`` normalised: ``(marginals, log_marginals)``.
+
+    One exponential serves both; probabilities below the float's normal range are 0
+    (subnormals would slow every later use). An image without any supported pose (log Z =
+    -inf) gets all-zero marginals, not NaN.
+    """
+    shift = _finite_shift(full, (2, 3, 4))
+    weights = exp_normal(full - shift)
+    total = weights.sum((2, 3, 4), keepdim=True)
+    norm = safe_log(total) + shift
+    log_marginals = full - torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
+    return weights / torch.where(total > 0, total, torch.ones_like(total)), log_marginals
 
 
 def _per_part(value, k: int, what: str) -> list:

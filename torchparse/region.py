@@ -83,10 +83,13 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     size = (fast_length(grid_h + reach), fast_length(grid_w + reach))
     masks = _mask_spectra(
         tuple(p.size for p in crf.parts), num_t, step, size, marginals.dtype, marginals.device
-    )  # (K, P, Q', T, s*s)
+    )  # (T, K, s*s, P, Q')
     spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
-    # the sum over orientations as one batched product per frequency: (B, T) @ (T, s*s)
-    phases = torch.matmul(spectrum.permute(1, 3, 4, 0, 2), masks).permute(3, 0, 4, 1, 2)  # (B, K, s*s, P, Q')
+    # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
+    # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
+    phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
+    for t in range(1, num_t):
+        phases.addcmul_(spectrum[:, :, t, None], masks[t])
     painted = torch.fft.irfft2(phases, s=size).view(batch, parts, step, step, *size)
     painted = painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
     maps = []
@@ -104,7 +107,7 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
 def _mask_spectra(
     parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
 ) -> Tensor:
-    """Spectra of the polyphase components of every part's rectangles: ``(K, P, Q//2 + 1, T, s*s)``.
+    """Spectra of the polyphase components of every part's rectangles: ``(T, K, s*s, P, Q//2 + 1)``.
 
     ``parts`` holds each part's ``(h, w)``; the rectangles depend on nothing learned, so
     their spectra are kept for the next call with the same sizes."""
@@ -112,8 +115,8 @@ def _mask_spectra(
     for part_size in parts:
         mask = rectangle_masks(part_size, num_t, dtype, device)
         phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
-        spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], -1).permute(1, 2, 0, 3))
-    return torch.stack(spectra).contiguous()
+        spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
+    return torch.stack(spectra, 1).contiguous()
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:

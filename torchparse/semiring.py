@@ -475,7 +475,7 @@ class MaxSemiring(Semiring):
     @staticmethod
     def stage(x: Tensor, stage: Stage) -> Tensor:
         """One stage, a circulant or a correlation."""
-        return _max_circulant(x, stage.kernel) if stage.dim == 1 else _max_correlate(x, stage)
+        return _max_circulant(x, stage) if stage.dim == 1 else _max_correlate(x, stage)
 
 
 def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
@@ -496,8 +496,17 @@ def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     return out
 
 
-def _max_circulant(x: Tensor, w: Tensor) -> Tensor:
-    num_t = x.shape[1]
-    # windows[b, j, y, x, d] = x[b, (j + d) mod T, y, x], a view of the orientations wrapped once
-    windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)
-    return (windows + w).amax(-1)
+def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
+    num_t, w = x.shape[1], stage.kernel
+    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
+    ext = torch.cat([x, x[:, : num_t - 1]], 1)
+    if x.requires_grad or w.requires_grad:
+        windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
+        return (windows + w).amax(-1)
+    taps = stage.taps
+    out = ext[:, :num_t] + taps[0]
+    tap = torch.empty_like(out)
+    for d in range(1, num_t):  # a loop over the T offsets, each a whole-map operation in place
+        torch.add(ext[:, d : d + num_t], taps[d], out=tap)
+        torch.maximum(out, tap, out=out)
+    return out
