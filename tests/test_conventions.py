@@ -742,12 +742,16 @@ def test_additive_unary_wrong_shape(small_crf, shape):
         crf.log_partition(feats, torch.zeros(shape, dtype=F64))
 
 
-def test_additive_unary_nan(small_crf):
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_additive_unary_nan_or_plus_inf(small_crf, bad):
     crf, feats = small_crf
     extra = torch.zeros(2, 3, 4, 4, 4, dtype=F64)
-    extra[0, 1, 2, 3, 3] = math.nan
-    with pytest.raises(ValueError, match="NaN"):
+    extra[1] = -math.inf  # -inf forbids states: allowed
+    extra[0, 1, 2, 3, 3] = bad
+    with pytest.raises(ValueError, match=r"NaN or \+inf"):
         crf.score(feats, good_poses(), extra)
+    extra[0, 1, 2, 3, 3] = 0.0
+    crf.score(feats, good_poses(), extra)
 
 
 @pytest.mark.parametrize(

@@ -161,7 +161,8 @@ class TreeCRF(nn.Module):
             raise ValueError(
                 f"the additive unary must have shape (B, K, T, H', W') = {expected}, got {tuple(unary.shape)}"
             )
-        if bool(torch.isnan(unary).any()) or bool((unary == float("inf")).any()):
+        largest = unary.detach().amax()  # NaN if any is NaN: one pass over the unary
+        if bool(torch.isnan(largest) | (largest == float("inf"))):
             raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
 
     def _check_phi(self, phi: Tensor) -> None:
@@ -252,7 +253,7 @@ class TreeCRF(nn.Module):
             (hc, wc), (ay, ax) = bank.shape[-2:], part.rotator.anchor
             canvas = F.pad(bank, (0, step * size[1] - wc, 0, step * size[0] - hc))
             canvas = torch.roll(canvas, (-ay, -ax), (2, 3))
-            return torch.fft.rfft2(_phases(canvas, step)).conj()
+            return torch.fft.rfft2(_phases(canvas, step)).conj().resolve_conj()  # once, not per product
 
         weight = part.filter
         if torch.is_grad_enabled() and weight.requires_grad:
