@@ -40,3 +40,19 @@ def test_the_benchmark_writes_its_table_as_json(tmp_path, capsys):
     assert all(row["median_s"] > 0 for row in timed.values())
     assert figures["matmul_gflops"] > 0
     assert "full iterative parse from RGB" in capsys.readouterr().out
+
+
+def test_keep_freed_memory_applies_on_glibc_and_changes_no_result():
+    import platform
+
+    from torchparse.allocator import keep_freed_memory
+
+    crf = random_tree_crf(4, 4, torch.device("cpu"))
+    feats = torch.rand(1, 1, 40, 36)
+    with torch.no_grad():
+        before = crf(feats).log_partition
+        applied = keep_freed_memory()
+        after = crf(feats).log_partition
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert applied
+    assert torch.equal(before, after)

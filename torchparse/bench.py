@@ -27,6 +27,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from .allocator import keep_freed_memory
 from .crf import TreeCRF
 from .data import MirroredDataset, ParseDataset, SyntheticFigures
 from .features import EdgeFeatures
@@ -267,6 +268,7 @@ class Bench:
         for what in ("idle", "inference", "train"):
             command = [sys.executable, "-m", "torchparse.bench", "--memory-probe", what, "--device", self.args.device]
             command += ["--orientations", str(self.args.orientations), "--parse-root", str(self.args.parse_root)]
+            command += ["--default-malloc"] if self.args.default_malloc else []
             result = subprocess.run(command, capture_output=True, text=True, check=False)
             if result.returncode != 0:
                 self.add("memory", what, 1, None, f"probe failed: {result.stderr.strip()[-200:]}")
@@ -359,6 +361,7 @@ def _header(args: argparse.Namespace, source: str) -> dict:
         "orientations": args.orientations,
         "images": source,
         "repeat": args.repeat,
+        "malloc": args.malloc,
     }
     return info
 
@@ -379,6 +382,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
     p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
+    p.add_argument(
+        "--default-malloc",
+        action="store_true",
+        help="leave glibc's malloc settings as they are (what a program that does not call "
+        "torchparse.allocator.keep_freed_memory gets)",
+    )
     p.add_argument("--memory-probe", choices=["idle", "inference", "train"], help=argparse.SUPPRESS)
     return p
 
@@ -386,6 +395,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark (see the module docstring); returns the exit status."""
     args = _parser().parse_args(argv)
+    args.malloc = "glibc defaults" if args.default_malloc else ("tuned" if keep_freed_memory() else "unchanged")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():

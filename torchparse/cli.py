@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from .allocator import keep_freed_memory
 from .data import CocoKeypoints, FirstImages, LSPDataset, MirroredDataset, ParseDataset, Resized, SyntheticFigures
 from .data.base import JointDataset
 from .data.images import ImageFiles, ImageReadError, image_paths
@@ -225,10 +226,13 @@ def _progress(iterable, total: int, desc: str, always: bool = False):
     )
 
 
-def _setup_logging(verbose: bool) -> None:
+def _start(verbose: bool) -> None:
+    """What every command does first: logging, and the allocator kept from page-faulting on
+    every new map (see :mod:`torchparse.allocator`)."""
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
+    keep_freed_memory()
 
 
 # -- metrics ---------------------------------------------------------------------------------------
@@ -408,7 +412,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             torch.cuda.set_device(args.device)
         torch.distributed.init_process_group("nccl" if cuda else "gloo")
     rank = torch.distributed.get_rank() if distributed else 0
-    _setup_logging(args.verbose)
+    _start(args.verbose)
     if rank != 0:  # one process speaks for the run
         logging.getLogger().setLevel(logging.WARNING)
     try:
@@ -566,7 +570,7 @@ def load_any(
 def eval_main(argv: Sequence[str] | None = None) -> int:
     """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split."""
     args = _eval_parser().parse_args(argv)
-    _setup_logging(args.verbose)
+    _start(args.verbose)
     _require_non_negative(args, "iterations")
     model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
@@ -652,7 +656,7 @@ def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
 def parse_main(argv: Sequence[str] | None = None) -> int:
     """``python -m torchparse parse``: a Fig. 4-style picture and a JSON per image."""
     args = _parse_parser().parse_args(argv)
-    _setup_logging(args.verbose)
+    _start(args.verbose)
     _require_non_negative(args, "samples", "iterations", "workers")
     if args.checkpoint:
         parser, _ = load_any(args.checkpoint, None, args.device)
