@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
 import torchparse as tp
+from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -143,3 +146,47 @@ def test_kept_filter_spectra_follow_the_filters_and_the_image_size(stride):
         fft.parts[1].filter[0, 2, 1] += 3.0
     check(small)
     check(torch.randn(2, 2, 30, 21, generator=g, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("scale", [1.0, 80.0])
+def test_deferred_checks_agree_with_immediate_ones_and_rerun_inaccurate_passes(scale, monkeypatch):
+    """On a GPU the sum-product passes read their accuracy flags once per pass (forced here on the
+    CPU): ordinary float32 inputs need nothing more; inputs spanning hundreds of nats make some
+    fused message inaccurate, and the pass must then be run again exactly."""
+    crf = make_crf("branch", 4, num_bins=3, bin_size=2, mu_scale=1.0, seed=3, dtype=torch.float32)
+    g = torch.Generator().manual_seed(4)
+    phi = torch.randn(2, 4, 4, 11, 9, generator=g) * scale
+    phi[1, :, :, 8:] = -math.inf  # a batch's padding
+    crf.defer_checks = False
+    want = crf.forward_unaries(phi)
+    want_log_z = crf.log_partition_unaries(phi)
+    reads = []
+    real = DeferredChecks.inaccurate
+    monkeypatch.setattr(DeferredChecks, "inaccurate", lambda self: reads.append(real(self)) or reads[-1])
+    crf.defer_checks = True
+    got = crf.forward_unaries(phi)
+    assert reads == [scale > 1.0]  # one read for the whole pass; a rerun where it was inaccurate
+    torch.testing.assert_close(got.log_partition, want.log_partition, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(got.marginals, want.marginals, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(crf.log_partition_unaries(phi), want_log_z, rtol=1e-5, atol=1e-4)
+    assert crf.sample_unaries(phi, 3, torch.Generator().manual_seed(0)).shape == (3, 2, 4, 3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no GPU on this machine)")
+def test_a_cuda_parse_pass_reads_nothing_back_inside_its_loop():
+    crf = make_crf("branch", 4, num_bins=3, bin_size=2, dtype=torch.float32, device="cuda")
+    feats = torch.randn(2, 2, 24, 20, device="cuda")
+    with torch.no_grad():
+        phi = crf.unaries(feats)
+        crf.forward_unaries(phi)  # stages and spectra built (they read their offsets once)
+        crf.map_unaries(phi)
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            crf.unaries(feats, check_values=False)
+            with DeferredChecks():
+                _, messages = crf._upward(phi, LogSemiring)
+                crf._downward(phi, messages)
+            crf._upward(phi, MaxSemiring)
+        finally:
+            torch.cuda.set_sync_debug_mode(0)

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .part import Part
-from .semiring import LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
+from .semiring import DeferredChecks, LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
 from .skeleton import Skeleton
 
 __all__ = ["CRFOutput", "TreeCRF"]
@@ -64,6 +64,12 @@ class TreeCRF(nn.Module):
             for all when a gradient will be taken);
             they agree to rounding.
 
+    Attributes:
+        defer_checks: whether sum-product passes test the accuracy of their fused messages on
+            the device and read the result once per pass (recomputing the pass exactly in the
+            rare case it is needed) instead of once per message; ``None`` (default): on for any
+            device but the CPU, where reading a value costs nothing.
+
     Convention:
         A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
         in the skeleton. Angles, anchors and bins are described in :class:`Part` and
@@ -109,6 +115,7 @@ class TreeCRF(nn.Module):
             self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
         self._children = [skeleton.children(i) for i in range(len(skeleton))]
         self._filter_spectra: dict[int, tuple] = {}
+        self.defer_checks: bool | None = None
 
     def _check_channels(self, part_channels: Sequence[Sequence[int]] | None) -> list[tuple[int, ...]]:
         k = len(self.skeleton)
@@ -137,7 +144,7 @@ class TreeCRF(nn.Module):
 
     # -- input checks ------------------------------------------------------------------------------
 
-    def _check_features(self, features: Tensor) -> None:
+    def _check_features(self, features: Tensor, check_values: bool = True) -> None:
         if not isinstance(features, Tensor) or features.dim() != 4:
             shape = tuple(features.shape) if isinstance(features, Tensor) else type(features).__name__
             raise ValueError(f"features must be a (B, C, H, W) tensor, got {shape}")
@@ -150,10 +157,10 @@ class TreeCRF(nn.Module):
             raise ValueError(f"features are {features.dtype} but the model is {dtype}: convert one of them")
         if features.device != self.parts[0].filter.device:
             raise ValueError(f"features are on {features.device} but the model is on {self.parts[0].filter.device}")
-        if not bool(torch.isfinite(features).all()):
+        if check_values and not bool(torch.isfinite(features).all()):
             raise ValueError("features contain NaN or infinite values")
 
-    def _check_unary(self, unary: Tensor | None, features: Tensor) -> None:
+    def _check_unary(self, unary: Tensor | None, features: Tensor, check_values: bool = True) -> None:
         if unary is None:
             return
         expected = (features.shape[0], self.num_parts, self.num_orientations, *self.grid_size(*features.shape[2:]))
@@ -161,6 +168,8 @@ class TreeCRF(nn.Module):
             raise ValueError(
                 f"the additive unary must have shape (B, K, T, H', W') = {expected}, got {tuple(unary.shape)}"
             )
+        if not check_values:
+            return
         largest = unary.detach().amax()  # NaN if any is NaN: one pass over the unary
         if bool(torch.isnan(largest) | (largest == float("inf"))):
             raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
@@ -193,10 +202,15 @@ class TreeCRF(nn.Module):
 
     # -- unary -------------------------------------------------------------------------------------
 
-    def unaries(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
-        """Unary potentials ``phi`` (eq. 3) plus the optional additive ``unary``: ``(B, K, T, H', W')``."""
-        self._check_features(features)
-        self._check_unary(unary, features)
+    def unaries(self, features: Tensor, unary: Tensor | None = None, check_values: bool = True) -> Tensor:
+        """Unary potentials ``phi`` (eq. 3) plus the optional additive ``unary``: ``(B, K, T, H', W')``.
+
+        ``check_values=False`` leaves out the scans for NaN and infinite values (shapes, dtypes
+        and devices are still checked): each reads a value back from the device, which callers
+        whose inputs are computed, not given, need not pay on a GPU.
+        """
+        self._check_features(features, check_values)
+        self._check_unary(unary, features, check_values)
         spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by reach, shared by parts
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
         maps = []
@@ -323,12 +337,32 @@ class TreeCRF(nn.Module):
         """
         return self.forward_unaries(self.unaries(features, unary))
 
+    def _log_passes(self, phi: Tensor, downward: bool) -> tuple[list[Tensor], list[Tensor] | None]:
+        """Sum-product beliefs (eq. 5) and, if asked, outside beliefs (eq. 6) of every part.
+
+        With deferred checks (:attr:`defer_checks`) the passes read nothing back from the device
+        until they end; if some message then proves inaccurate, they are run again exactly.
+        """
+
+        def run() -> tuple[list[Tensor], list[Tensor] | None]:
+            beliefs, messages = self._upward(phi, LogSemiring)
+            return beliefs, self._downward(phi, messages) if downward else None
+
+        defer = self.defer_checks if self.defer_checks is not None else phi.device.type != "cpu"
+        if not defer:
+            return run()
+        with DeferredChecks() as checks:
+            result = run()
+        if not checks.inaccurate():
+            return result
+        logger.debug("a fused message was not accurate: the sum-product passes are run again exactly")
+        return run()
+
     def forward_unaries(self, phi: Tensor) -> CRFOutput:
         """:meth:`forward` given precomputed unaries ``(B, K, T, H', W')``."""
         self._check_phi(phi)
-        beliefs, messages = self._upward(phi, LogSemiring)
+        beliefs, outside = self._log_passes(phi, downward=True)
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
-        outside = self._downward(phi, messages)
         full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
         marginals, log_marginals = _normalised(full)
         return CRFOutput(log_z, marginals, log_marginals, phi)
@@ -339,7 +373,7 @@ class TreeCRF(nn.Module):
 
     def log_partition_unaries(self, phi: Tensor) -> Tensor:
         """``(B,)`` log Z given precomputed unaries ``(B, K, T, H', W')``."""
-        beliefs, _ = self._upward(phi, LogSemiring)
+        beliefs, _ = self._log_passes(phi, downward=False)
         return LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
 
     # -- poses -------------------------------------------------------------------------------------
@@ -401,7 +435,7 @@ class TreeCRF(nn.Module):
         self._check_phi(phi)
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
-        beliefs, _ = self._upward(phi, LogSemiring)
+        beliefs, _ = self._log_passes(phi, downward=False)
         root = beliefs[self.skeleton.root]
         batch = root.shape[0]
         impossible = ~torch.isfinite(root.flatten(1).amax(1))

@@ -306,9 +306,11 @@ class RegionModel(PoseModel):
         sizes: Sequence[tuple[int, int]],
         unary: Tensor | None = None,
         edge_unaries: Tensor | None = None,
+        check_values: bool = True,
     ) -> Tensor:
         """Unary potentials ``(B, K, T, H', W')``; ``edge_unaries``: the frozen edge model's filter
-        responses to the same edge channels ``(B, K, T, H', W')``, when already computed."""
+        responses to the same edge channels ``(B, K, T, H', W')``, when already computed;
+        ``check_values``: see :meth:`TreeCRF.unaries`."""
         expected = self.edge_channels + self.num_groups
         if features.dim() != 4 or features.shape[1] != expected:
             raise ValueError(
@@ -321,7 +323,8 @@ class RegionModel(PoseModel):
                 edge_unaries = self.edge_model.crf.unaries(edges)
         extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype) * edge_unaries
         extra = extra if unary is None else extra + unary
-        return self.crf.unaries(labels, self.with_support(extra, sizes, tuple(features.shape[-2:])))
+        support = self.with_support(extra, sizes, tuple(features.shape[-2:]))
+        return self.crf.unaries(labels, support, check_values=check_values)
 
 
 def model_from_config(config: dict) -> PoseModel:

@@ -246,7 +246,8 @@ class IterativeParser(nn.Module):
             model = self.region_model
             shared = edge_phi if self.region_model.edge_model is self.edge_model else None
             with record_function("torchparse.unaries"):
-                phi = model.unaries(region_input, sizes, edge_unaries=shared)
+                # computed from checked inputs: no scan for NaN (a device read-back on a GPU)
+                phi = model.unaries(region_input, sizes, edge_unaries=shared, check_values=False)
         return results
 
     def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, num_samples, truth, generator):

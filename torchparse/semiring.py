@@ -14,6 +14,7 @@ tensor (a per-orientation offset). ``circulant(x, w)`` returns
 
 from __future__ import annotations
 
+import contextvars
 import math
 from collections.abc import Sequence
 
@@ -21,7 +22,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["LogSemiring", "MaxSemiring", "Semiring", "Stage", "exp_normal", "safe_log", "safe_logsumexp"]
+__all__ = [
+    "DeferredChecks",
+    "LogSemiring",
+    "MaxSemiring",
+    "Semiring",
+    "Stage",
+    "exp_normal",
+    "safe_log",
+    "safe_logsumexp",
+]
 
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
@@ -295,8 +305,16 @@ class LogSemiring(Semiring):
         map spanning more than about 60 nats in float32), the message is computed again in
         float64 (accurate up to about 660 nats), and beyond that stage by stage, each stage
         exact; outputs with no finite term at all are exactly ``-inf`` already (found by running
-        the stages on the indicator of finite values)."""
+        the stages on the indicator of finite values).
+
+        Inside :class:`DeferredChecks` the fused result is returned as it is and whether it is
+        accurate is recorded on the device instead (no value is read back)."""
         stages = [Stage.of(stage) for stage in stages]
+        checks = _DEFERRED.get()
+        if checks is not None:
+            out, total, threshold = _fused_total(x, stages)
+            checks.record(((total.detach() < threshold) & (_support_count(x, stages) > 0)).any())
+            return out
         wider = x.dtype != torch.float64
         out = _fused_message(x, stages, zeros_may_be_exact=not wider)
         if out is None and wider:
@@ -305,9 +323,41 @@ class LogSemiring(Semiring):
         return _staged(cls, x, stages) if out is None else out
 
 
-def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
-    """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
-    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
+class DeferredChecks:
+    """A context in which :meth:`LogSemiring.message` reads nothing back from the device.
+
+    Each message's accuracy test is kept as a device flag; :meth:`inaccurate` then reads them
+    all at once (one synchronisation for a whole pass), and the caller recomputes the pass
+    outside the context where some message was not accurate. Message passing on a GPU runs this
+    way (see :class:`~torchparse.crf.TreeCRF`)."""
+
+    def __init__(self) -> None:
+        self.flags: list[Tensor] = []
+        self._token = None
+
+    def __enter__(self) -> DeferredChecks:
+        self._token = _DEFERRED.set(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _DEFERRED.reset(self._token)
+
+    def record(self, inaccurate: Tensor) -> None:
+        """Keep one message's flag (a 0-d bool tensor)."""
+        self.flags.append(inaccurate)
+
+    def inaccurate(self) -> bool:
+        """Whether any message recorded so far was not accurate (reads the flags)."""
+        return bool(torch.stack(self.flags).any()) if self.flags else False
+
+
+_DEFERRED: contextvars.ContextVar[DeferredChecks | None] = contextvars.ContextVar("deferred_checks", default=None)
+
+
+def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
+    """The fused message ``out``, its sums in the exponential domain and their accuracy threshold:
+    a sum at or above the threshold is accurate; one below it is accurate only if it has no
+    finite term at all (then it is 0 and ``out`` is exactly ``-inf``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
     shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
@@ -316,8 +366,22 @@ def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> 
         # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
         total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
         offset = offset + stage.shift.to(x.dtype)
-    out = safe_log(total) + offset
     threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    return safe_log(total) + offset, total, threshold
+
+
+def _support_count(x: Tensor, stages: list[Stage]) -> Tensor:
+    """How many finite terms each output of the message has (exact small integers)."""
+    count = torch.isfinite(x).to(x.dtype)
+    for stage in stages:
+        count = _linear_stage(count, stage, "finite")
+    return count
+
+
+def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
+    """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
+    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
+    out, total, threshold = _fused_total(x, stages)
     # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
     # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
@@ -325,10 +389,7 @@ def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> 
         return out
     if not zeros_may_be_exact:
         return None
-    count = torch.isfinite(x).to(x.dtype)
-    for stage in stages:
-        count = _linear_stage(count, stage, "finite")
-    if bool(((total.detach() < threshold) & (count > 0)).any()):
+    if bool(((total.detach() < threshold) & (_support_count(x, stages) > 0)).any()):
         return None
     return out
 
