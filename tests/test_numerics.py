@@ -168,6 +168,10 @@ def test_deferred_checks_agree_with_immediate_ones_and_rerun_inaccurate_passes(s
     assert reads == [scale > 1.0]  # one read for the whole pass; a rerun where it was inaccurate
     torch.testing.assert_close(got.log_partition, want.log_partition, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(got.marginals, want.marginals, rtol=1e-4, atol=1e-5)
+    # far below the maximum a fused float32 message underflows to -inf: the rerun keeps those states
+    finite = torch.isfinite(want.log_marginals)
+    assert torch.equal(torch.isfinite(got.log_marginals), finite)
+    torch.testing.assert_close(got.log_marginals[finite], want.log_marginals[finite], rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(crf.log_partition_unaries(phi), want_log_z, rtol=1e-5, atol=1e-4)
     assert crf.sample_unaries(phi, 3, torch.Generator().manual_seed(0)).shape == (3, 2, 4, 3)
 
