@@ -241,8 +241,9 @@ class IterativeParser(nn.Module):
             results.append(self._result(iteration, model, phi, out, maps, labels, num_samples, truth, generator))
             if iteration == iterations:
                 break
+            coverage = maps()  # timed as its own stage
             with record_function("torchparse.colour_models"):
-                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, maps())
+                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, coverage)
             model = self.region_model
             shared = edge_phi if self.region_model.edge_model is self.edge_model else None
             with record_function("torchparse.unaries"):

@@ -103,7 +103,7 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     return torch.stack(maps, 1).clamp(0.0, 1.0)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=2)  # about 90 MB each at PARSE size: one image size at a time
 def _mask_spectra(
     parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
 ) -> Tensor:

@@ -15,6 +15,7 @@ tensor (a per-orientation offset). ``circulant(x, w)`` returns
 from __future__ import annotations
 
 import contextvars
+import logging
 import math
 from collections.abc import Sequence
 
@@ -22,7 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+logger = logging.getLogger(__name__)
+
 __all__ = [
+    "CompiledMaxSemiring",
     "DeferredChecks",
     "LogSemiring",
     "MaxSemiring",
@@ -72,11 +76,13 @@ class Stage:
     def __len__(self) -> int:
         return self.kernel.shape[0]
 
-    def cached(self, key: tuple, make):
-        """``make()``, computed once per ``key``."""
-        if key not in self._cache:
-            self._cache[key] = make()
-        return self._cache[key]
+    def cached(self, key: tuple, make, size: tuple = ()):
+        """``make()``, computed once per ``key``; for values that depend on a map's ``size`` only
+        the last size's is kept (images of many sizes would otherwise pile them up)."""
+        kept = self._cache.get(key)
+        if kept is None or kept[0] != size:
+            kept = self._cache[key] = (size, make())
+        return kept[1]
 
     def starts(self, num_t: int) -> tuple[int, ...]:
         """The first offset of every orientation's window, host ints."""
@@ -123,23 +129,23 @@ class Stage:
 
     def band(self, kind: str, dtype: torch.dtype, rows: int, cols: int) -> Tensor:
         """``band[p, r] = weights[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
-        return self.cached(("band", kind, dtype, rows, cols), lambda: _band(self.weights(kind, dtype), rows, cols))
+        return self.cached(("band", kind, dtype), lambda: _band(self.weights(kind, dtype), rows, cols), (rows, cols))
 
     def line_matrix(self, kind: str, dtype: torch.dtype, n: int, num_t: int) -> Tensor:
         """The correlation along a line of ``n`` cells as one matrix per orientation, ``(T, n, n)``:
         ``[t, p, r] = weights[r - p - start_t]`` for dim 2 (left-multiplies the line), its
-        transpose for dim 3 (right-multiplies); 0 off the kernel. Only the last ``n`` is kept."""
-        key = ("line", kind, dtype)
-        kept = self._cache.get(key)
-        if kept is None or kept[0] != n:
+        transpose for dim 3 (right-multiplies); 0 off the kernel."""
+
+        def make() -> Tensor:
             weights = self.weights(kind, dtype)
             starts = torch.tensor(self.starts(num_t), device=weights.device)
             cells = torch.arange(n, device=weights.device)
             q = cells[None, None, :] - cells[None, :, None] - starts[:, None, None]  # (T, p, r)
             inside = (q >= 0) & (q < len(self))
             matrix = torch.where(inside, weights[q.clamp(0, len(self) - 1)], torch.zeros_like(weights[:1]))
-            kept = self._cache[key] = (n, matrix if self.dim == 2 else matrix.transpose(1, 2).contiguous())
-        return kept[1]
+            return matrix if self.dim == 2 else matrix.transpose(1, 2).contiguous()
+
+        return self.cached(("line", kind, dtype), make, (n, num_t))
 
     def circulant_matrix(self, kind: str, dtype: torch.dtype) -> Tensor:
         """``matrix[j, i] = weights[(i - j) mod T]``, ``(T, T)``."""
@@ -233,7 +239,7 @@ def _aligned(x: Tensor, stage: Stage, length: int, fill: float = float("-inf")) 
         offsets = torch.tensor(starts, device=x.device) - low
         return offsets.view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
 
-    index = stage.cached(("index", length, x.device), make)
+    index = stage.cached(("index", x.device), make, (length,))
     sizes = list(ext.shape)
     sizes[dim] = length
     return ext.gather(dim, index.expand(sizes))
@@ -539,11 +545,42 @@ class MaxSemiring(Semiring):
         return _max_circulant(x, stage) if stage.dim == 1 else _max_correlate(x, stage)
 
 
-def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
-    dim, kernel = stage.dim, stage.kernel
-    n, length = x.shape[dim], len(stage)
-    ext = _aligned(x, stage, n + length - 1)
-    if x.requires_grad or kernel.requires_grad:
+class CompiledMaxSemiring(MaxSemiring):
+    """:class:`MaxSemiring` whose window maxima run as ``torch.compile`` kernels: each stage one
+    fused pass over the map instead of two whole-map operations per kernel tap (about 4x faster
+    on this 2-core CPU). The first call compiles (about 20 s here; later processes read
+    inductor's cache); where compiling fails it warns once and runs as :class:`MaxSemiring`.
+    Gradients are not supported (max-product serves the MAP, which takes none)."""
+
+    @staticmethod
+    def stage(x: Tensor, stage: Stage) -> Tensor:
+        """One stage, a circulant or a correlation."""
+        if x.requires_grad or stage.kernel.requires_grad:
+            return MaxSemiring.stage(x, stage)
+        return _max_circulant(x, stage, compiled=True) if stage.dim == 1 else _max_correlate(x, stage, compiled=True)
+
+
+def _max_correlate(x: Tensor, stage: Stage, compiled: bool = False) -> Tensor:
+    n = x.shape[stage.dim]
+    return _window_max(_aligned(x, stage, n + len(stage) - 1), stage, stage.dim, n, compiled)
+
+
+def _max_circulant(x: Tensor, stage: Stage, compiled: bool = False) -> Tensor:
+    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
+    num_t = x.shape[1]
+    return _window_max(torch.cat([x, x[:, : num_t - 1]], 1), stage, 1, num_t, compiled)
+
+
+def _window_max(ext: Tensor, stage: Stage, dim: int, n: int, compiled: bool) -> Tensor:
+    """``out[.., p, ..] = max_q kernel[q] + ext[.., p + q, ..]`` along ``dim``, ``p < n``."""
+    kernel, length = stage.kernel, len(stage)
+    if compiled and _compiled_window_max.usable:
+        try:
+            return _compiled_window_max(ext, kernel, dim)
+        except Exception as error:  # any compiler failure: the loop below is exact too
+            _compiled_window_max.usable = False
+            logger.warning("torch.compile of the max-plus kernels failed (%s): running them uncompiled", error)
+    if ext.requires_grad or kernel.requires_grad:
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
@@ -557,17 +594,21 @@ def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     return out
 
 
-def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
-    num_t, w = x.shape[1], stage.kernel
-    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
-    ext = torch.cat([x, x[:, : num_t - 1]], 1)
-    if x.requires_grad or w.requires_grad:
-        windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
-        return (windows + w).amax(-1)
-    taps = stage.taps
-    out = ext[:, :num_t] + taps[0]
-    tap = torch.empty_like(out)
-    for d in range(1, num_t):  # a loop over the T offsets, each a whole-map operation in place
-        torch.add(ext[:, d : d + num_t], taps[d], out=tap)
-        torch.maximum(out, tap, out=out)
-    return out
+class _CompiledWindowMax:
+    """The window maximum as one compiled kernel, compiled on first use (dynamic shapes)."""
+
+    def __init__(self) -> None:
+        self.usable = True
+        self._kernel = None
+
+    def __call__(self, ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
+        if self._kernel is None:
+            self._kernel = torch.compile(_unfolded_max, dynamic=True)
+        return self._kernel(ext, kernel, dim)
+
+
+def _unfolded_max(ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
+    return (ext.unfold(dim, kernel.shape[0], 1) + kernel).amax(-1)
+
+
+_compiled_window_max = _CompiledWindowMax()
