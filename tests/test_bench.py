@@ -32,7 +32,6 @@ def test_random_trees_have_the_asked_number_of_parts():
 def test_the_benchmark_writes_its_table_as_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     args = ["--orientations", "6", "--repeat", "1", "--batches", "1", "--no-epoch", "--no-scaling", "--no-memory"]
-    args += ["--no-compiled"]  # compiling is tested in test_semiring
     assert main([*args, "--parse-root", str(tmp_path / "absent"), "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["header"]["orientations"] == 6 and "synthetic" in figures["header"]["images"]

@@ -173,24 +173,3 @@ def test_exp_normal_is_exp_except_below_the_normal_range(dtype):
     torch.testing.assert_close(got[:4], torch.exp(z[:4]), rtol=4 * info.eps, atol=0)
     assert torch.equal(got[4:], torch.zeros(4, dtype=dtype))  # subnormal or near it: exactly 0
     assert bool((got[got > 0] >= info.tiny).all())
-
-
-def test_compiled_max_plus_equals_the_tap_loop_and_the_map_pose():
-    """The torch.compile kernels (compiled once here, about 20 s) against the uncompiled loops."""
-    from helpers import make_crf
-
-    from torchparse import semiring
-    from torchparse.semiring import CompiledMaxSemiring
-
-    g = torch.Generator().manual_seed(9)
-    x = torch.randn(2, 4, 23, 19, generator=g) * 5
-    x[0, :, 15:] = float("-inf")
-    stages = [(d, k.float(), s) for d, k, s in _stages(g, 4)]
-    with torch.no_grad():
-        assert torch.equal(CompiledMaxSemiring.message(x, stages), MaxSemiring.message(x, stages))
-        crf = make_crf("branch", 4, num_bins=3, bin_size=2, dtype=torch.float32)
-        phi = crf.unaries(torch.randn(2, 2, 9, 8, generator=g))
-        want = crf.map_unaries(phi)
-        crf.compile_max_plus = True
-        assert torch.equal(crf.map_unaries(phi), want)
-    assert semiring._compiled_window_max.usable, "the kernels fell back to the loop: compiling failed"

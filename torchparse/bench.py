@@ -186,7 +186,6 @@ class Bench:
         self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose")
         every = self.time(lambda: every_parse(parser.parse_features(feats, rgb, sizes)))
         self.add("parse", "  with every iteration's pose and maps", batch, every, "from features, as eval.py")
-        self._compiled(parser, lambda: final_parse(parser.parse_features(feats, rgb, sizes)), batch)
         whole = self.time(lambda: final_parse(parser(chunk)))
         self.add("parse", "full iterative parse from RGB", batch, whole, f"{batch / whole['median_s']:.1f} images/s")
         if not count_flops:
@@ -200,24 +199,6 @@ class Bench:
         share = f", {100 * rate / peak:.1f} % of matmul peak" if peak else ""
         note = f"{flops / 1e9:.2f} GFLOP, {rate:.1f} GFLOP/s{share}"
         self.add("parse", "counted FLOPs per image (matmul/conv only)", batch, None, note)
-
-    def _compiled(self, parser: IterativeParser, run: Callable[[], object], batch: int) -> None:
-        """The full parse with the max-product kernels compiled (the compile itself not timed)."""
-        if not self.args.compiled:
-            return
-        models = (parser.edge_model.crf, parser.region_model.crf)
-        for crf in models:
-            crf.compile_max_plus = True
-        start = time.perf_counter()
-        run()
-        first = time.perf_counter() - start
-        try:
-            stats = self.time(run)
-        finally:
-            for crf in models:
-                crf.compile_max_plus = False
-        note = f"from features, final pose; first call {first:.1f} s (compiling)"
-        self.add("parse", "  with max-product compiled (torch.compile)", batch, stats, note)
 
     @torch.inference_mode()
     def profile(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
@@ -401,12 +382,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
     p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
-    p.add_argument(
-        "--no-compiled",
-        dest="compiled",
-        action="store_false",
-        help="skip the full parse with torch.compile'd max-product kernels (it compiles for about 20 s)",
-    )
     p.add_argument(
         "--default-malloc",
         action="store_true",

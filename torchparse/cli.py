@@ -621,11 +621,6 @@ def _parse_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--workers", type=int, default=2, help="processes that read the images ahead (0: none)")
-    p.add_argument(
-        "--compile",
-        action="store_true",
-        help="compile the MAP's max-product kernels with torch.compile (about 20 s once; pays on many images)",
-    )
     p.add_argument("--verbose", action="store_true")
     return p
 
@@ -669,7 +664,6 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"{args.checkpoint} is an edge model only; parse needs a pipeline model.pt")
     else:
         parser = pretrained(args.pretrained, args.device)
-    parser.edge_model.crf.compile_max_plus = parser.region_model.crf.compile_max_plus = args.compile
     try:
         paths = image_paths(args.images)
     except FileNotFoundError as err:

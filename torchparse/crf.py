@@ -12,16 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .part import Part
-from .semiring import (
-    CompiledMaxSemiring,
-    DeferredChecks,
-    LogSemiring,
-    MaxSemiring,
-    Semiring,
-    _finite_shift,
-    exp_normal,
-    safe_log,
-)
+from .semiring import DeferredChecks, LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
 from .skeleton import Skeleton
 
 __all__ = ["CRFOutput", "TreeCRF"]
@@ -78,9 +69,6 @@ class TreeCRF(nn.Module):
             the device and read the result once per pass (recomputing the pass exactly in the
             rare case it is needed) instead of once per message; ``None`` (default): on for any
             device but the CPU, where reading a value costs nothing.
-        compile_max_plus: run the MAP's max-product stages as ``torch.compile`` kernels (see
-            :class:`~torchparse.semiring.CompiledMaxSemiring`): worth its compile time (about
-            20 s, once per process) when parsing many images.
 
     Convention:
         A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
@@ -128,7 +116,6 @@ class TreeCRF(nn.Module):
         self._children = [skeleton.children(i) for i in range(len(skeleton))]
         self._filter_spectra: dict[int, tuple] = {}
         self.defer_checks: bool | None = None
-        self.compile_max_plus = False
 
     def _check_channels(self, part_channels: Sequence[Sequence[int]] | None) -> list[tuple[int, ...]]:
         k = len(self.skeleton)
@@ -430,7 +417,7 @@ class TreeCRF(nn.Module):
     def map_unaries(self, phi: Tensor) -> Tensor:
         """:meth:`map` given precomputed unaries ``(B, K, T, H', W')``."""
         self._check_phi(phi)
-        beliefs, _ = self._upward(phi, CompiledMaxSemiring if self.compile_max_plus else MaxSemiring)
+        beliefs, _ = self._upward(phi, MaxSemiring)
         root = beliefs[self.skeleton.root]
         flat = root.flatten(1).argmax(1)
         return self._descend(beliefs, _unravel(flat, root.shape[1:]), lambda s: s.argmax(1))

@@ -15,7 +15,6 @@ tensor (a per-orientation offset). ``circulant(x, w)`` returns
 from __future__ import annotations
 
 import contextvars
-import logging
 import math
 from collections.abc import Sequence
 
@@ -23,10 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-logger = logging.getLogger(__name__)
-
 __all__ = [
-    "CompiledMaxSemiring",
     "DeferredChecks",
     "LogSemiring",
     "MaxSemiring",
@@ -545,42 +541,11 @@ class MaxSemiring(Semiring):
         return _max_circulant(x, stage) if stage.dim == 1 else _max_correlate(x, stage)
 
 
-class CompiledMaxSemiring(MaxSemiring):
-    """:class:`MaxSemiring` whose window maxima run as ``torch.compile`` kernels: each stage one
-    fused pass over the map instead of two whole-map operations per kernel tap (about 4x faster
-    on this 2-core CPU). The first call compiles (about 20 s here; later processes read
-    inductor's cache); where compiling fails it warns once and runs as :class:`MaxSemiring`.
-    Gradients are not supported (max-product serves the MAP, which takes none)."""
-
-    @staticmethod
-    def stage(x: Tensor, stage: Stage) -> Tensor:
-        """One stage, a circulant or a correlation."""
-        if x.requires_grad or stage.kernel.requires_grad:
-            return MaxSemiring.stage(x, stage)
-        return _max_circulant(x, stage, compiled=True) if stage.dim == 1 else _max_correlate(x, stage, compiled=True)
-
-
-def _max_correlate(x: Tensor, stage: Stage, compiled: bool = False) -> Tensor:
-    n = x.shape[stage.dim]
-    return _window_max(_aligned(x, stage, n + len(stage) - 1), stage, stage.dim, n, compiled)
-
-
-def _max_circulant(x: Tensor, stage: Stage, compiled: bool = False) -> Tensor:
-    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
-    num_t = x.shape[1]
-    return _window_max(torch.cat([x, x[:, : num_t - 1]], 1), stage, 1, num_t, compiled)
-
-
-def _window_max(ext: Tensor, stage: Stage, dim: int, n: int, compiled: bool) -> Tensor:
-    """``out[.., p, ..] = max_q kernel[q] + ext[.., p + q, ..]`` along ``dim``, ``p < n``."""
-    kernel, length = stage.kernel, len(stage)
-    if compiled and _compiled_window_max.usable:
-        try:
-            return _compiled_window_max(ext, kernel, dim)
-        except Exception as error:  # any compiler failure: the loop below is exact too
-            _compiled_window_max.usable = False
-            logger.warning("torch.compile of the max-plus kernels failed (%s): running them uncompiled", error)
-    if ext.requires_grad or kernel.requires_grad:
+def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
+    dim, kernel = stage.dim, stage.kernel
+    n, length = x.shape[dim], len(stage)
+    ext = _aligned(x, stage, n + length - 1)
+    if x.requires_grad or kernel.requires_grad:
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
@@ -594,21 +559,17 @@ def _window_max(ext: Tensor, stage: Stage, dim: int, n: int, compiled: bool) -> 
     return out
 
 
-class _CompiledWindowMax:
-    """The window maximum as one compiled kernel, compiled on first use (dynamic shapes)."""
-
-    def __init__(self) -> None:
-        self.usable = True
-        self._kernel = None
-
-    def __call__(self, ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
-        if self._kernel is None:
-            self._kernel = torch.compile(_unfolded_max, dynamic=True)
-        return self._kernel(ext, kernel, dim)
-
-
-def _unfolded_max(ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
-    return (ext.unfold(dim, kernel.shape[0], 1) + kernel).amax(-1)
-
-
-_compiled_window_max = _CompiledWindowMax()
+def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
+    num_t, w = x.shape[1], stage.kernel
+    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
+    ext = torch.cat([x, x[:, : num_t - 1]], 1)
+    if x.requires_grad or w.requires_grad:
+        windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
+        return (windows + w).amax(-1)
+    taps = stage.taps
+    out = ext[:, :num_t] + taps[0]
+    tap = torch.empty_like(out)
+    for d in range(1, num_t):  # a loop over the T offsets, each a whole-map operation in place
+        torch.add(ext[:, d : d + num_t], taps[d], out=tap)
+        torch.maximum(out, tap, out=out)
+    return out
