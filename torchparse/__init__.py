@@ -5,6 +5,7 @@ modules: exact sum-product inference (log Z and marginals), max-product (MAP) an
 CRF learning, and iterative parsing with per-image colour models (``IterativeParser``).
 """
 
+from .allocator import keep_freed_memory
 from .crf import CRFOutput, TreeCRF
 from .features import EdgeFeatures
 from .model import PoseModel, RegionModel, UnsupportedPoseError
@@ -37,6 +38,7 @@ __all__ = [
     "TreeCRF",
     "UnsupportedPoseError",
     "fit_geometry",
+    "keep_freed_memory",
     "load_parser",
     "orientation_angles",
     "parse_maps",
