@@ -75,15 +75,35 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
             f"marginals must be (B, K={crf.num_parts}, T={crf.num_orientations}, H', W'), got {tuple(marginals.shape)}"
         )
     height, width = image_size
-    batch, parts, num_t, grid_h, grid_w = marginals.shape
     step = crf.stride
-    # Polyphase: pixel (s*u + a, s*v + b) sees the marginals convolved with the mask's (a, b) phase
-    # mask[s*m + a, s*n + b], so every transform runs on the state grid, not the s^2 larger image.
-    reach = max(-(-max(p.rotator.canvas_size) // step) for p in crf.parts)
-    size = (fast_length(grid_h + reach), fast_length(grid_w + reach))
-    masks = _mask_spectra(
-        tuple(p.size for p in crf.parts), num_t, step, size, marginals.dtype, marginals.device
-    )  # (T, K, s*s, P, Q')
+    # Each part is painted on the smallest circular grid that holds its rectangles without wrapping
+    # (the masks' spectra, read once per orientation, are what this is bound by); parts whose
+    # grids coincide are painted together.
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, part in enumerate(crf.parts):
+        reach = -(-max(part.rotator.canvas_size) // step)
+        groups.setdefault(tuple(fast_length(n + reach) for n in marginals.shape[-2:]), []).append(i)
+    maps: list[Tensor] = [marginals] * crf.num_parts
+    for size, members in groups.items():
+        painted = _painted(marginals[:, members], tuple(crf.parts[i].size for i in members), step, size)
+        for j, i in enumerate(members):
+            ay, ax = crf.parts[i].rotator.anchor
+            # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
+            pad = (0, max(0, ax + width - painted.shape[-1]), 0, max(0, ay + height - painted.shape[-2]))
+            maps[i] = F.pad(painted[:, j], pad)[:, ay : ay + height, ax : ax + width]
+    return torch.stack(maps, 1).clamp(0.0, 1.0)
+
+
+def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) -> Tensor:
+    """Marginals ``(B, K, T, H', W')`` scattered through their parts' rectangles (``sizes``) on the
+    circular grid ``size`` = ``(P, Q)``: ``(B, K, s*P, s*Q)``, anchors at the origin.
+
+    Polyphase: pixel ``(s*u + a, s*v + b)`` sees the marginals convolved with the mask's ``(a, b)``
+    phase ``mask[s*m + a, s*n + b]``, so every transform runs on the state grid, not the ``s^2``
+    larger image.
+    """
+    batch, parts, num_t = marginals.shape[:3]
+    masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
     spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
     # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
     # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
@@ -91,19 +111,10 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     for t in range(1, num_t):
         phases.addcmul_(spectrum[:, :, t, None], masks[t])
     painted = torch.fft.irfft2(phases, s=size).view(batch, parts, step, step, *size)
-    painted = painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
-    maps = []
-    for i, part in enumerate(crf.parts):
-        ay, ax = part.rotator.anchor
-        # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
-        own = F.pad(
-            painted[:, i], (0, max(0, ax + width - painted.shape[-1]), 0, max(0, ay + height - painted.shape[-2]))
-        )
-        maps.append(own[:, ay : ay + height, ax : ax + width])
-    return torch.stack(maps, 1).clamp(0.0, 1.0)
+    return painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
 
 
-@functools.lru_cache(maxsize=2)  # about 90 MB each at PARSE size: one image size at a time
+@functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
 def _mask_spectra(
     parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
 ) -> Tensor:
