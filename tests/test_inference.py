@@ -230,3 +230,16 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     crf.float()
     with torch.no_grad():
         assert crf.forward_unaries(phi.float()).log_partition.dtype == torch.float32
+
+
+def test_stages_and_spectra_kept_under_inference_mode_do_not_reach_autograd():
+    """Kept under inference_mode, they are inference tensors; a later training step with frozen
+    offset weights and filters (a gradient only for an additive unary) must not use them."""
+    crf = make_crf("branch", 4, num_bins=3, bin_size=2, unary_method="fft")
+    feats = torch.randn(1, 2, 9, 8, dtype=torch.float64)
+    with torch.inference_mode():
+        crf(feats)  # keeps stages and filter spectra
+    crf.requires_grad_(False)
+    unary = torch.zeros(1, 4, 4, 9, 8, dtype=torch.float64, requires_grad=True)
+    crf(feats, unary).log_partition.sum().backward()
+    assert unary.grad is not None and bool(torch.isfinite(unary.grad).all())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -263,6 +265,9 @@ def test_parse_results_compute_the_pose_and_parse_maps_when_read_and_equal_the_d
         region_phi = region.unaries(torch.cat([feats, out[2].label_images], 1), sizes)
         assert torch.equal(final, region.crf.map_unaries(region_phi))
     assert out[0].map_joints.shape == (2, 14, 2) and "iteration=2" in repr(out[2])
+    restored = pickle.loads(pickle.dumps(out[1]))  # values travel, the models behind them do not
+    assert torch.equal(restored.map_poses, out[1].map_poses) and restored.map_joints.shape == (2, 14, 2)
+    torch.testing.assert_close(restored.parse_maps, out[1].parse_maps)
 
 
 def test_the_region_iteration_improves_on_the_edge_model_on_synthetic_figures():

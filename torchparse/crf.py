@@ -257,8 +257,9 @@ class TreeCRF(nn.Module):
         """Conjugate spectra of part ``i``'s rotated filters, polyphase as the features, each canvas
         rolled so that its anchor sits at the origin: ``(T, C, s, s, P, Q//2 + 1)``.
 
-        Where no gradient is taken the spectra are kept for the next call at the same size
-        (the region passes of a parse, images of one size) until the filter changes.
+        Under ``torch.no_grad`` or ``torch.inference_mode`` the spectra are kept for the next call
+        at the same size (the region passes of a parse, images of one size) until the filter
+        changes.
         """
         part, step = self.parts[i], self.stride
 
@@ -270,7 +271,7 @@ class TreeCRF(nn.Module):
             return torch.fft.rfft2(_phases(canvas, step)).conj().resolve_conj()  # once, not per product
 
         weight = part.filter
-        if torch.is_grad_enabled() and weight.requires_grad:
+        if torch.is_grad_enabled():  # kept spectra may be inference tensors, which autograd cannot save
             return compute()
         try:
             key = (size, weight._version, weight.data_ptr(), weight.dtype, weight.device)

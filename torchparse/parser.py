@@ -93,6 +93,11 @@ class ParseResult:
         """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image."""
         return self._value("parse_maps")
 
+    def __getstate__(self) -> dict:
+        """Everything computed (a pickled result carries values, not the models behind them)."""
+        _ = self.map_poses, self.map_joints, self.parse_maps
+        return {**self.__dict__, "_decode": None}
+
     def __repr__(self) -> str:
         shape = tuple(self.marginals.shape)
         return f"ParseResult(iteration={self.iteration}, marginals={shape}, log_partition={self.log_partition})"

@@ -162,13 +162,14 @@ class Part(nn.Module):
     def message_stages(self, direction: str) -> list[Stage]:
         """The stages of the message ``"up"`` to the parent or ``"down"`` from it.
 
-        Where no gradient is taken they are kept (with what the semirings derive from them)
-        until a parameter or ``mu`` changes, so that repeated passes rebuild none of them.
+        Under ``torch.no_grad`` or ``torch.inference_mode`` they are kept (with what the semirings
+        derive from them) until a parameter or ``mu`` changes, so that repeated passes rebuild
+        none of them.
         """
         if direction not in ("up", "down"):
             raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
         weights = (self.alpha_y, self.alpha_x, self.alpha_theta, self.mu)
-        if torch.is_grad_enabled() and any(w.requires_grad for w in weights):
+        if torch.is_grad_enabled():  # kept stages may be inference tensors, which autograd cannot save
             return self._build_stages(direction)
         try:
             key = tuple((w._version, w.data_ptr(), w.dtype, w.device) for w in weights)
