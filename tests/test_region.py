@@ -293,3 +293,37 @@ def test_the_region_iteration_improves_on_the_edge_model_on_synthetic_figures():
     # measured: PCP 29.3 % -> 42.0 %, score 43.3 -> 37.8
     assert pcp[1] > pcp[0] + 0.06, pcp
     assert score[1] < score[0] - 2, score
+
+
+def test_parse_maps_and_colour_models_differentiate_after_an_inference_mode_parse():
+    """Their kept spectra and group indices are made once, possibly under inference_mode; a
+    later differentiated call must still work (inference tensors cannot be saved for backward)."""
+    crf = make_crf("chain", 4, stride=2, num_bins=3, bin_size=1, dtype=torch.float32)
+    marginals = torch.rand(1, 3, 4, 5, 4)
+    codes = torch.randint(0, 8, (1, 9, 8))
+    with torch.inference_mode():
+        colour_models(codes, parse_maps(marginals, crf, (9, 8)), [0, 1, 0], ColourSettings(bins=2))
+    marginals.requires_grad_(True)
+    maps = parse_maps(marginals, crf, (9, 8))
+    models = colour_models(codes, maps, [0, 1, 0], ColourSettings(bins=2))
+    (models.foreground.sum() + maps.sum()).backward()
+    assert marginals.grad is not None and bool(torch.isfinite(marginals.grad).all())
+
+
+def test_models_train_after_parsing_under_inference_mode():
+    """Fine-tuning after a parse: nothing kept by the parse (stages, spectra, masks) reaches autograd."""
+    edge, region, data = _tiny_models(torch.float32)
+    parser = IterativeParser(edge, region, iterations=1, features=EdgeFeatures(blur=1.0))
+    images = [data[0].image, data[1].image]
+    parser(images)[-1].map_poses  # noqa: B018 - read, so that the MAP pass runs
+    feats, rgb, sizes = parser.prepare(images)
+    joints = np.stack([data[0].joints, data[1].joints])
+    poses, known = edge.encode(joints, None, sizes)
+    edge.requires_grad_(True)
+    edge.nll(feats, poses, sizes, known=known).sum().backward()
+    assert all(p.grad is not None for p in edge.crf.parameters())
+    region.edge_model.requires_grad_(False)
+    with torch.no_grad():
+        _, region_input = parser.region_features(feats, rgb, sizes, edge.posterior(feats, sizes).marginals, edge)
+    region.nll(region_input, poses, sizes, known=known).sum().backward()
+    assert region.edge_weight.grad is not None

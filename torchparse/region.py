@@ -121,13 +121,15 @@ def _mask_spectra(
     """Spectra of the polyphase components of every part's rectangles: ``(T, K, s*s, P, Q//2 + 1)``.
 
     ``parts`` holds each part's ``(h, w)``; the rectangles depend on nothing learned, so
-    their spectra are kept for the next call with the same sizes."""
+    their spectra are kept for the next call with the same sizes (as ordinary tensors, even when
+    first made under inference_mode, so that a differentiated parse map may use them)."""
     spectra = []
-    for part_size in parts:
-        mask = rectangle_masks(part_size, num_t, dtype, device)
-        phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
-        spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
-    return torch.stack(spectra, 1).contiguous()
+    with torch.inference_mode(False), torch.no_grad():
+        for part_size in parts:
+            mask = rectangle_masks(part_size, num_t, dtype, device)
+            phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
+            spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
+        return torch.stack(spectra, 1).contiguous()
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:
@@ -223,7 +225,7 @@ def colour_models(
     if len(groups) != maps.shape[1]:
         raise ValueError(f"{len(groups)} groups given for {maps.shape[1]} parts")
     num_groups, colours = max(groups) + 1, settings.bins**3
-    index = torch.as_tensor(groups, device=maps.device)
+    index = _group_index(tuple(groups), maps.device)
     weight = torch.ones_like(maps[:, :1]) if valid is None else valid[:, None].to(maps.dtype)
     shape = (maps.shape[0], num_groups, *maps.shape[2:])
     fg = maps.new_zeros(shape).index_add_(1, index, maps * weight)
@@ -243,6 +245,14 @@ def colour_models(
         return counts / counts.sum(2, keepdim=True)
 
     return ColourModels(posterior(fg), posterior(bg))
+
+
+@functools.lru_cache(maxsize=16)
+def _group_index(groups: tuple[int, ...], device: torch.device) -> Tensor:
+    """The group of each part as a long tensor on ``device``, copied there once (each copy from
+    the host would make a GPU wait); an ordinary tensor even when first made under inference_mode."""
+    with torch.inference_mode(False):
+        return torch.tensor(groups, device=device)
 
 
 def label_images(codes: Tensor, models: ColourModels, settings: ColourSettings, valid: Tensor | None = None) -> Tensor:
