@@ -384,10 +384,12 @@ def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> 
     """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
     (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
     out, total, threshold = _fused_total(x, stages)
+    if bool(total.detach().amin() >= threshold):  # the usual case: every sum accurate
+        return out
     # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
     # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
-    if bool(spread <= math.log(1 / threshold)) or bool(total.detach().amin() >= threshold):
+    if bool(spread <= math.log(1 / threshold)):
         return out
     if not zeros_may_be_exact:
         return None
