@@ -181,6 +181,16 @@ def test_scripts_train_then_eval(tmp_path, capsys):
     assert "overall" in printed and "Iter 1" in printed and "Iter 2" not in printed
     assert eval_main(["--checkpoint", str(out / "edge.pt")]) == 0  # an edge model alone: Iter 0 only
     assert "Iter 1" not in capsys.readouterr().out
+    # batches of 4 (the CPU default is 1) give the same metrics
+    one, four = tmp_path / "one.json", tmp_path / "four.json"
+    assert eval_main(["--checkpoint", str(out / "model.pt"), "--metrics", str(one)]) == 0
+    assert eval_main(["--checkpoint", str(out / "model.pt"), "--metrics", str(four), "--batch-size", "4"]) == 0
+    a, b = json.loads(one.read_text()), json.loads(four.read_text())
+    assert [m["pcp"] for m in a] == [m["pcp"] for m in b]
+    scores = [[m["score"]["mean_neg_log_prob"] for m in metrics] for metrics in (a, b)]
+    np.testing.assert_allclose(scores[0], scores[1], rtol=1e-4)
+    with pytest.raises(SystemExit, match="--batch-size must be at least 1"):
+        eval_main(["--checkpoint", str(out / "model.pt"), "--batch-size", "0"])
 
 
 def test_resume_continues_to_the_same_result(tree, synthetic, tmp_path):

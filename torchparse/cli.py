@@ -253,6 +253,13 @@ def metrics_of(tree: PartTree, data: Prepared, joints: np.ndarray, log_prob: np.
     }
 
 
+def evaluation_batch(device: str | torch.device, given: int | None = None) -> int:
+    """Images per evaluation batch: ``given``, else 1 on the CPU (padding a batch to its largest
+    image costs more than batching saves there: 0.44 s against 0.87 s per PARSE test image at
+    batch 8) and 8 on a GPU."""
+    return given if given is not None else (1 if torch.device(device).type == "cpu" else 8)
+
+
 def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) -> list[dict]:
     """Metrics of every iteration (one entry for an edge model alone)."""
     if isinstance(model, IterativeParser):
@@ -506,7 +513,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     except ValueError as err:  # e.g. LSP's test half is not in this copy
         print(f"no test metrics: {err}")
         return 0
-    metrics = report(model, test_data, config.batch_size)
+    metrics = report(model, test_data, evaluation_batch(args.device))
     print_report(metrics, f"{config.dataset} test ({len(test_data)} images)")
     (out / "test_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
     return 0
@@ -534,7 +541,9 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
     p.add_argument("--predictions", help="write the final iteration's MAP joints of every image to this JSON file")
     p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument(
+        "--batch-size", type=int, help="images per batch (default: 1 on the CPU, where batching does not pay; 8 on GPU)"
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--verbose", action="store_true")
     return p
@@ -572,6 +581,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _eval_parser().parse_args(argv)
     _start(args.verbose)
     _require_non_negative(args, "iterations")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise SystemExit(f"error: --batch-size must be at least 1, got {args.batch_size}")
     model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
     if args.dataset and args.dataset != saved.get("dataset"):
@@ -586,7 +597,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             **checkpoint.get("parser", {}).get("features", {"kind": config.features, "blur": config.edge_blur})
         )
     data = load_split(config, args.split, root=args.root, features=features)
-    metrics = report(model, data, args.batch_size)
+    metrics = report(model, data, evaluation_batch(args.device, args.batch_size))
     print_report(metrics, f"{config.dataset} {args.split} ({len(data)} images)")
     if args.metrics:
         Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
