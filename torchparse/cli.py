@@ -489,7 +489,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         region_model.to(args.device)
         parser = IterativeParser(edge_model, region_model, config.iterations, features)
         logger.info("label images of the training images from the edge model's parses")
-        region_train = region_data(parser, train_data, config.batch_size)
+        region_train = region_data(parser, train_data, evaluation_batch(args.device))
         history = train(
             region_model,
             region_train,
