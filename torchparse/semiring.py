@@ -10,6 +10,10 @@ Message passing in :mod:`torchparse.crf` is written once and runs in either: ``L
 positions off the grid holding the semiring zero ``-inf``; ``start`` is an int or a long ``(T,)``
 tensor (a per-orientation offset). ``circulant(x, w)`` returns
 ``out[b, j] = (+)_d w[d] (x) x[b, (j + d) mod T]``.
+
+A message is a sequence of such steps, each a :class:`Stage` (which keeps what the semirings
+derive from it); ``message(x, stages)`` runs them in order, the log semiring fused in the
+exponential domain with exactness checks (:class:`DeferredChecks` reads those once per pass).
 """
 
 from __future__ import annotations
