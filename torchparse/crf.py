@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .part import Part
+from .part import Part, kept_while_unchanged
 from .semiring import DeferredChecks, LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
 from .skeleton import Skeleton
 
@@ -270,17 +270,7 @@ class TreeCRF(nn.Module):
             canvas = torch.roll(canvas, (-ay, -ax), (2, 3))
             return torch.fft.rfft2(_phases(canvas, step)).conj().resolve_conj()  # once, not per product
 
-        weight = part.filter
-        if torch.is_grad_enabled():  # kept spectra may be inference tensors, which autograd cannot save
-            return compute()
-        try:
-            key = (size, weight._version, weight.data_ptr(), weight.dtype, weight.device)
-        except RuntimeError:  # made under inference_mode: no version counter to watch
-            return compute()
-        kept = self._filter_spectra.get(i)
-        if kept is None or kept[0] != key:
-            kept = self._filter_spectra[i] = (key, compute())
-        return kept[1]
+        return kept_while_unchanged(self._filter_spectra, i, (part.filter,), compute, extra=size)
 
     def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
         """Strided correlation by real FFTs on the state grid (polyphase): with both the features

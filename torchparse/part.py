@@ -169,16 +169,7 @@ class Part(nn.Module):
         if direction not in ("up", "down"):
             raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
         weights = (self.alpha_y, self.alpha_x, self.alpha_theta, self.mu)
-        if torch.is_grad_enabled():  # kept stages may be inference tensors, which autograd cannot save
-            return self._build_stages(direction)
-        try:
-            key = tuple((w._version, w.data_ptr(), w.dtype, w.device) for w in weights)
-        except RuntimeError:  # tensors made under inference_mode keep no version counter
-            return self._build_stages(direction)
-        cached = self._stage_cache.get(direction)
-        if cached is None or cached[0] != key:
-            cached = self._stage_cache[direction] = (key, self._build_stages(direction))
-        return cached[1]
+        return kept_while_unchanged(self._stage_cache, direction, weights, lambda: self._build_stages(direction))
 
     def _build_stages(self, direction: str) -> list[Stage]:
         (ky, sy), (kx, sx) = self.spatial_kernels()
@@ -239,6 +230,24 @@ class Part(nn.Module):
         a = belief[batch[:, None, None, None], t[None, :, None, None], ys[:, None, :, None], xs[:, None, None, :]]
         scores = a + wt[:, :, None, None] + wy[:, None, :, None] + wx[:, None, None, :]
         return scores, torch.stack([origin_y, origin_x], -1)
+
+
+def kept_while_unchanged(store: dict, slot, tensors: Sequence[Tensor], make, extra: tuple = ()):
+    """``make()``, kept in ``store[slot]`` under ``torch.no_grad`` or ``torch.inference_mode`` and
+    reused while ``tensors`` are unchanged (version counter, storage, dtype, device) and ``extra``
+    is the same. With gradients enabled it is made afresh (a kept value may be an inference
+    tensor, which autograd cannot save), and so it is for tensors that keep no version counter
+    (made under inference_mode)."""
+    if torch.is_grad_enabled():
+        return make()
+    try:
+        key = (extra, tuple((t._version, t.data_ptr(), t.dtype, t.device) for t in tensors))
+    except RuntimeError:
+        return make()
+    kept = store.get(slot)
+    if kept is None or kept[0] != key:
+        kept = store[slot] = (key, make())
+    return kept[1]
 
 
 def rotated_offsets(mu: Tensor, num_orientations: int, stride: int) -> Tensor:

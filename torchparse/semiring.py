@@ -319,7 +319,7 @@ class LogSemiring(Semiring):
         checks = _DEFERRED.get()
         if checks is not None:
             out, total, threshold = _fused_total(x, stages)
-            checks.record(((total.detach() < threshold) & (_support_count(x, stages) > 0)).any())
+            checks.record(_underflowed(x, stages, total, threshold))
             return out
         wider = x.dtype != torch.float64
         out = _fused_message(x, stages, zeros_may_be_exact=not wider)
@@ -376,12 +376,14 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     return safe_log(total) + offset, total, threshold
 
 
-def _support_count(x: Tensor, stages: list[Stage]) -> Tensor:
-    """How many finite terms each output of the message has (exact small integers)."""
+def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float) -> Tensor:
+    """Whether some sum of the fused message is too small to be accurate although it has a
+    finite term (0-d bool; the terms are counted exactly by running the stages on the indicator
+    of finite values)."""
     count = torch.isfinite(x).to(x.dtype)
     for stage in stages:
         count = _linear_stage(count, stage, "finite")
-    return count
+    return ((total.detach() < threshold) & (count > 0)).any()
 
 
 def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
@@ -397,9 +399,7 @@ def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> 
         return out
     if not zeros_may_be_exact:
         return None
-    if bool(((total.detach() < threshold) & (_support_count(x, stages) > 0)).any()):
-        return None
-    return out
+    return None if bool(_underflowed(x, stages, total, threshold)) else out
 
 
 def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
@@ -556,13 +556,7 @@ def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
         return out
-    taps = stage.taps
-    out = ext.narrow(dim, 0, n) + taps[0]
-    tap = torch.empty_like(out)
-    for q in range(1, length):  # a loop over kernel taps, each a whole-map operation in place
-        torch.add(ext.narrow(dim, q, n), taps[q], out=tap)
-        torch.maximum(out, tap, out=out)
-    return out
+    return _window_max(ext, stage.taps, dim, n)
 
 
 def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
@@ -572,10 +566,15 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
     if x.requires_grad or w.requires_grad:
         windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
         return (windows + w).amax(-1)
-    taps = stage.taps
-    out = ext[:, :num_t] + taps[0]
+    return _window_max(ext, stage.taps, 1, num_t)
+
+
+def _window_max(ext: Tensor, taps: list[float], dim: int, n: int) -> Tensor:
+    """``out[.., p, ..] = max_q taps[q] + ext[.., p + q, ..]`` along ``dim`` for ``p < n``: a loop
+    over the taps, each a whole-map operation in place (no gradient)."""
+    out = ext.narrow(dim, 0, n) + taps[0]
     tap = torch.empty_like(out)
-    for d in range(1, num_t):  # a loop over the T offsets, each a whole-map operation in place
-        torch.add(ext[:, d : d + num_t], taps[d], out=tap)
+    for q in range(1, len(taps)):
+        torch.add(ext.narrow(dim, q, n), taps[q], out=tap)
         torch.maximum(out, tap, out=out)
     return out
