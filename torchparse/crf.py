@@ -12,7 +12,16 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .part import Part, kept_while_unchanged
-from .semiring import DeferredChecks, LogSemiring, MaxSemiring, Semiring, _finite_shift, exp_normal, safe_log
+from .semiring import (
+    DeferredChecks,
+    LogSemiring,
+    MaxSemiring,
+    Semiring,
+    _exp_normal_,
+    _finite_shift,
+    exp_normal,
+    safe_log,
+)
 from .skeleton import Skeleton
 
 __all__ = ["CRFOutput", "TreeCRF"]
@@ -296,8 +305,9 @@ class TreeCRF(nn.Module):
         messages: list[Tensor | None] = [None] * k
         for i in reversed(self.skeleton.order):
             belief = phi[:, i]
-            for child in self._children[i]:
-                belief = belief + messages[child]
+            for n, child in enumerate(self._children[i]):
+                # the first sum is a new tensor: the later ones may go into it in place
+                belief = belief + messages[child] if n == 0 else belief.add_(messages[child])
             beliefs[i] = belief
             if self.skeleton.parents[i] != -1:
                 messages[i] = self.parts[i].message_up(semiring, belief)
@@ -312,7 +322,7 @@ class TreeCRF(nn.Module):
             rest = phi[:, j] + outside[j]
             for sibling in self._children[j]:
                 if sibling != i:
-                    rest = rest + messages[sibling]
+                    rest.add_(messages[sibling])
             outside[i] = self.parts[i].message_down(LogSemiring, rest)
         return outside
 
@@ -465,11 +475,13 @@ def _normalised(full: Tensor) -> tuple[Tensor, Tensor]:
     -inf) gets all-zero marginals, not NaN.
     """
     shift = _finite_shift(full, (2, 3, 4))
-    weights = exp_normal(full - shift)
+    grad = torch.is_grad_enabled() and full.requires_grad
+    weights = exp_normal(full - shift) if grad else _exp_normal_(full - shift)
     total = weights.sum((2, 3, 4), keepdim=True)
     norm = safe_log(total) + shift
     log_marginals = full - torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
-    return weights / torch.where(total > 0, total, torch.ones_like(total)), log_marginals
+    divisor = torch.where(total > 0, total, torch.ones_like(total))
+    return weights / divisor if grad else weights.div_(divisor), log_marginals
 
 
 def _per_part(value, k: int, what: str) -> list:

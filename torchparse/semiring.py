@@ -194,6 +194,16 @@ def exp_normal(z: Tensor) -> Tensor:
     return F.threshold(torch.exp(z.clamp_min(math.log(4 * tiny))), 4.5 * tiny, 0.0)
 
 
+def _exp_normal_(z: Tensor) -> Tensor:
+    """:func:`exp_normal` in place (no gradient): one buffer, hot in the cache, for all three steps."""
+    tiny = torch.finfo(z.dtype).tiny
+    return F.threshold_(z.clamp_min_(math.log(4 * tiny)).exp_(), 4.5 * tiny, 0.0)
+
+
+def _differentiable(x: Tensor, stages: Sequence[Stage]) -> bool:
+    return torch.is_grad_enabled() and (x.requires_grad or any(stage.kernel.requires_grad for stage in stages))
+
+
 def _finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
     shift = x.detach().amax(dim=dims, keepdim=True)
     return torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
@@ -367,12 +377,19 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     peak = x.detach().amax((1, 2, 3), keepdim=True)
     shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
-    total, offset = exp_normal(x - shift), shift
+    threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    offset = shift
+    for stage in stages:
+        offset = offset + stage.shift.to(x.dtype)
+    if not _differentiable(x, stages):  # the same steps in place: fewer passes over memory
+        total = _exp_normal_(x - shift)
+        for stage in stages:
+            total = F.threshold_(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
+        return torch.log(total).add_(offset), total, threshold
+    total = exp_normal(x - shift)
     for stage in stages:
         # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
         total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
-        offset = offset + stage.shift.to(x.dtype)
-    threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
     return safe_log(total) + offset, total, threshold
 
 
