@@ -222,16 +222,28 @@ class TreeCRF(nn.Module):
         self._check_unary(unary, features, check_values)
         spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by reach, shared by parts
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
-        maps = []
+        # without gradients each grid's product and inverse transform reuse one buffer (hot in
+        # the cache), each part's map copied out at once
+        buffers: dict | None = None if torch.is_grad_enabled() else {}
+        maps: list[Tensor] = []
+        phi: Tensor | None = None
         for i, part in enumerate(self.parts):
             if self._use_fft(part, backward):
                 if part.reach not in spectra:
                     spectra[part.reach] = self._feature_spectrum(features, part.reach)
-                maps.append(self._fft_unary(i, *spectra[part.reach], features.shape[2:]))
+                response = self._fft_unary(i, *spectra[part.reach], features.shape[2:], buffers)
             else:
-                maps.append(part.unary(self._own_channels(i, features)))
-        phi = torch.stack(maps, 1)
-        return phi if unary is None else phi + unary
+                response = part.unary(self._own_channels(i, features))
+            if buffers is None:
+                maps.append(response)
+                continue
+            if phi is None:
+                phi = response.new_empty(response.shape[0], self.num_parts, *response.shape[1:])
+            phi[:, i] = response
+        phi = torch.stack(maps, 1) if phi is None else phi
+        if unary is None:
+            return phi
+        return phi.add_(unary) if unary.shape == phi.shape else phi + unary
 
     def _use_fft(self, part: Part, backward: bool = False) -> bool:
         if self.unary_method != "auto":
@@ -281,7 +293,9 @@ class TreeCRF(nn.Module):
 
         return kept_while_unchanged(self._filter_spectra, i, (part.filter,), compute, extra=size)
 
-    def _fft_unary(self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
+    def _fft_unary(
+        self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int], buffers: dict | None = None
+    ) -> Tensor:
         """Strided correlation by real FFTs on the state grid (polyphase): with both the features
         and the anchored filter split into their ``s x s`` phases, the response on the grid is the
         sum over phases of circular correlations ``s^2`` times smaller than at full resolution,
@@ -291,10 +305,18 @@ class TreeCRF(nn.Module):
         own = self._own_channels(i, spectrum)  # (B, C, s, s, P, Q//2 + 1)
         own, kernel = own.flatten(1, 3)[:, None], kernel.flatten(1, 3)[None]
         # summed over channels and phases in place (a broadcast product then a sum is 7x slower)
-        product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
+        if buffers is None:
+            product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
+        else:
+            shape = (own.shape[0], kernel.shape[1], *kernel.shape[-2:])
+            key = (shape, own.dtype, size)
+            if key not in buffers:
+                buffers[key] = (own.new_empty(shape), own.new_empty((*shape[:2], *size), dtype=own.real.dtype))
+            product = torch.mul(own[:, :, 0], kernel[:, :, 0], out=buffers[key][0])
         for c in range(1, own.shape[2]):
             product.addcmul_(own[:, :, c], kernel[:, :, c])
-        return torch.fft.irfft2(product, s=size)[:, :, :height, :width]
+        out = None if buffers is None else buffers[key][1]
+        return torch.fft.irfft2(product, s=size, out=out)[:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
@@ -364,8 +386,7 @@ class TreeCRF(nn.Module):
         self._check_phi(phi)
         beliefs, outside = self._log_passes(phi, downward=True)
         log_z = LogSemiring.sum(beliefs[self.skeleton.root], _STATE_DIMS)
-        full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
-        marginals, log_marginals = _normalised(full)
+        marginals, log_marginals = _normalised(_summed_beliefs(beliefs, outside))
         return CRFOutput(log_z, marginals, log_marginals, phi)
 
     def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
@@ -467,21 +488,34 @@ class TreeCRF(nn.Module):
         return torch.stack(states, 1)
 
 
+def _summed_beliefs(beliefs: list[Tensor], outside: list[Tensor]) -> Tensor:
+    """Every part's inside plus outside log-beliefs, ``(B, K, T, H', W')``."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
+        return torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
+    full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
+    for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
+        torch.add(b, o, out=full[:, k])  # into place: no stacked copy
+    return full
+
+
 def _normalised(full: Tensor) -> tuple[Tensor, Tensor]:
     """Each part's log-beliefs ``(B, K, T, H', W')`` normalised: ``(marginals, log_marginals)``.
 
     One exponential serves both; probabilities below the float's normal range are 0
     (subnormals would slow every later use). An image without any supported pose (log Z =
-    -inf) gets all-zero marginals, not NaN.
+    -inf) gets all-zero marginals, not NaN. Without gradients ``full`` becomes the log-marginals
+    in place.
     """
     shift = _finite_shift(full, (2, 3, 4))
     grad = torch.is_grad_enabled() and full.requires_grad
     weights = exp_normal(full - shift) if grad else _exp_normal_(full - shift)
     total = weights.sum((2, 3, 4), keepdim=True)
     norm = safe_log(total) + shift
-    log_marginals = full - torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
+    norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
     divisor = torch.where(total > 0, total, torch.ones_like(total))
-    return weights / divisor if grad else weights.div_(divisor), log_marginals
+    if grad:
+        return weights / divisor, full - norm
+    return weights.div_(divisor), full.sub_(norm)
 
 
 def _per_part(value, k: int, what: str) -> list:

@@ -85,7 +85,10 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
         groups.setdefault(tuple(fast_length(n + reach) for n in marginals.shape[-2:]), []).append(i)
     maps: list[Tensor] = [marginals] * crf.num_parts
     for size, members in groups.items():
-        painted = _painted(marginals[:, members], tuple(crf.parts[i].size for i in members), step, size)
+        # a run of consecutive parts is a view, not a copy
+        run = members == list(range(members[0], members[0] + len(members)))
+        chosen = marginals[:, members[0] : members[-1] + 1] if run else marginals[:, members]
+        painted = _painted(chosen, tuple(crf.parts[i].size for i in members), step, size)
         for j, i in enumerate(members):
             ay, ax = crf.parts[i].rotator.anchor
             # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image

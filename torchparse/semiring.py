@@ -234,10 +234,11 @@ def _extend(x: Tensor, dim: int, start: int, length: int, fill: float = float("-
     return x.narrow(dim, start + left, length)
 
 
-def _aligned(x: Tensor, stage: Stage, length: int, fill: float = float("-inf")) -> Tensor:
-    """Per orientation ``t``: ``x`` along the stage's dim from its start for ``t``, ``length``
-    long, ``fill`` off the grid."""
-    dim, starts = stage.dim, stage.starts(x.shape[1])
+def _aligned(x: Tensor, stage: Stage, length: int, fill: float = float("-inf"), dim: int | None = None) -> Tensor:
+    """Per orientation ``t``: ``x`` along the stage's dim (or ``dim``) from its start for ``t``,
+    ``length`` long, ``fill`` off the grid."""
+    dim = stage.dim if dim is None else dim
+    starts = stage.starts(x.shape[1])
     low, high = min(starts), max(starts)
     if low == high:
         return _extend(x, dim, low, length, fill)
@@ -249,7 +250,7 @@ def _aligned(x: Tensor, stage: Stage, length: int, fill: float = float("-inf")) 
         offsets = torch.tensor(starts, device=x.device) - low
         return offsets.view(1, -1, 1, 1) + torch.arange(length, device=x.device).view(shape)
 
-    index = stage.cached(("index", x.device), make, (length,))
+    index = stage.cached(("index", x.device, dim), make, (length,))
     sizes = list(ext.shape)
     sizes[dim] = length
     return ext.gather(dim, index.expand(sizes))
@@ -328,9 +329,9 @@ class LogSemiring(Semiring):
         stages = [Stage.of(stage) for stage in stages]
         checks = _DEFERRED.get()
         if checks is not None:
-            out, total, threshold = _fused_total(x, stages)
+            total, offset, threshold = _fused_total(x, stages)
             checks.record(_underflowed(x, stages, total, threshold))
-            return out
+            return _logged(total, offset)
         wider = x.dtype != torch.float64
         out = _fused_message(x, stages, zeros_may_be_exact=not wider)
         if out is None and wider:
@@ -371,9 +372,10 @@ _DEFERRED: contextvars.ContextVar[DeferredChecks | None] = contextvars.ContextVa
 
 
 def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
-    """The fused message ``out``, its sums in the exponential domain and their accuracy threshold:
-    a sum at or above the threshold is accurate; one below it is accurate only if it has no
-    finite term at all (then it is 0 and ``out`` is exactly ``-inf``)."""
+    """The fused message's sums in the exponential domain, their log-offset and their accuracy
+    threshold: the message is ``_logged(total, offset)``; a sum at or above the threshold is
+    accurate, one below it only if it has no finite term at all (then it is 0, the message
+    exactly ``-inf``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
     shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
@@ -385,12 +387,19 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
         total = _exp_normal_(x - shift)
         for stage in stages:
             total = F.threshold_(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
-        return torch.log(total).add_(offset), total, threshold
+        return total, offset, threshold
     total = exp_normal(x - shift)
     for stage in stages:
         # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
         total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
-    return safe_log(total) + offset, total, threshold
+    return total, offset, threshold
+
+
+def _logged(total: Tensor, offset: Tensor) -> Tensor:
+    """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
+    if torch.is_grad_enabled() and total.requires_grad:
+        return safe_log(total) + offset
+    return total.log_().add_(offset)
 
 
 def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float) -> Tensor:
@@ -406,17 +415,20 @@ def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float
 def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
     """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
     (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
-    out, total, threshold = _fused_total(x, stages)
+    total, offset, threshold = _fused_total(x, stages)
+    return _logged(total, offset) if _accurate(x, stages, total, threshold, zeros_may_be_exact) else None
+
+
+def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, zeros_may_be_exact: bool) -> bool:
+    """Whether every sum ``total`` of the fused message is accurate (see :func:`_fused_message`)."""
     if bool(total.detach().amin() >= threshold):  # the usual case: every sum accurate
-        return out
+        return True
     # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
     # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
     if bool(spread <= math.log(1 / threshold)):
-        return out
-    if not zeros_may_be_exact:
-        return None
-    return None if bool(_underflowed(x, stages, total, threshold)) else out
+        return True
+    return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
 
 
 def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
@@ -567,13 +579,19 @@ class MaxSemiring(Semiring):
 def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     dim, kernel = stage.dim, stage.kernel
     n, length = x.shape[dim], len(stage)
-    ext = _aligned(x, stage, n + length - 1)
     if x.requires_grad or kernel.requires_grad:
+        ext = _aligned(x, stage, n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
         return out
-    return _window_max(ext, stage.taps, dim, n)
+    if dim == 2:
+        return _window_max(_aligned(x, stage, n + length - 1), stage.taps, 2, n)
+    # Along x each tap would be a row-by-row operation on short, misaligned rows (2x slower per
+    # tap than along y, where a shifted map is one contiguous run): the taps run on the
+    # transposed map, and the result is transposed back.
+    ext = _aligned(x.transpose(2, 3), stage, n + length - 1, dim=2)
+    return _window_max(ext, stage.taps, 2, n).transpose(2, 3).contiguous()
 
 
 def _max_circulant(x: Tensor, stage: Stage) -> Tensor:

@@ -1,0 +1,67 @@
+"""Inference without gradients runs its own code paths (steps in place, reused buffers, transposed
+max-plus taps, a compiled max-plus kernel): each must give bit for bit what the differentiable
+path gives."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import make_crf
+
+from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring, Stage
+
+
+def _stages(g: torch.Generator, num_t: int, dtype: torch.dtype) -> list[Stage]:
+    return [
+        Stage(1, torch.randn(num_t, generator=g, dtype=dtype)),
+        Stage(2, torch.randn(9, generator=g, dtype=dtype), torch.randint(-8, 3, (num_t,), generator=g)),
+        Stage(3, torch.randn(13, generator=g, dtype=dtype), torch.randint(-10, 4, (num_t,), generator=g)),
+    ]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("scale", [3.0, 300.0])  # 300: float32 sums underflow, the wider retries run
+def test_log_message_without_gradients_equals_the_differentiable_one(dtype, scale):
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(2, 4, 23, 19, generator=g, dtype=dtype) * scale
+    x[1, :, 15:] = float("-inf")
+    stages = _stages(g, 4, dtype)
+    with torch.no_grad():
+        plain = LogSemiring.message(x, stages)
+        with DeferredChecks():
+            deferred = LogSemiring.message(x, stages)
+    differentiable = LogSemiring.message(x.clone().requires_grad_(), stages).detach()
+    assert torch.equal(plain, differentiable)
+    if scale == 3.0:  # where every fused sum is accurate the deferred result is the same
+        assert torch.equal(deferred, differentiable)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_max_correlation_without_gradients_equals_the_differentiable_one(dim):
+    g = torch.Generator().manual_seed(dim)
+    x = torch.randn(2, 5, 17, 21, generator=g)
+    x[0, :, :, 12:] = float("-inf")
+    stage = Stage(dim, torch.randn(7, generator=g), torch.randint(-9, 4, (5,), generator=g))
+    with torch.no_grad():
+        plain = MaxSemiring.message(x, [stage])
+    differentiable = MaxSemiring.message(x.clone().requires_grad_(), [stage]).detach()
+    assert torch.equal(plain, differentiable)
+    assert plain.is_contiguous()
+
+
+def test_inference_forward_equals_the_differentiable_forward():
+    """Unaries by FFT with one product buffer per grid shared by parts of equal size, beliefs
+    summed in place, marginals normalised in place."""
+    crf = make_crf("star", T=4, stride=2, C=2, num_bins=3, bin_size=2, dtype=torch.float32, unary_method="fft")
+    g = torch.Generator().manual_seed(4)
+    features = torch.randn(2, 2, 13, 11, generator=g)
+    unary = torch.randn(2, 4, 4, 7, 6, generator=g)
+    with torch.inference_mode():
+        fast = crf(features, unary)
+    slow = crf(features.clone().requires_grad_(), unary)
+    assert torch.equal(fast.unaries, slow.unaries.detach())
+    assert torch.equal(fast.log_partition, slow.log_partition.detach())
+    assert torch.equal(fast.marginals, slow.marginals.detach())
+    assert torch.equal(fast.log_marginals, slow.log_marginals.detach())
+    # every part's own map, not the last part's copied over all of them
+    assert not torch.equal(fast.unaries[:, 1], fast.unaries[:, 3])
