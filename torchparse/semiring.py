@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import native
+
 __all__ = [
     "DeferredChecks",
     "LogSemiring",
@@ -585,6 +587,8 @@ def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
         return out
+    if _compiled_fits(x, stage):
+        return _compiled_correlate(x, stage)
     if dim == 2:
         return _window_max(_aligned(x, stage, n + length - 1), stage.taps, 2, n)
     # Along x each tap would be a row-by-row operation on short, misaligned rows (2x slower per
@@ -601,7 +605,37 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
     if x.requires_grad or w.requires_grad:
         windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
         return (windows + w).amax(-1)
+    if _compiled_fits(x, stage):
+        batch, _, height, width = x.shape
+        lines = ext.view(batch, 1, 2 * num_t - 1, height * width)
+        return native.window_max(lines, stage.kernel, num_t, [0]).view(x.shape)
     return _window_max(ext, stage.taps, 1, num_t)
+
+
+def _compiled_fits(x: Tensor, stage: Stage) -> bool:
+    """Whether the compiled kernel (:mod:`torchparse.native`) serves this stage: a CPU map of
+    float32/float64 and neither it nor the taps holding NaN or ``+inf`` (which the torch loop
+    propagates as the kernel does not)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or not native.available():
+        return False
+    if not stage.cached(("taps ordinary",), lambda: all(v < math.inf for v in stage.taps)):  # False for NaN
+        return False
+    return float(x.amax()) < math.inf
+
+
+def _compiled_correlate(x: Tensor, stage: Stage) -> Tensor:
+    """The max-plus correlation by the compiled kernel: ``x`` padded (not gathered) to hold every
+    orientation's window, each orientation read from its own offset."""
+    batch, num_t, height, width = x.shape
+    dim, n, length = stage.dim, x.shape[stage.dim], len(stage)
+    starts = stage.starts(num_t)
+    low = min(starts)
+    ext = _extend(x, dim, low, n + length - 1 + max(starts) - low).contiguous()
+    if dim == 2:
+        lines = ext.view(batch * num_t, 1, ext.shape[2], width)
+    else:
+        lines = ext.view(batch * num_t, height, ext.shape[3], 1)
+    return native.window_max(lines, stage.kernel, n, [s - low for s in starts]).view(x.shape)
 
 
 def _window_max(ext: Tensor, taps: list[float], dim: int, n: int) -> Tensor:

@@ -1,0 +1,120 @@
+"""The compiled max-plus kernel (torchparse.native) against the torch loop it replaces."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from torchparse import native
+from torchparse import semiring as sr
+from torchparse.semiring import MaxSemiring, Stage
+
+HAS_COMPILER = shutil.which("cc") is not None or shutil.which("gcc") is not None
+
+
+def test_the_kernel_is_built_wherever_there_is_a_c_compiler():
+    if not HAS_COMPILER:
+        pytest.skip("no C compiler on this machine: the torch loop serves (tested below)")
+    assert native.available()
+
+
+needs_kernel = pytest.mark.skipif(not native.available(), reason="the compiled max-plus kernel is not available")
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_compiled_stage_equals_the_torch_loop(dtype, dim, monkeypatch):
+    g = torch.Generator().manual_seed(dim)
+    x = torch.randn(2, 6, 37, 41, generator=g, dtype=dtype) * 5
+    x[0, :, 30:] = float("-inf")
+    x[1, 2] = float("-inf")
+    length = 6 if dim == 1 else 45  # longer than a block of 32 outputs, and than the line
+    kernel = torch.randn(length, generator=g, dtype=dtype)
+    kernel[1] = float("-inf")
+    stage = Stage(dim, kernel, torch.randint(-20, 6, (6,), generator=g)) if dim != 1 else Stage(1, kernel)
+    with torch.no_grad():
+        compiled = MaxSemiring.message(x, [stage])
+        monkeypatch.setattr(sr, "_compiled_fits", lambda x, stage: False)
+        loop = MaxSemiring.message(x, [stage])
+    assert torch.equal(compiled, loop)
+
+
+@needs_kernel
+def test_nan_and_plus_infinity_are_left_to_the_torch_loop():
+    """The kernel's plain comparison would drop a NaN that torch.maximum propagates."""
+    x = torch.randn(1, 3, 8, 9)
+    stage = Stage(3, torch.randn(4), 0)
+    assert sr._compiled_fits(x, stage)
+    for bad in (float("nan"), float("inf")):
+        y = x.clone()
+        y[0, 1, 2, 3] = bad
+        assert not sr._compiled_fits(y, stage)
+        with torch.no_grad():
+            out = MaxSemiring.message(y, [stage])
+        assert torch.isnan(out).any() if bad != bad else torch.isposinf(out).any()
+    assert not sr._compiled_fits(x, Stage(3, torch.tensor([0.0, float("nan")]), 0))
+
+
+@needs_kernel
+def test_window_max_names_what_is_wrong():
+    ext = torch.zeros(2, 1, 10, 3)
+    with pytest.raises(ValueError, match="reach outside a line of 10"):
+        native.window_max(ext, torch.zeros(4), 8, [0])
+    with pytest.raises(ValueError, match="contiguous 4-d"):
+        native.window_max(ext.transpose(2, 3), torch.zeros(2), 2, [0])
+    with pytest.raises(ValueError, match="one offset per plane"):
+        native.window_max(ext, torch.zeros(2), 2, [0, 1, 2])
+
+
+def test_without_the_kernel_the_torch_loop_gives_the_pose(monkeypatch):
+    """TORCHPARSE_NATIVE=0 (or no compiler): message passing runs as before."""
+    monkeypatch.setenv("TORCHPARSE_NATIVE", "0")
+    native._library.cache_clear()
+    try:
+        assert not native.available()
+        x = torch.randn(1, 4, 9, 7)
+        kernel, starts = torch.randn(5), [0, -1, -2, -3]
+        assert not sr._compiled_fits(x, Stage(2, kernel, starts))
+        with torch.no_grad():
+            out = MaxSemiring.message(x, [Stage(2, kernel, starts)])
+        want = torch.full_like(x, float("-inf"))
+        for t, start in enumerate(starts):
+            for p in range(9):
+                for q in range(5):
+                    if 0 <= p + start + q < 9:
+                        want[0, t, p] = torch.maximum(want[0, t, p], x[0, t, p + start + q] + kernel[q])
+        assert torch.equal(out, want)
+    finally:
+        native._library.cache_clear()
+
+
+def test_a_failed_build_falls_back_with_a_warning(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    native._library.cache_clear()
+    try:
+        with caplog.at_level("WARNING", logger="torchparse.native"):
+            assert not native.available()
+        assert "could not be built" in caplog.text
+    finally:
+        native._library.cache_clear()
+
+
+@needs_kernel
+def test_the_library_is_built_once_per_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path))
+    native._library.cache_clear()
+    try:
+        assert native.available()
+        built = list(tmp_path.glob("maxplus-*.so"))
+        assert len(built) == 1
+        stamp = built[0].stat().st_mtime_ns
+        native._library.cache_clear()
+        assert native.available()
+        assert [p.stat().st_mtime_ns for p in tmp_path.glob("maxplus-*.so")] == [stamp]
+        assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no scratch folder left
+    finally:
+        native._library.cache_clear()
