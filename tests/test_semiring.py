@@ -173,3 +173,33 @@ def test_exp_normal_is_exp_except_below_the_normal_range(dtype):
     torch.testing.assert_close(got[:4], torch.exp(z[:4]), rtol=4 * info.eps, atol=0)
     assert torch.equal(got[4:], torch.zeros(4, dtype=dtype))  # subnormal or near it: exactly 0
     assert bool((got[got > 0] >= info.tiny).all())
+
+
+def test_fused_float32_message_stays_accurate_far_below_the_maximum():
+    """Each map's maximum is put e^headroom above 1: sums 100 nats below it are still normal
+    floats (without that they underflowed at about 58 nats and were recomputed in float64)."""
+    from torchparse.semiring import _fused_message
+
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(1, 4, 30, 28, generator=g, dtype=torch.float64)
+    x[:, :, :, 14:] -= 100.0  # half the map 100 nats down
+    stages = [Stage(*s) for s in _stages(g, 4)]
+    fused = _fused_message(x.float(), [Stage(s.dim, s.kernel.float(), s._start) for s in stages], False)
+    assert fused is not None
+    want = x
+    for stage in stages:
+        want = LogSemiring.stage(want, stage)
+    torch.testing.assert_close(fused.double(), want, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_message_does_not_overflow_where_every_term_is_the_maximum(dtype):
+    """The largest possible sum: every term of every window at the map's maximum, weights all 1."""
+    num_t, length = 8, 60
+    x = torch.full((1, num_t, 70, 70), 5.0, dtype=dtype)
+    flat = torch.zeros(length, dtype=dtype)
+    stages = [Stage(1, torch.zeros(num_t, dtype=dtype)), Stage(2, flat, -30), Stage(3, flat, -30)]
+    got = LogSemiring.message(x, stages)
+    assert torch.isfinite(got).all()
+    inside = got[0, 0, 30:40, 30:40]  # windows wholly on the grid
+    torch.testing.assert_close(inside, torch.full_like(inside, 5.0 + math.log(num_t * length * length)))

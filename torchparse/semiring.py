@@ -319,10 +319,11 @@ class LogSemiring(Semiring):
 
     @classmethod
     def message(cls, x: Tensor, stages: Sequence[Stage | tuple]) -> Tensor:
-        """All stages in the exponential domain at once, shifted by each map's maximum: one ``exp``
-        and one ``log`` for the message. Where some output came out too small to be accurate (a
-        map spanning more than about 60 nats in float32), the message is computed again in
-        float64 (accurate up to about 660 nats), and beyond that stage by stage, each stage
+        """All stages in the exponential domain at once, each map's maximum shifted to near the top
+        of the float range (:func:`_headroom`): one ``exp`` and one ``log`` for the message.
+        Where some output came out too small to be accurate (a window more than about 130 nats
+        below the map's maximum in float32), the message is computed again in float64 (about
+        1300 nats), and beyond that stage by stage, each stage
         exact; outputs with no finite term at all are exactly ``-inf`` already (found by running
         the stages on the indicator of finite values).
 
@@ -379,7 +380,7 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     accurate, one below it only if it has no finite term at all (then it is 0, the message
     exactly ``-inf``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
-    shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+    shift = torch.where(torch.isfinite(peak), peak - _headroom(x.dtype, stages), torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
     threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
     offset = shift
@@ -395,6 +396,15 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
         # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
         total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
     return total, offset, threshold
+
+
+def _headroom(dtype: torch.dtype, stages: list[Stage]) -> float:
+    """How far above 1 (in nats) the fused message puts each map's maximum: as far as the largest
+    float allows for a sum of all the terms of a window (each at most that maximum), so that the
+    sums of values far below it underflow as late as possible (about 130 nats below the maximum
+    in float32 instead of 58)."""
+    terms = math.prod(len(stage) for stage in stages)
+    return max(0.0, math.log(torch.finfo(dtype).max) - math.log(terms) - 2.0)
 
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
@@ -425,10 +435,10 @@ def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, z
     """Whether every sum ``total`` of the fused message is accurate (see :func:`_fused_message`)."""
     if bool(total.detach().amin() >= threshold):  # the usual case: every sum accurate
         return True
-    # Every term is at least exp(-spread): if that is above the threshold nothing underflowed,
-    # a zero sum has no finite term (exactly -inf) and every other sum is accurate.
+    # Every term is at least exp(headroom - spread): if that is above the threshold nothing
+    # underflowed, a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
-    if bool(spread <= math.log(1 / threshold)):
+    if bool(spread <= _headroom(x.dtype, stages) + math.log(1 / threshold)):
         return True
     return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
 
