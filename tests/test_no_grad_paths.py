@@ -1,8 +1,10 @@
 """Inference without gradients runs its own code paths (steps in place, reused buffers, transposed
-max-plus taps, a compiled max-plus kernel): each must give bit for bit what the differentiable
-path gives."""
+max-plus taps, a compiled max-plus kernel, messages scaled near the top of the float range): each
+must give what the differentiable path gives, bit for bit except for that scaling."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
@@ -31,9 +33,15 @@ def test_log_message_without_gradients_equals_the_differentiable_one(dtype, scal
         with DeferredChecks():
             deferred = LogSemiring.message(x, stages)
     differentiable = LogSemiring.message(x.clone().requires_grad_(), stages).detach()
-    assert torch.equal(plain, differentiable)
+    # the same steps, but without gradients each map's maximum sits near the top of the float
+    # range (not at 1): equal up to rounding, and -inf in the same places
+    assert torch.equal(torch.isinf(plain), torch.isinf(differentiable))
+    finite = torch.isfinite(differentiable)
+    info = torch.finfo(dtype)  # the log of a sum near the top of the range is rounded on that scale
+    atol = 4 * info.eps * (math.log(info.max) + 10 * scale)
+    torch.testing.assert_close(plain[finite], differentiable[finite], rtol=4 * info.eps, atol=atol)
     if scale == 3.0:  # where every fused sum is accurate the deferred result is the same
-        assert torch.equal(deferred, differentiable)
+        assert torch.equal(deferred, plain)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -60,8 +68,8 @@ def test_inference_forward_equals_the_differentiable_forward():
         fast = crf(features, unary)
     slow = crf(features.clone().requires_grad_(), unary)
     assert torch.equal(fast.unaries, slow.unaries.detach())
-    assert torch.equal(fast.log_partition, slow.log_partition.detach())
-    assert torch.equal(fast.marginals, slow.marginals.detach())
-    assert torch.equal(fast.log_marginals, slow.log_marginals.detach())
+    # the messages differ by rounding alone (see the test above)
+    for name in ("log_partition", "marginals", "log_marginals"):
+        torch.testing.assert_close(getattr(fast, name), getattr(slow, name).detach(), rtol=1e-5, atol=1e-5)
     # every part's own map, not the last part's copied over all of them
     assert not torch.equal(fast.unaries[:, 1], fast.unaries[:, 3])

@@ -380,7 +380,7 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     accurate, one below it only if it has no finite term at all (then it is 0, the message
     exactly ``-inf``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
-    shift = torch.where(torch.isfinite(peak), peak - _headroom(x.dtype, stages), torch.zeros_like(peak))
+    shift = torch.where(torch.isfinite(peak), peak - _headroom(x, stages), torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
     threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
     offset = shift
@@ -398,13 +398,17 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     return total, offset, threshold
 
 
-def _headroom(dtype: torch.dtype, stages: list[Stage]) -> float:
-    """How far above 1 (in nats) the fused message puts each map's maximum: as far as the largest
-    float allows for a sum of all the terms of a window (each at most that maximum), so that the
-    sums of values far below it underflow as late as possible (about 130 nats below the maximum
-    in float32 instead of 58)."""
+def _headroom(x: Tensor, stages: list[Stage]) -> float:
+    """How far above 1 (in nats) the fused message puts each map's maximum: without gradients as
+    far as the largest float allows for a sum of all the terms of a window (each at most that
+    maximum), so that the sums of values far below it underflow as late as possible (about 130
+    nats below the maximum in float32 instead of 58). With gradients 0: the backward pass divides
+    by these sums, and scaled up they made its intermediate gradients subnormal (a training step
+    ran 4x slower)."""
+    if _differentiable(x, stages):
+        return 0.0
     terms = math.prod(len(stage) for stage in stages)
-    return max(0.0, math.log(torch.finfo(dtype).max) - math.log(terms) - 2.0)
+    return max(0.0, math.log(torch.finfo(x.dtype).max) - math.log(terms) - 2.0)
 
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
@@ -438,7 +442,7 @@ def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, z
     # Every term is at least exp(headroom - spread): if that is above the threshold nothing
     # underflowed, a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = _finite_range(x, (1, 2, 3)).amax() + sum(stage.spread for stage in stages)
-    if bool(spread <= _headroom(x.dtype, stages) + math.log(1 / threshold)):
+    if bool(spread <= _headroom(x, stages) + math.log(1 / threshold)):
         return True
     return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
 
