@@ -211,8 +211,9 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     def both() -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
             kept = crf.forward_unaries(phi).log_partition
-        fresh = crf.forward_unaries(phi).log_partition.detach()  # parameters require grad: stages built anew
-        return kept, fresh
+            for p in crf.parts:
+                p._stage_cache.clear()  # built anew
+            return kept, crf.forward_unaries(phi).log_partition
 
     kept, fresh = both()
     torch.testing.assert_close(kept, fresh, rtol=0, atol=0)
