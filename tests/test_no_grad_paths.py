@@ -10,6 +10,7 @@ import pytest
 import torch
 from helpers import make_crf
 
+from torchparse import semiring
 from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring, Stage
 
 
@@ -44,12 +45,20 @@ def test_log_message_without_gradients_equals_the_differentiable_one(dtype, scal
         assert torch.equal(deferred, plain)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_max_correlation_without_gradients_equals_the_differentiable_one(dim):
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_max_stage_without_gradients_equals_the_differentiable_one(dim, compiled, monkeypatch):
+    """The compiled kernel where it is available, else the torch loops (along x on the
+    transposed map)."""
+    if not compiled:
+        monkeypatch.setattr(semiring, "_compiled_fits", lambda x, stage: False)
     g = torch.Generator().manual_seed(dim)
     x = torch.randn(2, 5, 17, 21, generator=g)
     x[0, :, :, 12:] = float("-inf")
-    stage = Stage(dim, torch.randn(7, generator=g), torch.randint(-9, 4, (5,), generator=g))
+    if dim == 1:
+        stage = Stage(1, torch.randn(5, generator=g))
+    else:
+        stage = Stage(dim, torch.randn(7, generator=g), torch.randint(-9, 4, (5,), generator=g))
     with torch.no_grad():
         plain = MaxSemiring.message(x, [stage])
     differentiable = MaxSemiring.message(x.clone().requires_grad_(), [stage]).detach()

@@ -27,6 +27,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from . import native
 from .allocator import keep_freed_memory
 from .crf import TreeCRF
 from .data import MirroredDataset, ParseDataset, SyntheticFigures
@@ -362,6 +363,8 @@ def _header(args: argparse.Namespace, source: str) -> dict:
         "images": source,
         "repeat": args.repeat,
         "malloc": args.malloc,
+        # the CPU's MAP stages: the compiled kernel or, without a C compiler, the torch loop
+        "max-plus": "compiled kernel" if native.available() else "torch loop (no C compiler, or TORCHPARSE_NATIVE=0)",
     }
     return info
 
