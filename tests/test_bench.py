@@ -56,3 +56,23 @@ def test_keep_freed_memory_applies_on_glibc_and_changes_no_result():
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert applied
     assert torch.equal(before, after)
+
+
+def test_the_interleaved_comparison_runs_two_checkouts_side_by_side(tmp_path, capsys):
+    """bench/ab.py with this checkout as both versions (synthetic images: no PARSE folder)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("bench_ab", root / "bench" / "ab.py")
+    ab = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ab)
+    try:
+        absent = str(tmp_path / "absent")
+        assert ab.main([str(root), "--what", "map,sum-product", "--rounds", "1", "--parse-root", absent]) == 0
+    finally:
+        for name in [n for n in sys.modules if n.startswith("torchparse_base")]:
+            del sys.modules[name]
+    out = capsys.readouterr().out
+    assert "map" in out and "sum-product" in out and "new/base" in out

@@ -1,0 +1,92 @@
+"""Compare two checkouts of torchparse in one process, their runs interleaved.
+
+On a shared, noisy machine the same parse can take 234 or 322 ms a minute apart; timing two
+versions in separate runs then measures the machine. Here both are imported side by side (the
+other checkout under the name ``torchparse_base``) and timed in turns, and the median ratio of the
+paired runs is printed.
+
+    git worktree add /tmp/base HEAD~3
+    python bench/ab.py /tmp/base --what parse,sum-product,map --rounds 21
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parents[1]
+
+
+def load(name: str, root: Path):
+    """The package in ``root/torchparse`` imported as ``name`` (with its bench and region modules)."""
+    path = root / "torchparse"
+    spec = importlib.util.spec_from_file_location(name, path / "__init__.py", submodule_search_locations=[str(path)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    for sub in ("bench", "region"):
+        importlib.import_module(f"{name}.{sub}")
+    return module
+
+
+def workloads(name: str, parse_root: str) -> dict:
+    """What to time, built from one package: the shipped human on one PARSE test image."""
+    bench, region = sys.modules[f"{name}.bench"], sys.modules[f"{name}.region"]
+    parser = bench.human_parser()
+    images, _ = bench.bench_images(parse_root, 1)
+    feats, rgb, sizes = parser.prepare(images[:1])
+    edge = parser.edge_model
+    crf = edge.crf
+    with torch.inference_mode():
+        phi = edge.with_support(crf.unaries(feats), sizes, tuple(feats.shape[-2:]))
+        marginals = crf.forward_unaries(phi).marginals
+    return {
+        "parse": lambda: bench.final_parse(parser.parse_features(feats, rgb, sizes)),
+        "sum-product": lambda: crf.forward_unaries(phi),
+        "map": lambda: crf.map_unaries(phi),
+        "unaries": lambda: crf.unaries(feats),
+        "parse-maps": lambda: region.parse_maps(marginals, crf, tuple(feats.shape[-2:])),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("base", type=Path, help="the other checkout (a folder holding torchparse/)")
+    p.add_argument("--what", default="parse,sum-product,map", help="comma-separated: " + "parse,sum-product,map,...")
+    p.add_argument("--rounds", type=int, default=15, help="timed runs of each version")
+    p.add_argument("--parse-root", default=str(HERE.parent / "shared" / "data" / "PARSE"))
+    args = p.parse_args(argv)
+    sys.path.insert(0, str(HERE))
+    new = importlib.import_module("torchparse")  # this checkout's (already imported, if it is)
+    for sub in ("bench", "region"):
+        importlib.import_module(f"torchparse.{sub}")
+    load("torchparse_base", args.base.resolve())
+    new.keep_freed_memory()
+    base_work, new_work = workloads("torchparse_base", args.parse_root), workloads("torchparse", args.parse_root)
+    print(f"base: {args.base}   new: {Path(new.__file__).parents[1]}   {args.rounds} interleaved rounds, medians in ms")
+    with torch.inference_mode():
+        for what in args.what.split(","):
+            pair = (base_work[what], new_work[what])
+            for fn in pair * 2:  # warm-up
+                fn()
+            times: tuple[list[float], list[float]] = ([], [])
+            for _ in range(args.rounds):
+                for fn, kept in zip(pair, times, strict=True):
+                    start = time.perf_counter()
+                    fn()
+                    kept.append(time.perf_counter() - start)
+            ratio = statistics.median(b / a for a, b in zip(*times, strict=True))
+            old, now = (1e3 * statistics.median(t) for t in times)
+            print(f"{what:12s} base {old:8.1f}   new {now:8.1f}   new/base {ratio:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
