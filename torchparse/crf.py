@@ -220,7 +220,8 @@ class TreeCRF(nn.Module):
         """
         self._check_features(features, check_values)
         self._check_unary(unary, features, check_values)
-        spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # feature spectra by reach, shared by parts
+        # feature spectra of the channels parts read, by reach: shared by the parts that agree on both
+        spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
         # without gradients each grid's product and inverse transform reuse one buffer (hot in
         # the cache), each part's map copied out at once
@@ -229,9 +230,10 @@ class TreeCRF(nn.Module):
         phi: Tensor | None = None
         for i, part in enumerate(self.parts):
             if self._use_fft(part, backward):
-                if part.reach not in spectra:
-                    spectra[part.reach] = self._feature_spectrum(features, part.reach)
-                response = self._fft_unary(i, *spectra[part.reach], features.shape[2:], buffers)
+                key = (part.reach, self.part_channels[i])
+                if key not in spectra:
+                    spectra[key] = self._feature_spectrum(self._own_channels(i, features), part.reach)
+                response = self._fft_unary(i, *spectra[key], features.shape[2:], buffers)
             else:
                 response = part.unary(self._own_channels(i, features))
             if buffers is None:
@@ -294,15 +296,15 @@ class TreeCRF(nn.Module):
         return kept_while_unchanged(self._filter_spectra, i, (part.filter,), compute, extra=size)
 
     def _fft_unary(
-        self, i: int, spectrum: Tensor, size: tuple[int, int], image_size: tuple[int, int], buffers: dict | None = None
+        self, i: int, own: Tensor, size: tuple[int, int], image_size: tuple[int, int], buffers: dict | None = None
     ) -> Tensor:
         """Strided correlation by real FFTs on the state grid (polyphase): with both the features
         and the anchored filter split into their ``s x s`` phases, the response on the grid is the
         sum over phases of circular correlations ``s^2`` times smaller than at full resolution,
-        read at ``[:H', :W']`` (the grid ``(P, Q)`` leaves no wrapped value there)."""
+        read at ``[:H', :W']`` (the grid ``(P, Q)`` leaves no wrapped value there). ``own``: the
+        spectrum of the part's own feature channels, ``(B, C, s, s, P, Q//2 + 1)``."""
         height, width = self.grid_size(*image_size)
         kernel = self._filter_spectrum(i, size)  # (T, C, s, s, P, Q//2 + 1)
-        own = self._own_channels(i, spectrum)  # (B, C, s, s, P, Q//2 + 1)
         own, kernel = own.flatten(1, 3)[:, None], kernel.flatten(1, 3)[None]
         # summed over channels and phases in place (a broadcast product then a sum is 7x slower)
         if buffers is None:
