@@ -173,8 +173,12 @@ def test_batch_equals_one_image_at_a_time(device):
         assert torch.equal(crf.map(feats[b : b + 1], unary[b : b + 1])[0], best[b])
 
 
-def test_part_channels_read_only_their_own_features():
-    crf = make_crf("chain", 3, num_bins=3, part_channels=[[0], [1, 2], [2]], C=3)
+@pytest.mark.parametrize("method", ["direct", "fft"])
+def test_part_channels_read_only_their_own_features(method):
+    """By FFT each part's own channels are transformed: parts 1 and 2, and 0 and 3, share a reach
+    but not their channels."""
+    crf = make_crf("branch", 3, num_bins=3, part_channels=[[0], [1, 2], [2], [0, 1]], C=3, unary_method=method)
+    assert crf.parts[1].reach == crf.parts[2].reach and crf.parts[0].reach == crf.parts[3].reach
     g = torch.Generator().manual_seed(0)
     feats = torch.randn(1, 3, 3, 3, generator=g, dtype=torch.float64)
     assert crf.parts[1].filter.shape[0] == 2
@@ -182,10 +186,12 @@ def test_part_channels_read_only_their_own_features():
     _poses, scores = brute_force(crf, feats)
     torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-10, atol=1e-10)
     changed = feats.clone()
-    changed[:, 0] += 5.0  # channel 0 feeds part 0 only
+    changed[:, 0] += 5.0  # channel 0 feeds parts 0 and 3 only
     phi, phi2 = crf.unaries(feats), crf.unaries(changed)
-    assert not torch.allclose(phi[:, 0], phi2[:, 0])
-    torch.testing.assert_close(phi[:, 1:], phi2[:, 1:])
+    assert not torch.allclose(phi[:, 0], phi2[:, 0]) and not torch.allclose(phi[:, 3], phi2[:, 3])
+    torch.testing.assert_close(phi[:, 1:3], phi2[:, 1:3])
+    direct = make_crf("branch", 3, num_bins=3, part_channels=[[0], [1, 2], [2], [0, 1]], C=3, unary_method="direct")
+    torch.testing.assert_close(phi, direct.unaries(feats), rtol=1e-10, atol=1e-10)
 
 
 def test_no_supported_pose_gives_minus_inf_and_no_nan():
