@@ -118,3 +118,25 @@ def test_the_library_is_built_once_per_cache(monkeypatch, tmp_path):
         assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no scratch folder left
     finally:
         native._library.cache_clear()
+
+
+def test_a_compiler_refusing_march_native_gets_the_portable_flags(monkeypatch, tmp_path):
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler on this machine")
+    fussy = tmp_path / "fussy-cc"
+    fussy.write_text(f'#!/bin/sh\nfor a in "$@"; do [ "$a" = -march=native ] && exit 1; done\nexec {compiler} "$@"\n')
+    fussy.chmod(0o755)
+    monkeypatch.setenv("CC", str(fussy))
+    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path / "cache"))
+    native._library.cache_clear()
+    try:
+        assert native.available()
+        x = torch.randn(1, 3, 8, 9)
+        stage = Stage(3, torch.randn(4), [0, -1, -2])
+        with torch.no_grad():
+            compiled = MaxSemiring.message(x, [stage])
+            monkeypatch.setattr(sr, "_compiled_fits", lambda x, stage: False)
+            assert torch.equal(compiled, MaxSemiring.message(x, [stage]))
+    finally:
+        native._library.cache_clear()

@@ -35,7 +35,8 @@ __all__ = ["available", "window_max"]
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("maxplus.c")
-_FLAGS = ["-O3", "-march=native", "-shared", "-fPIC", "-fno-fast-math"]
+_PORTABLE = ["-O3", "-shared", "-fPIC", "-fno-fast-math"]
+_FLAG_SETS = ([*_PORTABLE, "-march=native"], _PORTABLE)  # the second for compilers refusing -march=native
 _DTYPES = {torch.float32: "window_max_f32", torch.float64: "window_max_f64"}
 _lock = threading.Lock()
 
@@ -89,10 +90,14 @@ def _library() -> ctypes.CDLL | None:
         logger.info("no C compiler found: the max-plus taps run as torch operations (slower MAP on the CPU)")
         return None
     with _lock:
-        try:
-            path = _compiled(compiler)
-            library = ctypes.CDLL(str(path))
-        except (OSError, subprocess.SubprocessError) as error:
+        library, error = None, None
+        for flags in _FLAG_SETS:
+            try:
+                library = ctypes.CDLL(str(_compiled(compiler, flags)))
+                break
+            except (OSError, subprocess.SubprocessError) as failure:
+                error = failure
+        if library is None:
             logger.warning("the max-plus kernel could not be built (%s): torch operations are used instead", error)
             return None
     arguments = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_void_p, ctypes.c_int64]
@@ -102,12 +107,12 @@ def _library() -> ctypes.CDLL | None:
     return library
 
 
-def _compiled(compiler: str) -> Path:
-    """The shared library for this source, compiler and processor, built once (atomically, so
-    that concurrent processes never load a half-written file)."""
+def _compiled(compiler: str, flags: list[str]) -> Path:
+    """The shared library for this source, compiler, flags and processor, built once (atomically,
+    so that concurrent processes never load a half-written file)."""
     key = hashlib.sha256()
     key.update(_SOURCE.read_bytes())
-    key.update(" ".join([compiler, *_FLAGS, platform.machine(), platform.system()]).encode())
+    key.update(" ".join([compiler, *flags, platform.machine(), platform.system()]).encode())
     key.update(_processor_flags().encode())
     cache = Path(os.environ.get("TORCHPARSE_CACHE") or Path.home() / ".cache" / "torchparse")
     path = cache / f"maxplus-{key.hexdigest()[:16]}.so"
@@ -116,9 +121,7 @@ def _compiled(compiler: str) -> Path:
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache) as scratch:
         built = Path(scratch) / path.name
-        subprocess.run(
-            [compiler, *_FLAGS, str(_SOURCE), "-o", str(built)], check=True, capture_output=True, timeout=120
-        )
+        subprocess.run([compiler, *flags, str(_SOURCE), "-o", str(built)], check=True, capture_output=True, timeout=120)
         os.replace(built, path)
     logger.debug("compiled %s", path)
     return path
