@@ -184,7 +184,9 @@ class Bench:
         self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
         self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
         full = self.time(lambda: final_parse(parser.parse_features(feats, rgb, sizes)))
-        self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose")
+        self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose + maps")
+        pose = self.time(lambda: final_pose(parser.parse_features(feats, rgb, sizes)))
+        self.add("parse", "  final pose alone (no final parse maps)", batch, pose, "from features")
         every = self.time(lambda: every_parse(parser.parse_features(feats, rgb, sizes)))
         self.add("parse", "  with every iteration's pose and maps", batch, every, "from features, as eval.py")
         whole = self.time(lambda: final_parse(parser(chunk)))
@@ -289,6 +291,12 @@ def final_parse(results: list[ParseResult]) -> ParseResult:
     final = results[-1]
     _ = final.map_joints, final.parse_maps  # read, so that both are computed
     return final
+
+
+def final_pose(results: list[ParseResult]) -> ParseResult:
+    """The last iteration's most likely pose alone (its parse maps left unread, so not computed)."""
+    _ = results[-1].map_joints
+    return results[-1]
 
 
 def every_parse(results: list[ParseResult]) -> list[ParseResult]:
