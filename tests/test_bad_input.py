@@ -150,6 +150,26 @@ def test_a_saved_pipeline_loads_and_says_its_format(saved_model):
     assert torch.load(saved_model, weights_only=True)["format"] == CHECKPOINT_FORMAT
 
 
+def test_a_saved_pipeline_loads_as_the_parser_it_was(saved_model):
+    import torch
+
+    loaded, shipped = tp.load_parser(saved_model), tp.pretrained("parse")
+    assert loaded.iterations == shipped.iterations and loaded.features.to_dict() == shipped.features.to_dict()
+    assert loaded.edge_model is loaded.region_model.edge_model
+    mine, theirs = loaded.region_model.state_dict(), shipped.region_model.state_dict()
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+
+
+def test_an_edge_checkpoint_is_not_a_parser(tmp_path):
+    from torchparse.learn import save_checkpoint
+
+    edge = tp.pretrained("parse").edge_model
+    path = tmp_path / "edge.pt"
+    save_checkpoint(path, {"model_config": edge.config(), "state_dict": edge.state_dict()})
+    with pytest.raises(ValueError, match="edge model only"):
+        tp.load_parser(path)
+
+
 def test_bad_checkpoints_are_refused_with_the_reason(saved_model, tmp_path):
     import torch
 

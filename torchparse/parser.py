@@ -289,6 +289,11 @@ class IterativeParser(nn.Module):
         """Rebuild from a dict written by :meth:`checkpoint` (or a region checkpoint of ``train.py``)."""
         region = RegionModel.from_config(checkpoint["model_config"])
         region.load_state_dict(checkpoint["state_dict"])
+        return cls._around(region, checkpoint)
+
+    @classmethod
+    def _around(cls, region: RegionModel, checkpoint: dict) -> IterativeParser:
+        """The parser of a region model already built from ``checkpoint``, with its settings."""
         settings = checkpoint.get("parser", {})
         features = EdgeFeatures(**settings.get("features", {}))
         return cls(region.edge_model, region, int(settings.get("iterations", 2)), features)
@@ -323,7 +328,7 @@ def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> I
     model, checkpoint = load_checkpoint(path, map_location)
     if not isinstance(model, RegionModel):
         raise ValueError(f"{path} holds an edge model only, not the iterative pipeline (train it with region epochs)")
-    return IterativeParser.from_checkpoint(checkpoint)
+    return IterativeParser._around(model, checkpoint)  # the model is built once
 
 
 def _images_of(data: Prepared) -> list[np.ndarray]:
