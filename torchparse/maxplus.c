@@ -9,8 +9,9 @@
  *
  * Compiled without -ffast-math: the infinities and NaNs above must keep their IEEE meaning.
  * Outputs are taken BLOCK at a time, their running maxima held in registers across the taps.
- * One thread: the two threads of the machines measured (which share a core's vector units)
- * gave no speed-up.
+ * One thread: split between Python threads it gained nothing (the hand-off costs what the
+ * split saves); OpenMP gained 1.4x on this kernel, 2 % of a parse, not worth a second OpenMP
+ * runtime beside torch's.
  */
 #include <stdint.h>
 
