@@ -95,7 +95,7 @@ def _library() -> ctypes.CDLL | None:
             try:
                 library = ctypes.CDLL(str(_compiled(compiler, flags)))
                 break
-            except (OSError, subprocess.SubprocessError) as failure:
+            except (OSError, RuntimeError, subprocess.SubprocessError) as failure:  # RuntimeError: no home folder
                 error = failure
         if library is None:
             logger.warning("the max-plus kernel could not be built (%s): torch operations are used instead", error)
