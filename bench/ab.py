@@ -52,6 +52,7 @@ def workloads(name: str, parse_root: str) -> dict:
         "sum-product": lambda: crf.forward_unaries(phi),
         "map": lambda: crf.map_unaries(phi),
         "unaries": lambda: crf.unaries(feats),
+        "samples": lambda: crf.sample_unaries(phi, 100),
         "parse-maps": lambda: region.parse_maps(marginals, crf, tuple(feats.shape[-2:])),
     }
 
