@@ -1,4 +1,4 @@
-"""Inference without gradients runs its own code paths (steps in place, reused buffers, transposed
+"""Inference without gradients runs its own code paths (steps in place, transposed
 max-plus taps, a compiled max-plus kernel, messages scaled near the top of the float range): each
 must give what the differentiable path gives, bit for bit except for that scaling."""
 
@@ -67,8 +67,8 @@ def test_max_stage_without_gradients_equals_the_differentiable_one(dim, compiled
 
 
 def test_inference_forward_equals_the_differentiable_forward():
-    """Unaries by FFT with one product buffer per grid shared by parts of equal size, beliefs
-    summed in place, marginals normalised in place."""
+    """Unaries by FFT (parts of equal size sharing a grid), beliefs summed in place, marginals
+    normalised in place."""
     crf = make_crf("star", T=4, stride=2, C=2, num_bins=3, bin_size=2, dtype=torch.float32, unary_method="fft")
     g = torch.Generator().manual_seed(4)
     features = torch.randn(2, 2, 13, 11, generator=g)

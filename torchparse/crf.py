@@ -223,26 +223,16 @@ class TreeCRF(nn.Module):
         # feature spectra of the channels parts read, by reach: shared by the parts that agree on both
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
-        # without gradients each grid's product and inverse transform reuse one buffer (hot in
-        # the cache), each part's map copied out at once
-        buffers: dict | None = None if torch.is_grad_enabled() else {}
-        maps: list[Tensor] = []
-        phi: Tensor | None = None
+        maps = []
         for i, part in enumerate(self.parts):
             if self._use_fft(part, backward):
                 key = (part.reach, self.part_channels[i])
                 if key not in spectra:
                     spectra[key] = self._feature_spectrum(self._own_channels(i, features), part.reach)
-                response = self._fft_unary(i, *spectra[key], features.shape[2:], buffers)
+                maps.append(self._fft_unary(i, *spectra[key], features.shape[2:]))
             else:
-                response = part.unary(self._own_channels(i, features))
-            if buffers is None:
-                maps.append(response)
-                continue
-            if phi is None:
-                phi = response.new_empty(response.shape[0], self.num_parts, *response.shape[1:])
-            phi[:, i] = response
-        phi = torch.stack(maps, 1) if phi is None else phi
+                maps.append(part.unary(self._own_channels(i, features)))
+        phi = torch.stack(maps, 1)
         if unary is None:
             return phi
         return phi.add_(unary) if unary.shape == phi.shape else phi + unary
@@ -295,9 +285,7 @@ class TreeCRF(nn.Module):
 
         return kept_while_unchanged(self._filter_spectra, i, (part.filter,), compute, extra=size)
 
-    def _fft_unary(
-        self, i: int, own: Tensor, size: tuple[int, int], image_size: tuple[int, int], buffers: dict | None = None
-    ) -> Tensor:
+    def _fft_unary(self, i: int, own: Tensor, size: tuple[int, int], image_size: tuple[int, int]) -> Tensor:
         """Strided correlation by real FFTs on the state grid (polyphase): with both the features
         and the anchored filter split into their ``s x s`` phases, the response on the grid is the
         sum over phases of circular correlations ``s^2`` times smaller than at full resolution,
@@ -307,18 +295,10 @@ class TreeCRF(nn.Module):
         kernel = self._filter_spectrum(i, size)  # (T, C, s, s, P, Q//2 + 1)
         own, kernel = own.flatten(1, 3)[:, None], kernel.flatten(1, 3)[None]
         # summed over channels and phases in place (a broadcast product then a sum is 7x slower)
-        if buffers is None:
-            product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
-        else:
-            shape = (own.shape[0], kernel.shape[1], *kernel.shape[-2:])
-            key = (shape, own.dtype, size)
-            if key not in buffers:
-                buffers[key] = (own.new_empty(shape), own.new_empty((*shape[:2], *size), dtype=own.real.dtype))
-            product = torch.mul(own[:, :, 0], kernel[:, :, 0], out=buffers[key][0])
+        product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
         for c in range(1, own.shape[2]):
             product.addcmul_(own[:, :, c], kernel[:, :, c])
-        out = None if buffers is None else buffers[key][1]
-        return torch.fft.irfft2(product, s=size, out=out)[:, :, :height, :width]
+        return torch.fft.irfft2(product, s=size)[:, :, :height, :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
