@@ -19,6 +19,7 @@ from .semiring import (
     Semiring,
     _exp_normal_,
     _finite_shift,
+    _needs_grad,
     exp_normal,
     safe_log,
 )
@@ -472,7 +473,7 @@ class TreeCRF(nn.Module):
 
 def _summed_beliefs(beliefs: list[Tensor], outside: list[Tensor]) -> Tensor:
     """Every part's inside plus outside log-beliefs, ``(B, K, T, H', W')``."""
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
+    if _needs_grad(*beliefs, *outside):
         return torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
     full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
     for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
@@ -489,7 +490,7 @@ def _normalised(full: Tensor) -> tuple[Tensor, Tensor]:
     in place.
     """
     shift = _finite_shift(full, (2, 3, 4))
-    grad = torch.is_grad_enabled() and full.requires_grad
+    grad = _needs_grad(full)
     weights = exp_normal(full - shift) if grad else _exp_normal_(full - shift)
     total = weights.sum((2, 3, 4), keepdim=True)
     norm = safe_log(total) + shift

@@ -202,8 +202,13 @@ def _exp_normal_(z: Tensor) -> Tensor:
     return F.threshold_(z.clamp_min_(math.log(4 * tiny)).exp_(), 4.5 * tiny, 0.0)
 
 
+def _needs_grad(*tensors: Tensor) -> bool:
+    """Whether autograd records an operation on ``tensors`` (else it may run in place)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def _differentiable(x: Tensor, stages: Sequence[Stage]) -> bool:
-    return torch.is_grad_enabled() and (x.requires_grad or any(stage.kernel.requires_grad for stage in stages))
+    return _needs_grad(x, *(stage.kernel for stage in stages))
 
 
 def _finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
@@ -413,7 +418,7 @@ def _headroom(x: Tensor, stages: list[Stage]) -> float:
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
     """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
-    if torch.is_grad_enabled() and total.requires_grad:
+    if _needs_grad(total):
         return safe_log(total) + offset
     return total.log_().add_(offset)
 
