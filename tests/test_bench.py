@@ -40,6 +40,11 @@ def test_the_benchmark_writes_its_table_as_json(tmp_path, capsys):
     assert all(row["median_s"] > 0 for row in timed.values())
     assert figures["matmul_gflops"] > 0
     assert "full iterative parse from RGB" in capsys.readouterr().out
+    # every exact unary method, on every case, gives the FFT's responses
+    methods = [row for row in figures["rows"] if row["section"] == "unary"]
+    assert {row["what"].split(": ")[1] for row in methods} >= {"FFT", "direct (library)", "grouped conv2d"}
+    assert len({row["what"].split(": ")[0] for row in methods}) == 7
+    assert all(row["max_abs_diff"] < 1e-3 for row in methods)
 
 
 def test_keep_freed_memory_applies_on_glibc_and_changes_no_result():

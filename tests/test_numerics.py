@@ -76,6 +76,20 @@ def test_forbidden_states_give_no_nan_values_or_gradients(dtype, device):
         assert not p.grad.isnan().any()
 
 
+def _assert_same_unaries_and_gradients(crfs: dict, feats: torch.Tensor, weights: torch.Tensor) -> None:
+    """Every CRF's unaries of ``feats``, and the gradients of their ``weights``-weighted sum, equal the first's."""
+    results = []
+    for crf in crfs.values():
+        phi = crf.unaries(feats)
+        (phi * weights).sum().backward()
+        results.append((phi.detach(), [p.grad for p in crf.parameters()]))
+    (want_phi, want_grads), *others = results
+    for phi, grads in others:
+        torch.testing.assert_close(phi, want_phi, rtol=1e-9, atol=1e-9)
+        for got, want in zip(grads, want_grads, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+
+
 @pytest.mark.parametrize("stride", [1, 2, 3, 8])
 @pytest.mark.parametrize("channels", [1, 3])
 def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channels):
@@ -95,15 +109,28 @@ def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channel
     assert [crfs["auto"]._use_fft(p) for p in crfs["auto"].parts] == [False, False, False, stride < 8]
     feats = torch.randn(2, channels, 45, 37, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-45 // stride), -(-37 // stride), generator=g, dtype=torch.float64)
-    results = {}
-    for name, crf in crfs.items():
-        phi = crf.unaries(feats)
-        (phi * weights).sum().backward()
-        results[name] = (phi.detach(), [p.grad for p in crf.parameters()])
-    for name in ("fft", "auto"):
-        torch.testing.assert_close(results[name][0], results["direct"][0], rtol=1e-9, atol=1e-9)
-        for got, want in zip(results[name][1], results["direct"][1], strict=True):
-            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+    _assert_same_unaries_and_gradients(crfs, feats, weights)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_parts_sharing_a_canvas_are_correlated_together_with_the_same_numbers(stride, monkeypatch):
+    """Directly correlated parts of one canvas and channels go through one conv2d (0 and 1 here;
+    3 has the canvas but other channels, 2 another canvas): values and gradients as by FFT."""
+    sk = tp.Skeleton(["a", "b", "c", "d"], [-1, 0, 0, 1], [(9, 5), (9, 5), (6, 4), (9, 5)])
+    channels = [[0, 1], [0, 1], [1], [1, 2]]
+    crfs = {m: tp.TreeCRF(sk, 3, 6, stride, part_channels=channels, unary_method=m).double() for m in ("direct", "fft")}
+    g = torch.Generator().manual_seed(stride)
+    with torch.no_grad():
+        for p in crfs["direct"].parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    crfs["fft"].load_state_dict(crfs["direct"].state_dict())
+    merged = []
+    original = tp.TreeCRF._direct_unaries
+    monkeypatch.setattr(tp.TreeCRF, "_direct_unaries", lambda self, m, f: merged.append(m) or original(self, m, f))
+    feats = torch.randn(2, 3, 21, 17, generator=g, dtype=torch.float64)
+    weights = torch.randn(2, 4, 6, -(-21 // stride), -(-17 // stride), generator=g, dtype=torch.float64)
+    _assert_same_unaries_and_gradients(crfs, feats, weights)
+    assert sorted(merged) == [[0, 1], [2], [3]]
 
 
 def test_float32_and_float64_agree_on_ordinary_inputs():

@@ -110,13 +110,25 @@ def _resized(image: np.ndarray, side: int) -> np.ndarray:
     return cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA)
 
 
-def random_tree_crf(num_parts: int, num_orientations: int, device: torch.device, seed: int = 0) -> TreeCRF:
-    """A random tree of human-sized parts (each part's parent drawn among the earlier ones)."""
+def random_tree_crf(
+    num_parts: int,
+    num_orientations: int,
+    device: torch.device,
+    seed: int = 0,
+    channels: int = 1,
+    lengths: tuple[int, int] = (16, 30),
+    widths: tuple[int, int] = (6, 14),
+    own: bool = False,
+) -> TreeCRF:
+    """A random tree of parts (each part's parent drawn among the earlier ones) over ``channels``
+    feature channels (with ``own``, part ``i`` reads channel ``i`` alone), their lengths and widths
+    drawn from the half-open ranges given (by default human-sized)."""
     rng = np.random.default_rng(seed)
     parents = [-1] + [int(rng.integers(0, i)) for i in range(1, num_parts)]
-    sizes = [(int(rng.integers(16, 30)), int(rng.integers(6, 14))) for _ in range(num_parts)]
+    sizes = [(int(rng.integers(*lengths)), int(rng.integers(*widths))) for _ in range(num_parts)]
     skeleton = Skeleton([f"p{i}" for i in range(num_parts)], parents, sizes)
-    crf = TreeCRF(skeleton, 1, num_orientations, stride=2, num_bins=7, bin_size=2)
+    part_channels = [[i] for i in range(num_parts)] if own else None
+    crf = TreeCRF(skeleton, channels, num_orientations, stride=2, num_bins=7, bin_size=2, part_channels=part_channels)
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for part in crf.parts:
@@ -126,6 +138,50 @@ def random_tree_crf(num_parts: int, num_orientations: int, device: torch.device,
                 if hasattr(part, name):
                     getattr(part, name).copy_(torch.randn(getattr(part, name).shape, generator=gen))
     return crf.to(device)
+
+
+def _unaries_by(crf: TreeCRF, method: str, features: torch.Tensor) -> torch.Tensor:
+    """``crf.unaries(features)`` with ``unary_method`` set to ``method`` for the call."""
+    kept = crf.unary_method
+    crf.unary_method = method
+    try:
+        return crf.unaries(features)
+    finally:
+        crf.unary_method = kept
+
+
+def per_part_unaries(
+    crf: TreeCRF, features: torch.Tensor, banks: list[torch.Tensor], memory_format: torch.memory_format | None = None
+) -> torch.Tensor:
+    """The unaries ``(B, K, T, H', W')`` by one conv2d per part with its rotated bank (optionally
+    on tensors in ``memory_format``)."""
+    maps = []
+    for i, (part, bank) in enumerate(zip(crf.parts, banks, strict=True)):
+        own = features[:, list(crf.part_channels[i])]
+        if memory_format is not None:
+            own, bank = own.contiguous(memory_format=memory_format), bank.contiguous(memory_format=memory_format)
+        maps.append(part.unary(own, bank))
+    return torch.stack(maps, 1)
+
+
+def grouped_unaries(crf: TreeCRF, features: torch.Tensor, banks: list[torch.Tensor]) -> torch.Tensor:
+    """The unaries by one grouped conv2d per canvas and anchor, each part sharing them a group
+    reading its own channels (what the library does not do: it gained nothing here)."""
+    together: dict[tuple, list[int]] = {}
+    for i, part in enumerate(crf.parts):
+        key = (part.rotator.canvas_size, part.rotator.anchor, len(crf.part_channels[i]))
+        together.setdefault(key, []).append(i)
+    maps: list[torch.Tensor] = [features] * crf.num_parts
+    for members in together.values():
+        own = torch.cat([features[:, list(crf.part_channels[i])] for i in members], 1)
+        bank = torch.cat([banks[i] for i in members])
+        part = crf.parts[members[0]]
+        (hc, wc), (ay, ax) = part.rotator.canvas_size, part.rotator.anchor
+        padded = torch.nn.functional.pad(own, (ax, wc - 1 - ax, ay, hc - 1 - ay))
+        out = torch.nn.functional.conv2d(padded, bank, stride=crf.stride, groups=len(members))
+        for i, response in zip(members, out.split(crf.num_orientations, 1), strict=True):
+            maps[i] = response
+    return torch.stack(maps, 1)
 
 
 # -- the measurements ------------------------------------------------------------------------------
@@ -217,6 +273,45 @@ class Bench:
             stats = {"median_s": e.cpu_time_total / 1e6, "runs": 1}
             share = f"{100 * e.cpu_time_total / total:.0f} % of the parse, {e.count} calls (under the profiler)"
             self.add("profile", e.key, len(images), stats, share)
+
+    def unary_methods(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
+        """The filter responses of one image by every exact method: the polyphase FFT, the
+        library's direct path (one conv2d per canvas for the parts sharing it and their
+        channels), a conv2d per part, the same on channels-last tensors, and a grouped conv2d per
+        canvas; on the shipped human and on random trees of human-sized and of small parts
+        (canvases below the FFT crossover) over 1 or 6 channels, or one channel of their own. Each
+        note gives the largest difference from the FFT's responses."""
+        feats, _, _ = parser.prepare(images[:1])
+        cases = [("human", parser.edge_model.crf, feats.to(self.device))]
+        # built outside inference_mode: parameters made under it keep no version counter, and the
+        # FFT's filter spectra would be recomputed on every call
+        for label, lengths, widths in (("16-30 px", (16, 30), (6, 14)), ("6-12 px", (6, 12), (3, 6))):
+            for channels, own in ((1, False), (6, False), (10, True)):
+                crf = random_tree_crf(
+                    10, self.args.orientations, self.device, channels=channels, lengths=lengths, widths=widths, own=own
+                )
+                x = torch.rand(1, channels, 200, 170, device=self.device)
+                cases.append((f"{label}, {'own channel' if own else f'C = {channels}'}", crf, x))
+        with torch.inference_mode():
+            for name, crf, x in cases:
+                self._unary_methods(name, crf, x)
+
+    def _unary_methods(self, name: str, crf: TreeCRF, x: torch.Tensor) -> None:
+        banks = [part.filter_bank() for part in crf.parts]
+        reference = _unaries_by(crf, "fft", x)
+        methods = {
+            "FFT": lambda: _unaries_by(crf, "fft", x),
+            "direct (library)": lambda: _unaries_by(crf, "direct", x),
+            "conv2d per part": lambda: per_part_unaries(crf, x, banks),
+            "  channels-last": lambda: per_part_unaries(crf, x, banks, torch.channels_last),
+        }
+        if len(set(crf.part_channels)) > 1:  # parts reading different channels: as the groups of one conv2d
+            methods["grouped conv2d"] = lambda: grouped_unaries(crf, x, banks)
+        picked = sorted({"FFT" if crf._use_fft(part) else "direct" for part in crf.parts})
+        for what, method in methods.items():
+            difference = float((method() - reference).abs().amax())
+            note = f"max |diff| {difference:.1e}" + (f"; 'auto' picks {' and '.join(picked)}" if what == "FFT" else "")
+            self.add("unary", f"{name}: {what}", 1, self.time(method), note, max_abs_diff=difference)
 
     def training(self, parser: IterativeParser, data: Prepared) -> None:
         """One training step (forward + backward, batch 8) and, unless ``--no-epoch``, one epoch."""
@@ -390,6 +485,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-parse", dest="parse", action="store_false", help="skip the per-image parse rows")
     p.add_argument("--no-train", dest="train", action="store_false", help="skip the training rows")
     p.add_argument("--no-scaling", dest="scaling", action="store_false", help="skip the scaling rows")
+    p.add_argument("--no-methods", dest="methods", action="store_false", help="skip the unary methods' rows")
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
     p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
@@ -429,6 +525,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = human_parser(args.orientations, bench.device)
     if args.parse:
         bench.per_image(parser, images)
+        save()
+    if args.methods:
+        bench.unary_methods(parser, images)
         save()
     if args.profile:
         bench.profile(parser, images[:1])

@@ -224,15 +224,20 @@ class TreeCRF(nn.Module):
         # feature spectra of the channels parts read, by reach: shared by the parts that agree on both
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}
         backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
-        maps = []
+        maps: list[Tensor] = [features] * self.num_parts
+        direct: dict[tuple, list[int]] = {}  # parts correlated directly, by canvas, anchor and channels
         for i, part in enumerate(self.parts):
             if self._use_fft(part, backward):
                 key = (part.reach, self.part_channels[i])
                 if key not in spectra:
                     spectra[key] = self._feature_spectrum(self._own_channels(i, features), part.reach)
-                maps.append(self._fft_unary(i, *spectra[key], features.shape[2:]))
+                maps[i] = self._fft_unary(i, *spectra[key], features.shape[2:])
             else:
-                maps.append(part.unary(self._own_channels(i, features)))
+                canvas = (part.rotator.canvas_size, part.rotator.anchor, self.part_channels[i])
+                direct.setdefault(canvas, []).append(i)
+        for members in direct.values():
+            for i, response in zip(members, self._direct_unaries(members, features), strict=True):
+                maps[i] = response
         phi = torch.stack(maps, 1)
         if unary is None:
             return phi
@@ -245,6 +250,17 @@ class TreeCRF(nn.Module):
             return True
         hc, wc = part.rotator.canvas_size
         return hc * wc >= _FFT_MIN_CANVAS * self.stride
+
+    def _direct_unaries(self, members: list[int], features: Tensor) -> list[Tensor]:
+        """Responses of parts sharing a canvas, an anchor and their channels by one conv2d with
+        their rotated banks stacked (ten small parts: 1.1-1.2x over a conv2d per part; parts
+        reading different channels as one grouped conv2d gained nothing, so they are not
+        merged; the benchmark's unary rows)."""
+        first = members[0]
+        if len(members) == 1:
+            return [self.parts[first].unary(self._own_channels(first, features))]
+        banks = torch.cat([self.parts[i].filter_bank() for i in members])
+        return list(self.parts[first].unary(self._own_channels(first, features), banks).split(self.num_orientations, 1))
 
     def _own_channels(self, i: int, x: Tensor) -> Tensor:
         if self.part_channels[i] == tuple(range(self.in_channels)):
