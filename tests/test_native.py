@@ -140,3 +140,21 @@ def test_a_compiler_refusing_march_native_gets_the_portable_flags(monkeypatch, t
             assert torch.equal(compiled, MaxSemiring.message(x, [stage]))
     finally:
         native._library.cache_clear()
+
+
+@needs_kernel
+def test_under_no_grad_inputs_that_require_grad_take_the_kernel(monkeypatch):
+    """What decides the differentiable loop is whether autograd records, not ``requires_grad``
+    alone: a MAP of unaries that require a gradient (under no_grad) still runs the kernel."""
+    calls = []
+    window_max = native.window_max
+    monkeypatch.setattr(native, "window_max", lambda *a: calls.append(1) or window_max(*a))
+    x = torch.randn(1, 4, 9, 7, requires_grad=True)
+    stages = [Stage(1, torch.randn(4)), Stage(2, torch.randn(3, requires_grad=True), [0, -1, -2, -1])]
+    with torch.no_grad():
+        fast = MaxSemiring.message(x, stages)
+    assert len(calls) == 2 and not fast.requires_grad
+    with torch.enable_grad():
+        recorded = MaxSemiring.message(x, stages)
+    assert len(calls) == 2 and recorded.requires_grad
+    assert torch.equal(fast, recorded.detach())

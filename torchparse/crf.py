@@ -223,7 +223,7 @@ class TreeCRF(nn.Module):
         self._check_unary(unary, features, check_values)
         # feature spectra of the channels parts read, by reach: shared by the parts that agree on both
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}
-        backward = torch.is_grad_enabled() and (features.requires_grad or self.parts[0].filter.requires_grad)
+        backward = _needs_grad(features, *(part.filter for part in self.parts))
         maps: list[Tensor] = [features] * self.num_parts
         direct: dict[tuple, list[int]] = {}  # parts correlated directly, by canvas, anchor and channels
         for i, part in enumerate(self.parts):

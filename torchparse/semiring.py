@@ -600,7 +600,7 @@ class MaxSemiring(Semiring):
 def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     dim, kernel = stage.dim, stage.kernel
     n, length = x.shape[dim], len(stage)
-    if x.requires_grad or kernel.requires_grad:
+    if _needs_grad(x, kernel):
         ext = _aligned(x, stage, n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
@@ -621,7 +621,7 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
     num_t, w = x.shape[1], stage.kernel
     # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
     ext = torch.cat([x, x[:, : num_t - 1]], 1)
-    if x.requires_grad or w.requires_grad:
+    if _needs_grad(x, w):
         windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
         return (windows + w).amax(-1)
     if _compiled_fits(x, stage):
