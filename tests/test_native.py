@@ -1,4 +1,5 @@
-"""The compiled max-plus kernel (torchparse.native) against the torch loop it replaces."""
+"""The compiled kernels (torchparse.native): building them, and the max-plus kernel against the torch
+loop it replaces (the parse maps' orientation sum is tested with the parse maps, in test_region)."""
 
 from __future__ import annotations
 
@@ -14,10 +15,15 @@ from torchparse.semiring import MaxSemiring, Stage
 HAS_COMPILER = shutil.which("cc") is not None or shutil.which("gcc") is not None
 
 
-def test_the_kernel_is_built_wherever_there_is_a_c_compiler():
+def test_the_kernel_is_built_wherever_there_is_a_c_compiler(monkeypatch):
     if not HAS_COMPILER:
         pytest.skip("no C compiler on this machine: the torch loop serves (tested below)")
-    assert native.available()
+    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)  # whatever the environment running the tests says
+    native._library.cache_clear()
+    try:
+        assert native.available()
+    finally:
+        native._library.cache_clear()
 
 
 needs_kernel = pytest.mark.skipif(not native.available(), reason="the compiled max-plus kernel is not available")
@@ -69,6 +75,24 @@ def test_window_max_names_what_is_wrong():
         native.window_max(ext, torch.zeros(2), 2, [0, 1, 2])
 
 
+@needs_kernel
+def test_paint_sum_names_what_is_wrong():
+    block = native.PAINT_BLOCK
+    spectrum = torch.zeros(1, 2, 4, 70, dtype=torch.complex64)
+    masks, ramps, flip = torch.zeros(2, 2, 2, 4, 2, block), torch.zeros(2, 2, 4, 2, block), torch.arange(4).repeat(2, 1)
+    assert native.paint_sum(spectrum, masks, ramps, flip).shape == (1, 2, 4, 70)
+    with pytest.raises(ValueError, match="4-d complex"):
+        native.paint_sum(spectrum.real, masks, ramps, flip)
+    with pytest.raises(ValueError, match=r"masks must be contiguous torch.float32 \(2, 2, 2, 4, 2, 64\)"):
+        native.paint_sum(spectrum, masks.double(), ramps, flip)
+    with pytest.raises(ValueError, match="ramps must be"):
+        native.paint_sum(spectrum, masks, ramps[:, :1], flip)
+    with pytest.raises(ValueError, match="an even T"):
+        native.paint_sum(spectrum[:, :, :3], masks, ramps, flip)
+    with pytest.raises(ValueError, match="a permutation of the 4 phases"):
+        native.paint_sum(spectrum, masks, ramps, flip + 4)
+
+
 def test_without_the_kernel_the_torch_loop_gives_the_pose(monkeypatch):
     """TORCHPARSE_NATIVE=0 (or no compiler): message passing runs as before."""
     monkeypatch.setenv("TORCHPARSE_NATIVE", "0")
@@ -92,6 +116,7 @@ def test_without_the_kernel_the_torch_loop_gives_the_pose(monkeypatch):
 
 
 def test_a_failed_build_falls_back_with_a_warning(monkeypatch, tmp_path, caplog):
+    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
     monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
     native._library.cache_clear()
@@ -109,18 +134,19 @@ def test_the_library_is_built_once_per_cache(monkeypatch, tmp_path):
     native._library.cache_clear()
     try:
         assert native.available()
-        built = list(tmp_path.glob("maxplus-*.so"))
+        built = list(tmp_path.glob("native-*.so"))
         assert len(built) == 1
         stamp = built[0].stat().st_mtime_ns
         native._library.cache_clear()
         assert native.available()
-        assert [p.stat().st_mtime_ns for p in tmp_path.glob("maxplus-*.so")] == [stamp]
+        assert [p.stat().st_mtime_ns for p in tmp_path.glob("native-*.so")] == [stamp]
         assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no scratch folder left
     finally:
         native._library.cache_clear()
 
 
 def test_a_compiler_refusing_march_native_gets_the_portable_flags(monkeypatch, tmp_path):
+    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
     compiler = shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         pytest.skip("no C compiler on this machine")

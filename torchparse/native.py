@@ -1,15 +1,19 @@
-"""The max-plus taps of the most likely pose as a small C kernel on the CPU.
+"""Two small C kernels for inference on the CPU: the max-plus taps of the most likely pose, and
+the orientation sum of the parse maps.
 
 A max-plus correlation of a ``(B, T, H, W)`` map with an ``L``-tap kernel is, in torch
 operations, ``L`` whole-map additions and maxima: memory-bound, and most of the time of the MAP
 pass. The kernel in ``maxplus.c`` does the same arithmetic in one sweep (the running maximum stays
-in the cache), and gives the same numbers bit for bit.
+in the cache), and gives the same numbers bit for bit. The parse maps' sum over orientations of
+marginal spectra times rectangle spectra is bound by reading the rectangles' spectra; the kernel
+in ``paintsum.c`` reads half of them, each once for two products (the rectangles at ``t`` and
+``t + T/2`` are point reflections of each other), in the same arithmetic up to rounding.
 
-It is compiled on first use with the system's C compiler (``$CC``, else ``cc``/``gcc``), into
-``$TORCHPARSE_CACHE`` (default ``~/.cache/torchparse``), keyed by the source, the compiler and the
-processor; without a compiler, or with ``TORCHPARSE_NATIVE=0``, :func:`available` is ``False`` and
-message passing runs the torch loop instead (on every other device it always does). Nothing here
-is needed for gradients: it serves inference only.
+They are compiled on first use with the system's C compiler (``$CC``, else ``cc``/``gcc``), into
+``$TORCHPARSE_CACHE`` (default ``~/.cache/torchparse``), keyed by the sources, the compiler and
+the processor; without a compiler, or with ``TORCHPARSE_NATIVE=0``, :func:`available` is
+``False`` and the torch operations run instead (on every other device they always do). Nothing
+here is needed for gradients: it serves inference only.
 """
 
 from __future__ import annotations
@@ -30,19 +34,22 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "window_max"]
+__all__ = ["available", "paint_sum", "window_max"]
 
 logger = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("maxplus.c")
+_SOURCES = tuple(Path(__file__).with_name(name) for name in ("maxplus.c", "paintsum.c"))
 _PORTABLE = ["-O3", "-shared", "-fPIC", "-fno-fast-math"]
 _FLAG_SETS = ([*_PORTABLE, "-march=native"], _PORTABLE)  # the second for compilers refusing -march=native
 _DTYPES = {torch.float32: "window_max_f32", torch.float64: "window_max_f64"}
+_PAINT = {torch.complex64: "paint_sum_f32", torch.complex128: "paint_sum_f64"}
+# the kernels' blocks of frequencies (paintsum.c's BLOCK) and their largest number of phases
+PAINT_BLOCK, PAINT_MAX_PHASES = 64, 16
 _lock = threading.Lock()
 
 
 def available() -> bool:
-    """Whether the compiled kernel can be used (compiling it on the first call)."""
+    """Whether the compiled kernels can be used (compiling them on the first call)."""
     return _library() is not None
 
 
@@ -80,14 +87,59 @@ def window_max(ext: Tensor, taps: Tensor, n: int, offsets: Sequence[int]) -> Ten
     return out
 
 
+def paint_sum(spectrum: Tensor, masks: Tensor, ramps: Tensor, flip: Tensor) -> Tensor:
+    """The parse maps' orientation sum from half the rectangles' spectra (see ``paintsum.c``):
+    ``out[b, k, p] = sum_{t < T/2} spectrum[b, k, t] * M[k, t, p]
+    + ramps[k, p] * sum_{t < T/2} spectrum[b, k, t + T/2] * conj(M[k, t, q])`` over ``q`` with
+    ``flip[k, q] = p``.
+
+    Args:
+        spectrum: contiguous CPU ``(B, K, T, F)`` complex64/complex128 (``T`` even).
+        masks: the spectra ``M``, planar and blocked: ``(K, blocks, T/2, S, 2, PAINT_BLOCK)`` real
+            of the matching precision, ``blocks * PAINT_BLOCK >= F`` (zero-padded).
+        ramps: ``(K, blocks, S, 2, PAINT_BLOCK)`` likewise.
+        flip: long ``(K, S)``, a permutation of the ``S <= PAINT_MAX_PHASES`` phases per part.
+
+    Returns:
+        ``(B, K, S, F)`` of the spectrum's dtype.
+    """
+    library = _library()
+    if library is None:
+        raise RuntimeError("the compiled kernels are not available (see torchparse.native)")
+    if spectrum.dim() != 4 or spectrum.dtype not in _PAINT or spectrum.device.type != "cpu":
+        raise ValueError(f"spectrum must be a 4-d complex CPU tensor, got {spectrum.dtype} {tuple(spectrum.shape)}")
+    batch, parts, num_t, freqs = spectrum.shape
+    real = spectrum.real.dtype
+    blocks, phases = -(-freqs // PAINT_BLOCK), flip.shape[-1]
+    if num_t % 2 or phases > PAINT_MAX_PHASES or tuple(flip.shape) != (parts, phases) or flip.dtype != torch.int64:
+        raise ValueError(
+            f"need an even T, at most {PAINT_MAX_PHASES} phases and a long flip (K, S); got {num_t}, "
+            f"{phases}, {flip.dtype} {tuple(flip.shape)}"
+        )
+    expected = {
+        "masks": (masks, (parts, blocks, num_t // 2, phases, 2, PAINT_BLOCK)),
+        "ramps": (ramps, (parts, blocks, phases, 2, PAINT_BLOCK)),
+    }
+    for name, (tensor, shape) in expected.items():
+        if tuple(tensor.shape) != shape or tensor.dtype != real or not tensor.is_contiguous():
+            raise ValueError(f"{name} must be contiguous {real} {shape}, got {tensor.dtype} {tuple(tensor.shape)}")
+    if not torch.equal(flip.sort(-1).values, torch.arange(phases).expand(parts, phases)):  # the kernel indexes by it
+        raise ValueError(f"flip must hold a permutation of the {phases} phases per part, got {flip.tolist()}")
+    spectrum, flip = spectrum.contiguous(), flip.contiguous()
+    out = spectrum.new_empty(batch, parts, phases, freqs)
+    pointers = spectrum.data_ptr(), masks.data_ptr(), ramps.data_ptr(), flip.data_ptr(), out.data_ptr()
+    getattr(library, _PAINT[spectrum.dtype])(*pointers, batch, parts, num_t // 2, phases, freqs)
+    return out
+
+
 @functools.cache
 def _library() -> ctypes.CDLL | None:
     if os.environ.get("TORCHPARSE_NATIVE", "1") == "0":
-        logger.debug("TORCHPARSE_NATIVE=0: the max-plus taps run as torch operations")
+        logger.debug("TORCHPARSE_NATIVE=0: the MAP's max-plus taps and the parse maps run as torch operations")
         return None
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
-        logger.info("no C compiler found: the max-plus taps run as torch operations (slower MAP on the CPU)")
+        logger.info("no C compiler found: the MAP and the parse maps run as torch operations (slower on the CPU)")
         return None
     with _lock:
         library, error = None, None
@@ -98,30 +150,35 @@ def _library() -> ctypes.CDLL | None:
             except (OSError, RuntimeError, subprocess.SubprocessError) as failure:  # RuntimeError: no home folder
                 error = failure
         if library is None:
-            logger.warning("the max-plus kernel could not be built (%s): torch operations are used instead", error)
+            logger.warning("the C kernels could not be built (%s): torch operations are used instead", error)
             return None
     arguments = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_void_p, ctypes.c_int64]
     for name in _DTYPES.values():
         function = getattr(library, name)
         function.argtypes, function.restype = arguments, None
+    for name in _PAINT.values():
+        function = getattr(library, name)
+        function.argtypes, function.restype = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 5, ctypes.c_int
     return library
 
 
 def _compiled(compiler: str, flags: list[str]) -> Path:
-    """The shared library for this source, compiler, flags and processor, built once (atomically,
-    so that concurrent processes never load a half-written file)."""
+    """The shared library for these sources, compiler, flags and processor, built once
+    (atomically, so that concurrent processes never load a half-written file)."""
     key = hashlib.sha256()
-    key.update(_SOURCE.read_bytes())
+    for source in _SOURCES:
+        key.update(source.read_bytes())
     key.update(" ".join([compiler, *flags, platform.machine(), platform.system()]).encode())
     key.update(_processor_flags().encode())
     cache = Path(os.environ.get("TORCHPARSE_CACHE") or Path.home() / ".cache" / "torchparse")
-    path = cache / f"maxplus-{key.hexdigest()[:16]}.so"
+    path = cache / f"native-{key.hexdigest()[:16]}.so"
     if path.exists():
         return path
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache) as scratch:
         built = Path(scratch) / path.name
-        subprocess.run([compiler, *flags, str(_SOURCE), "-o", str(built)], check=True, capture_output=True, timeout=120)
+        command = [compiler, *flags, *map(str, _SOURCES), "-o", str(built)]
+        subprocess.run(command, check=True, capture_output=True, timeout=120)
         os.replace(built, path)
     logger.debug("compiled %s", path)
     return path

@@ -16,6 +16,7 @@ Convention:
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -23,8 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import native
 from .crf import TreeCRF, fast_length
 from .rotation import FilterRotator
+from .semiring import _needs_grad
 from .skeleton import Skeleton
 
 __all__ = [
@@ -106,15 +109,86 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) 
     larger image.
     """
     batch, parts, num_t = marginals.shape[:3]
-    masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
     spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
-    # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
-    # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
-    phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
-    for t in range(1, num_t):
-        phases.addcmul_(spectrum[:, :, t, None], masks[t])
+    half = _compiled_half(marginals, sizes, step, size)
+    if half is not None:  # the compiled sum, reading half the masks' spectra
+        phases = native.paint_sum(spectrum.flatten(3), *half).view(batch, parts, step * step, *spectrum.shape[-2:])
+    else:
+        masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
+        # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
+        # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
+        phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
+        for t in range(1, num_t):
+            phases.addcmul_(spectrum[:, :, t, None], masks[t])
     painted = torch.fft.irfft2(phases, s=size).view(batch, parts, step, step, *size)
     return painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
+
+
+def _compiled_half(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) -> tuple | None:
+    """The half spectra that :func:`torchparse.native.paint_sum` reads, where it serves: on the
+    CPU without gradients, an even number of orientations, at most 16 phases, the kernels built
+    and the rectangles at ``t + T/2`` the point reflections of those at ``t`` (else ``None``)."""
+    num_t, dtype = marginals.shape[2], marginals.dtype
+    if _needs_grad(marginals) or marginals.device.type != "cpu" or dtype not in (torch.float32, torch.float64):
+        return None
+    if num_t % 2 or step * step > native.PAINT_MAX_PHASES or not native.available():
+        return None
+    return _half_mask_spectra(sizes, num_t, step, size, dtype)
+
+
+_REFLECTION_ROUNDING = 8  # in units of eps: how far the rectangles at t + T/2 may be from those at t turned by pi
+
+
+@functools.lru_cache(maxsize=8)  # 34 MB for the 3 grids of the human at PARSE size
+def _half_mask_spectra(parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype) -> tuple | None:
+    """Spectra of the polyphase rectangles at the first ``T/2`` orientations, with the phase
+    ramps and mirrored phases that give the others (:func:`torchparse.native.paint_sum`), or
+    ``None`` where some rectangle at ``t + T/2`` is not that at ``t`` turned by pi (up to the
+    rotation's rounding).
+
+    Turned by pi about the anchor (the centre of a canvas of odd sides ``2c + 1``), phase ``a``
+    of a line of the rectangle is phase ``r = (2c - a) mod s`` reversed and shifted by
+    ``q = (2c - a - r) / s`` cells; its spectrum is ``exp(-2 pi i k q / P)`` times the conjugate
+    of phase ``r``'s."""
+    half = num_t // 2
+    grid = [torch.arange(n, dtype=torch.float64) for n in (size[0], size[1] // 2 + 1)]
+    masks, ramps, flips = [], [], []
+    with torch.inference_mode(False), torch.no_grad():
+        for part_size in parts:
+            mask = rectangle_masks(part_size, num_t, dtype)
+            # equal up to the rounding of the rotation (exact in float32, within 1e-16 in float64),
+            # which is below that of the transforms themselves
+            mismatch = float((mask[half:] - mask[:half].flip(-2, -1)).abs().amax())
+            if mismatch > _REFLECTION_ROUNDING * torch.finfo(dtype).eps or any(n % 2 == 0 for n in mask.shape[-2:]):
+                return None
+            phases = [mask[:half, a::step, b::step] for a in range(step) for b in range(step)]
+            spectra = torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1)  # (T/2, s*s, P, Q')
+            masks.append(torch.view_as_real(spectra).permute(0, 1, 4, 2, 3).flatten(3))  # (T/2, s*s, 2, F)
+            reversed_phases = [_reversed_phase(n - 1, step) for n in mask.shape[-2:]]  # per phase: (r, q)
+            flip, ramp = [0] * step * step, [None] * step * step
+            for a, (ra, qa) in enumerate(reversed_phases[0]):
+                for b, (rb, qb) in enumerate(reversed_phases[1]):
+                    flip[ra * step + rb] = a * step + b  # mask phase (ra, rb) feeds output phase (a, b)
+                    angle = -2 * math.pi * (grid[0][:, None] * qa / size[0] + grid[1][None] * qb / size[1])
+                    ramp[a * step + b] = torch.stack([angle.cos(), angle.sin()]).flatten(1).to(dtype)
+            flips.append(flip)
+            ramps.append(torch.stack(ramp))  # (s*s, 2, F)
+        return _blocked(torch.stack(masks)), _blocked(torch.stack(ramps)), torch.tensor(flips, dtype=torch.int64)
+
+
+def _reversed_phase(center2: int, step: int) -> list[tuple[int, int]]:
+    """For each phase ``a`` of a line reflected about ``center2 / 2``: the phase ``r`` it reads
+    reversed and its shift ``q`` (``2c - (s u + a) = s (q - u) + r``)."""
+    return [((center2 - a) % step, (center2 - a - (center2 - a) % step) // step) for a in range(step)]
+
+
+def _blocked(planar: Tensor) -> Tensor:
+    """``(K, ..., 2, F)`` -> ``(K, blocks, ..., 2, PAINT_BLOCK)``, zero-padded to whole blocks."""
+    block = native.PAINT_BLOCK
+    freqs = planar.shape[-1]
+    padded = F.pad(planar, (0, -(-freqs // block) * block - freqs)).unflatten(-1, (-1, block))
+    order = [0, planar.dim() - 1, *range(1, planar.dim() - 1), planar.dim()]
+    return padded.permute(order).contiguous()
 
 
 @functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
