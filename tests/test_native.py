@@ -184,3 +184,22 @@ def test_under_no_grad_inputs_that_require_grad_take_the_kernel(monkeypatch):
         recorded = MaxSemiring.message(x, stages)
     assert len(calls) == 2 and recorded.requires_grad
     assert torch.equal(fast, recorded.detach())
+
+
+@pytest.mark.parametrize("step", [1, 2, 3])
+@pytest.mark.parametrize("centre2", [(6, 4), (0, 0), (5, 2)])
+def test_reflected_phases_give_the_spectra_of_the_turned_signal(step, centre2):
+    """Phase p of a signal turned by pi about centre2 / 2 is ramps[p] times the conjugate of
+    phase source[p]'s spectrum (on a circular grid, as the parse maps' rectangles use it)."""
+    size = (5, 6)
+    g = torch.Generator().manual_seed(step)
+    signal = torch.randn(step * size[0], step * size[1], generator=g, dtype=torch.float64)
+    rows, cols = torch.arange(signal.shape[0]), torch.arange(signal.shape[1])
+    turned = signal[(centre2[0] - rows) % signal.shape[0]][:, (centre2[1] - cols) % signal.shape[1]]
+
+    def spectra(x):
+        return torch.stack([torch.fft.rfft2(x[a::step, b::step]) for a in range(step) for b in range(step)])
+
+    source, ramps = native.reflected_phases(step, size, centre2)
+    assert sorted(source) == list(range(step * step))
+    torch.testing.assert_close(spectra(turned), ramps * spectra(signal)[source].conj())

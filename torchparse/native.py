@@ -22,6 +22,7 @@ import ctypes
 import functools
 import hashlib
 import logging
+import math
 import os
 import platform
 import shutil
@@ -32,9 +33,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["available", "paint_sum", "window_max"]
+__all__ = ["available", "blocked", "paint_sum", "reflected_phases", "window_max"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +47,10 @@ _DTYPES = {torch.float32: "window_max_f32", torch.float64: "window_max_f64"}
 _PAINT = {torch.complex64: "paint_sum_f32", torch.complex128: "paint_sum_f64"}
 # the kernels' blocks of frequencies (paintsum.c's BLOCK) and their largest number of phases
 PAINT_BLOCK, PAINT_MAX_PHASES = 64, 16
+# how far (in units of eps) a rectangle at t + T/2 may be from that at t turned by pi for the
+# half-spectra sum: the rotation's rounding (0 in float32 here, 1e-16 in float64), below that of
+# the transforms themselves
+REFLECTION_ROUNDING = 8
 _lock = threading.Lock()
 
 
@@ -130,6 +136,42 @@ def paint_sum(spectrum: Tensor, masks: Tensor, ramps: Tensor, flip: Tensor) -> T
     pointers = spectrum.data_ptr(), masks.data_ptr(), ramps.data_ptr(), flip.data_ptr(), out.data_ptr()
     getattr(library, _PAINT[spectrum.dtype])(*pointers, batch, parts, num_t // 2, phases, freqs)
     return out
+
+
+def reflected_phases(step: int, size: tuple[int, int], centre2: tuple[int, int]) -> tuple[list[int], Tensor]:
+    """How the polyphase spectra of a 2-d signal turned by pi about ``centre2 / 2`` (twice the
+    centre, per axis) follow from the signal's own: phase ``p = a * step + b`` of the turned
+    signal is ``ramps[p]`` times the conjugate of phase ``source[p]``'s spectrum, on the circular
+    grid ``size = (P, Q)`` (rfft2 layout, ``(P, Q//2 + 1)``).
+
+    Along an axis the turned phase ``a`` is phase ``r = (c2 - a) mod s`` reversed and shifted by
+    ``q = (c2 - a - r) / s`` cells, whose spectrum is ``exp(-2 pi i k q / P)`` times the conjugate.
+
+    Returns:
+        ``source`` (``step * step`` phase indices) and ``ramps`` complex128 ``(s*s, P, Q//2 + 1)``.
+    """
+    rows, cols = (
+        torch.arange(size[0], dtype=torch.float64)[:, None],
+        torch.arange(size[1] // 2 + 1, dtype=torch.float64),
+    )
+    per_axis = [[((c2 - a) % step, (c2 - a - (c2 - a) % step) // step) for a in range(step)] for c2 in centre2]
+    source, ramps = [], []
+    for ra, qa in per_axis[0]:
+        for rb, qb in per_axis[1]:
+            source.append(ra * step + rb)
+            angle = -2 * math.pi * (rows * qa / size[0] + cols * qb / size[1])
+            ramps.append(torch.polar(torch.ones_like(angle), angle))
+    return source, torch.stack(ramps)
+
+
+def blocked(x: Tensor, lead: int) -> Tensor:
+    """The kernels' layout: complex ``x`` ``(..., F)`` (or real planar ``(..., 2, F)``) as
+    ``(d_0 .. d_{lead-1}, blocks, ..., 2, PAINT_BLOCK)``, the frequencies zero-padded to whole
+    blocks and the block axis moved after the first ``lead`` dims."""
+    planar = torch.view_as_real(x.resolve_conj()).movedim(-1, -2) if x.is_complex() else x
+    freqs = planar.shape[-1]
+    padded = F.pad(planar, (0, -(-freqs // PAINT_BLOCK) * PAINT_BLOCK - freqs)).unflatten(-1, (-1, PAINT_BLOCK))
+    return padded.movedim(-2, lead).contiguous()
 
 
 @functools.cache

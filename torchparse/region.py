@@ -16,7 +16,6 @@ Convention:
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -136,59 +135,29 @@ def _compiled_half(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, 
     return _half_mask_spectra(sizes, num_t, step, size, dtype)
 
 
-_REFLECTION_ROUNDING = 8  # in units of eps: how far the rectangles at t + T/2 may be from those at t turned by pi
-
-
 @functools.lru_cache(maxsize=8)  # 34 MB for the 3 grids of the human at PARSE size
 def _half_mask_spectra(parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype) -> tuple | None:
     """Spectra of the polyphase rectangles at the first ``T/2`` orientations, with the phase
     ramps and mirrored phases that give the others (:func:`torchparse.native.paint_sum`), or
     ``None`` where some rectangle at ``t + T/2`` is not that at ``t`` turned by pi (up to the
-    rotation's rounding).
-
-    Turned by pi about the anchor (the centre of a canvas of odd sides ``2c + 1``), phase ``a``
-    of a line of the rectangle is phase ``r = (2c - a) mod s`` reversed and shifted by
-    ``q = (2c - a - r) / s`` cells; its spectrum is ``exp(-2 pi i k q / P)`` times the conjugate
-    of phase ``r``'s."""
+    rotation's rounding; see :func:`torchparse.native.reflected_phases`)."""
     half = num_t // 2
-    grid = [torch.arange(n, dtype=torch.float64) for n in (size[0], size[1] // 2 + 1)]
     masks, ramps, flips = [], [], []
     with torch.inference_mode(False), torch.no_grad():
         for part_size in parts:
             mask = rectangle_masks(part_size, num_t, dtype)
-            # equal up to the rounding of the rotation (exact in float32, within 1e-16 in float64),
-            # which is below that of the transforms themselves
             mismatch = float((mask[half:] - mask[:half].flip(-2, -1)).abs().amax())
-            if mismatch > _REFLECTION_ROUNDING * torch.finfo(dtype).eps or any(n % 2 == 0 for n in mask.shape[-2:]):
+            odd = all(n % 2 for n in mask.shape[-2:])  # a canvas centred on the anchor
+            if mismatch > native.REFLECTION_ROUNDING * torch.finfo(dtype).eps or not odd:
                 return None
             phases = [mask[:half, a::step, b::step] for a in range(step) for b in range(step)]
-            spectra = torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1)  # (T/2, s*s, P, Q')
-            masks.append(torch.view_as_real(spectra).permute(0, 1, 4, 2, 3).flatten(3))  # (T/2, s*s, 2, F)
-            reversed_phases = [_reversed_phase(n - 1, step) for n in mask.shape[-2:]]  # per phase: (r, q)
-            flip, ramp = [0] * step * step, [None] * step * step
-            for a, (ra, qa) in enumerate(reversed_phases[0]):
-                for b, (rb, qb) in enumerate(reversed_phases[1]):
-                    flip[ra * step + rb] = a * step + b  # mask phase (ra, rb) feeds output phase (a, b)
-                    angle = -2 * math.pi * (grid[0][:, None] * qa / size[0] + grid[1][None] * qb / size[1])
-                    ramp[a * step + b] = torch.stack([angle.cos(), angle.sin()]).flatten(1).to(dtype)
-            flips.append(flip)
-            ramps.append(torch.stack(ramp))  # (s*s, 2, F)
-        return _blocked(torch.stack(masks)), _blocked(torch.stack(ramps)), torch.tensor(flips, dtype=torch.int64)
-
-
-def _reversed_phase(center2: int, step: int) -> list[tuple[int, int]]:
-    """For each phase ``a`` of a line reflected about ``center2 / 2``: the phase ``r`` it reads
-    reversed and its shift ``q`` (``2c - (s u + a) = s (q - u) + r``)."""
-    return [((center2 - a) % step, (center2 - a - (center2 - a) % step) // step) for a in range(step)]
-
-
-def _blocked(planar: Tensor) -> Tensor:
-    """``(K, ..., 2, F)`` -> ``(K, blocks, ..., 2, PAINT_BLOCK)``, zero-padded to whole blocks."""
-    block = native.PAINT_BLOCK
-    freqs = planar.shape[-1]
-    padded = F.pad(planar, (0, -(-freqs // block) * block - freqs)).unflatten(-1, (-1, block))
-    order = [0, planar.dim() - 1, *range(1, planar.dim() - 1), planar.dim()]
-    return padded.permute(order).contiguous()
+            masks.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1).flatten(2))  # (T/2, s*s, F)
+            # turned by pi about the anchor, the centre of a canvas of odd sides
+            source, ramp = native.reflected_phases(step, size, tuple(n - 1 for n in mask.shape[-2:]))
+            flips.append([source.index(q) for q in range(step * step)])  # mask phase q feeds output phase flip[q]
+            ramps.append(ramp.flatten(1).to(masks[-1].dtype))  # (s*s, F)
+        flip = torch.tensor(flips, dtype=torch.int64)
+        return native.blocked(torch.stack(masks), 1), native.blocked(torch.stack(ramps), 1), flip
 
 
 @functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
