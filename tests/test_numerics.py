@@ -221,3 +221,19 @@ def test_a_cuda_parse_pass_reads_nothing_back_inside_its_loop():
             crf._upward(phi, MaxSemiring)
         finally:
             torch.cuda.set_sync_debug_mode(0)
+
+
+def test_fft_lengths_are_the_smallest_even_5_smooth_ones():
+    from torchparse.crf import fast_length
+
+    def smooth_even(m: int) -> bool:
+        if m % 2:
+            return False
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        return m == 1
+
+    for n in range(1, 400):
+        m = fast_length(n)
+        assert m >= n and smooth_even(m) and not any(smooth_even(k) for k in range(n, m))
