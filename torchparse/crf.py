@@ -70,9 +70,10 @@ class TreeCRF(nn.Module):
         angle_bin_size: orientation steps per angular bin.
         part_channels: optionally, for each part the feature channels it reads (a part's filter
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
-        unary_method: ``"direct"`` (conv2d), ``"fft"`` or ``"auto"`` (FFT for large canvases, and
-            for all when a gradient will be taken);
-            they agree to rounding.
+        unary_method: ``"direct"`` (conv2d; one for the parts that share a canvas and their
+            channels), ``"fft"`` (polyphase, on the state grid) or ``"auto"`` (FFT for large
+            canvases, and for all when a gradient will be taken); they agree to rounding
+            (``python -m torchparse.bench`` times each).
 
     Attributes:
         defer_checks: whether sum-product passes test the accuracy of their fused messages on
