@@ -316,7 +316,8 @@ class TreeCRF(nn.Module):
         product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
         for c in range(1, own.shape[2]):
             product.addcmul_(own[:, :, c], kernel[:, :, c])
-        return torch.fft.irfft2(product, s=size)[:, :, :height, :width]
+        # rows past the grid are not needed: inverse along y, keep the grid's rows, then along x
+        return torch.fft.irfft(torch.fft.ifft(product, dim=-2)[:, :, :height], n=size[1], dim=-1)[..., :width]
 
     # -- message passing ---------------------------------------------------------------------------
 
