@@ -157,7 +157,7 @@ def per_part_unaries(
     on tensors in ``memory_format``)."""
     maps = []
     for i, (part, bank) in enumerate(zip(crf.parts, banks, strict=True)):
-        own = features[:, list(crf.part_channels[i])]
+        own = crf._own_channels(i, features)
         if memory_format is not None:
             own, bank = own.contiguous(memory_format=memory_format), bank.contiguous(memory_format=memory_format)
         maps.append(part.unary(own, bank))
@@ -173,12 +173,9 @@ def grouped_unaries(crf: TreeCRF, features: torch.Tensor, banks: list[torch.Tens
         together.setdefault(key, []).append(i)
     maps: list[torch.Tensor] = [features] * crf.num_parts
     for members in together.values():
-        own = torch.cat([features[:, list(crf.part_channels[i])] for i in members], 1)
+        own = torch.cat([crf._own_channels(i, features) for i in members], 1)
         bank = torch.cat([banks[i] for i in members])
-        part = crf.parts[members[0]]
-        (hc, wc), (ay, ax) = part.rotator.canvas_size, part.rotator.anchor
-        padded = torch.nn.functional.pad(own, (ax, wc - 1 - ax, ay, hc - 1 - ay))
-        out = torch.nn.functional.conv2d(padded, bank, stride=crf.stride, groups=len(members))
+        out = crf.parts[members[0]].unary(own, bank, groups=len(members))
         for i, response in zip(members, out.split(crf.num_orientations, 1), strict=True):
             maps[i] = response
     return torch.stack(maps, 1)

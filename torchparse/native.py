@@ -134,7 +134,8 @@ def paint_sum(spectrum: Tensor, masks: Tensor, ramps: Tensor, flip: Tensor) -> T
     spectrum, flip = spectrum.contiguous(), flip.contiguous()
     out = spectrum.new_empty(batch, parts, phases, freqs)
     pointers = spectrum.data_ptr(), masks.data_ptr(), ramps.data_ptr(), flip.data_ptr(), out.data_ptr()
-    getattr(library, _PAINT[spectrum.dtype])(*pointers, batch, parts, num_t // 2, phases, freqs)
+    if getattr(library, _PAINT[spectrum.dtype])(*pointers, batch, parts, num_t // 2, phases, freqs):
+        raise RuntimeError(f"paint_sum refused {phases} phases (the kernel holds at most {PAINT_MAX_PHASES})")
     return out
 
 
@@ -164,14 +165,14 @@ def reflected_phases(step: int, size: tuple[int, int], centre2: tuple[int, int])
     return source, torch.stack(ramps)
 
 
-def blocked(x: Tensor, lead: int) -> Tensor:
-    """The kernels' layout: complex ``x`` ``(..., F)`` (or real planar ``(..., 2, F)``) as
-    ``(d_0 .. d_{lead-1}, blocks, ..., 2, PAINT_BLOCK)``, the frequencies zero-padded to whole
-    blocks and the block axis moved after the first ``lead`` dims."""
-    planar = torch.view_as_real(x.resolve_conj()).movedim(-1, -2) if x.is_complex() else x
+def blocked(x: Tensor) -> Tensor:
+    """The layout :func:`paint_sum` reads: complex ``x`` ``(K, ..., F)`` as real
+    ``(K, blocks, ..., 2, PAINT_BLOCK)``, planar (real row, imaginary row), the frequencies
+    zero-padded to whole blocks."""
+    planar = torch.view_as_real(x.resolve_conj()).movedim(-1, -2)
     freqs = planar.shape[-1]
     padded = F.pad(planar, (0, -(-freqs // PAINT_BLOCK) * PAINT_BLOCK - freqs)).unflatten(-1, (-1, PAINT_BLOCK))
-    return padded.movedim(-2, lead).contiguous()
+    return padded.movedim(-2, 1).contiguous()
 
 
 @functools.cache

@@ -123,15 +123,15 @@ class Part(nn.Module):
         """The filter rotated to every orientation, ``(T, C, Hc, Wc)`` (anchor at ``rotator.anchor``)."""
         return self.rotator(self.filter)
 
-    def unary(self, features: Tensor, bank: Tensor | None = None) -> Tensor:
+    def unary(self, features: Tensor, bank: Tensor | None = None, groups: int = 1) -> Tensor:
         """Filter responses by direct correlation: ``(B, C, H, W) -> (B, T, H', W')``.
 
-        ``bank``: filters ``(N, C, Hc, Wc)`` on this part's canvas and anchor to correlate
-        instead of its own :meth:`filter_bank` (parts sharing a canvas stack theirs), giving
-        ``(B, N, H', W')``."""
+        ``bank``: filters ``(N, C / groups, Hc, Wc)`` on this part's canvas and anchor to
+        correlate instead of its own :meth:`filter_bank` (parts sharing a canvas stack theirs),
+        as a conv2d of ``groups`` groups, giving ``(B, N, H', W')``."""
         (hc, wc), (ay, ax) = self.rotator.canvas_size, self.rotator.anchor
         padded = F.pad(features, (ax, wc - 1 - ax, ay, hc - 1 - ay))
-        return F.conv2d(padded, self.filter_bank() if bank is None else bank, stride=self.stride)
+        return F.conv2d(padded, self.filter_bank() if bank is None else bank, stride=self.stride, groups=groups)
 
     # -- pairwise ----------------------------------------------------------------------------------
 

@@ -157,7 +157,7 @@ def _half_mask_spectra(parts: tuple, num_t: int, step: int, size: tuple[int, int
             flips.append([source.index(q) for q in range(step * step)])  # mask phase q feeds output phase flip[q]
             ramps.append(ramp.flatten(1).to(masks[-1].dtype))  # (s*s, F)
         flip = torch.tensor(flips, dtype=torch.int64)
-        return native.blocked(torch.stack(masks), 1), native.blocked(torch.stack(ramps), 1), flip
+        return native.blocked(torch.stack(masks)), native.blocked(torch.stack(ramps)), flip
 
 
 @functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
