@@ -66,10 +66,12 @@ def test_max_stage_without_gradients_equals_the_differentiable_one(dim, compiled
     assert plain.is_contiguous()
 
 
-def test_inference_forward_equals_the_differentiable_forward():
-    """Unaries by FFT (parts of equal size sharing a grid), beliefs summed in place, marginals
-    normalised in place."""
-    crf = make_crf("star", T=4, stride=2, C=2, num_bins=3, bin_size=2, dtype=torch.float32, unary_method="fft")
+@pytest.mark.parametrize("method", ["fft", "direct"])
+def test_inference_forward_equals_the_differentiable_forward(method):
+    """Unaries by FFT (parts of equal size sharing a grid) or directly (parts of equal size in one
+    conv2d), each put into place as it comes, beliefs summed in place, marginals normalised in
+    place."""
+    crf = make_crf("star", T=4, stride=2, C=2, num_bins=3, bin_size=2, dtype=torch.float32, unary_method=method)
     g = torch.Generator().manual_seed(4)
     features = torch.randn(2, 2, 13, 11, generator=g)
     unary = torch.randn(2, 4, 4, 7, 6, generator=g)

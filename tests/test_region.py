@@ -229,6 +229,31 @@ def test_the_region_model_starts_as_the_edge_model():
         region.unaries(feats, sizes)
 
 
+def test_region_unaries_without_gradients_equal_the_differentiable_ones():
+    """Without gradients the weighted edge responses are added in place (no product map)."""
+    _, region, data = _tiny_models()
+    feats = torch.stack([EdgeFeatures()(e.image) for e in data[:2]]).double()
+    labels = torch.rand(2, region.num_groups, *feats.shape[-2:], dtype=torch.float64)
+    both = torch.cat([feats, labels], 1)
+    sizes = [tuple(feats.shape[-2:]), (feats.shape[-2] - 5, feats.shape[-1] - 3)]  # one padded image
+    with torch.no_grad():
+        region.edge_weight.copy_(torch.linspace(0.5, 1.5, 10, dtype=torch.float64))
+        edge_phi = region.edge_model.crf.unaries(feats)
+    grid = edge_phi.shape[-2:]
+    unary = torch.randn(2, 10, region.num_orientations, *grid, dtype=torch.float64)
+    with torch.inference_mode():
+        fast = region.unaries(both, sizes, unary, edge_unaries=edge_phi)
+    slow = region.unaries(both.clone().requires_grad_(), sizes, unary, edge_unaries=edge_phi)
+    assert slow.requires_grad
+    torch.testing.assert_close(fast, slow.detach(), rtol=1e-12, atol=1e-12)
+    assert torch.isinf(fast[1, :, :, -1]).all() and torch.isfinite(fast[0]).all()
+    # the edge responses count with their weights, not once each
+    plain = region.crf.unaries(labels, unary + region.support(sizes, tuple(feats.shape[-2:])))
+    inside = torch.isfinite(plain)
+    weighted = (region.edge_weight.view(1, -1, 1, 1, 1) * edge_phi).expand_as(fast)
+    torch.testing.assert_close((fast - plain)[inside], weighted[inside])
+
+
 def test_region_model_gradients_gradcheck():
     _, region, data = _tiny_models()
     feats = torch.stack([EdgeFeatures()(e.image) for e in data[:2]]).double()

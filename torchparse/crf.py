@@ -225,21 +225,23 @@ class TreeCRF(nn.Module):
         # feature spectra of the channels parts read, by reach: shared by the parts that agree on both
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}
         backward = _needs_grad(features, *(part.filter for part in self.parts))
-        maps: list[Tensor] = [features] * self.num_parts
         direct: dict[tuple, list[int]] = {}  # parts correlated directly, by canvas, anchor and channels
+        # Without gradients each response is put in place while it is still in the cache (a stack
+        # of all of them at the end reads them back from memory).
+        phi = _PlacedMaps(self.num_parts, enabled=not backward)
         for i, part in enumerate(self.parts):
             if self._use_fft(part, backward):
                 key = (part.reach, self.part_channels[i])
                 if key not in spectra:
                     spectra[key] = self._feature_spectrum(self._own_channels(i, features), part.reach)
-                maps[i] = self._fft_unary(i, *spectra[key], features.shape[2:])
+                phi.put(i, self._fft_unary(i, *spectra[key], features.shape[2:]))
             else:
                 canvas = (part.rotator.canvas_size, part.rotator.anchor, self.part_channels[i])
                 direct.setdefault(canvas, []).append(i)
         for members in direct.values():
             for i, response in zip(members, self._direct_unaries(members, features), strict=True):
-                maps[i] = response
-        phi = torch.stack(maps, 1)
+                phi.put(i, response)
+        phi = phi.stacked()
         if unary is None:
             return phi
         return phi.add_(unary) if unary.shape == phi.shape else phi + unary
@@ -487,6 +489,27 @@ class TreeCRF(nn.Module):
             local = _unravel(choose(scores.flatten(1)), scores.shape[1:])
             states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
         return torch.stack(states, 1)
+
+
+class _PlacedMaps:
+    """Per-part maps ``(B, T, H', W')`` stacked along dim 1: copied into one buffer as they come
+    when ``enabled`` (no gradients), else kept and stacked at the end."""
+
+    def __init__(self, parts: int, enabled: bool) -> None:
+        self.maps: list[Tensor | None] = [None] * parts
+        self.enabled = enabled
+        self.buffer: Tensor | None = None
+
+    def put(self, i: int, response: Tensor) -> None:
+        if not self.enabled:
+            self.maps[i] = response
+            return
+        if self.buffer is None:
+            self.buffer = response.new_empty(response.shape[0], len(self.maps), *response.shape[1:])
+        self.buffer[:, i] = response
+
+    def stacked(self) -> Tensor:
+        return self.buffer if self.buffer is not None else torch.stack(self.maps, 1)  # type: ignore[arg-type]
 
 
 def _summed_beliefs(beliefs: list[Tensor], outside: list[Tensor]) -> Tensor:

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from .crf import CRFOutput, TreeCRF
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
 from .region import ColourSettings, part_groups
+from .semiring import _needs_grad
 from .skeleton import Skeleton
 
 __all__ = ["PoseModel", "RegionModel", "UnsupportedPoseError", "clamp_unary", "model_from_config"]
@@ -321,10 +322,12 @@ class RegionModel(PoseModel):
         if edge_unaries is None:
             with torch.no_grad():
                 edge_unaries = self.edge_model.crf.unaries(edges)
-        extra = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype) * edge_unaries
-        extra = extra if unary is None else extra + unary
-        support = self.with_support(extra, sizes, tuple(features.shape[-2:]))
-        return self.crf.unaries(labels, support, check_values=check_values)
+        support = self.with_support(unary, sizes, tuple(features.shape[-2:]))
+        phi = self.crf.unaries(labels, support, check_values=check_values)
+        weight = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype)
+        if _needs_grad(phi, weight, edge_unaries):
+            return phi + weight * edge_unaries
+        return phi.addcmul_(weight, edge_unaries)  # no product map written and read back
 
 
 def model_from_config(config: dict) -> PoseModel:
