@@ -60,7 +60,31 @@ def timed(fn: Callable[[], object], device: torch.device, repeat: int = 5, warmu
         fn()
         _sync(device)
         times.append(time.perf_counter() - start)
-    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": repeat}
+    return _stats(times)
+
+
+def timed_together(
+    fns: dict[str, Callable[[], object]], device: torch.device, repeat: int = 5, warmup: int = 1
+) -> dict:
+    """:func:`timed` for several functions at once, run in turns (one call of each per round), so
+    that the machine's slow phases fall on all of them alike and their rows stay comparable:
+    ``{name: stats}``."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    _sync(device)
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            _sync(device)
+            times[name].append(time.perf_counter() - start)
+    return {name: _stats(values) for name, values in times.items()}
+
+
+def _stats(times: list[float]) -> dict:
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": len(times)}
 
 
 def fitted_exponent(sizes: list[float], seconds: list[float]) -> float:
@@ -197,9 +221,11 @@ class Bench:
         """Record one row and print it (times in ms, total and per image)."""
         row = {"section": section, "what": what, "batch": batch, **(stats or {}), "note": note, **more}
         self.rows.append(row)
-        seconds = row.get("median_s")
+        seconds, fastest = row.get("median_s"), row.get("min_s")
         shown = "" if seconds is None else f"{seconds * 1e3:10.1f} ms  {seconds / max(batch, 1) * 1e3:9.1f} ms"
-        print(f"{section:<10} {what:<44} {batch:>5}  {shown:<24} {note}", flush=True)
+        if fastest is not None and row.get("runs", 1) > 1:
+            shown += f"  {fastest / max(batch, 1) * 1e3:9.1f} ms"
+        print(f"{section:<10} {what:<44} {batch:>5}  {shown:<36} {note}", flush=True)
 
     def time(self, fn: Callable[[], object], repeat: int | None = None) -> dict:
         """Median timing of ``fn`` on this bench's device (see :func:`timed`)."""
@@ -236,13 +262,17 @@ class Bench:
         self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.forward_unaries(phi)))
         self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
         self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
-        full = self.time(lambda: final_parse(parser.parse_features(feats, rgb, sizes)))
+        parses = {  # timed in turns: the machine's slow phases fall on every variant alike
+            "full": lambda: final_parse(parser.parse_features(feats, rgb, sizes)),
+            "pose": lambda: final_pose(parser.parse_features(feats, rgb, sizes)),
+            "every": lambda: every_parse(parser.parse_features(feats, rgb, sizes)),
+            "rgb": lambda: final_parse(parser(chunk)),
+        }
+        stats = timed_together(parses, self.device, self.args.repeat)
+        full, whole = stats["full"], stats["rgb"]
         self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose + maps")
-        pose = self.time(lambda: final_pose(parser.parse_features(feats, rgb, sizes)))
-        self.add("parse", "  final pose alone (no final parse maps)", batch, pose, "from features")
-        every = self.time(lambda: every_parse(parser.parse_features(feats, rgb, sizes)))
-        self.add("parse", "  with every iteration's pose and maps", batch, every, "from features, as eval.py")
-        whole = self.time(lambda: final_parse(parser(chunk)))
+        self.add("parse", "  final pose alone (no final parse maps)", batch, stats["pose"], "from features")
+        self.add("parse", "  with every iteration's pose and maps", batch, stats["every"], "from features, as eval.py")
         self.add("parse", "full iterative parse from RGB", batch, whole, f"{batch / whole['median_s']:.1f} images/s")
         if not count_flops:
             return
@@ -511,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
     header = _header(args, source)
     for key, value in header.items():
         print(f"# {key}: {value}")
-    print(f"{'section':<10} {'what':<44} {'batch':>5}  {'median':>13} {'per image':>12}  note")
+    print(f"{'section':<10} {'what':<44} {'batch':>5}  {'median':>13} {'per image':>12} {'fastest':>11}  note")
     bench = Bench(args)
     figures = Path(args.json)
 
