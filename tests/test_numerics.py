@@ -175,6 +175,35 @@ def test_kept_filter_spectra_follow_the_filters_and_the_image_size(stride):
     check(torch.randn(2, 2, 30, 21, generator=g, dtype=torch.float64))
 
 
+def test_kept_filter_banks_follow_the_filters_dtype_and_device():
+    """Without a gradient each part keeps its rotated filter bank; a changed filter or dtype must
+    give a fresh one (checked against the filters rotated anew), and with gradients it is rotated
+    anew so that the filter's gradient flows."""
+    sk = tp.Skeleton(["a", "b", "c"], [-1, 0, 0], [(7, 3), (7, 3), (9, 5)])
+    crf = tp.TreeCRF(sk, in_channels=2, num_orientations=4, stride=2, unary_method="direct").double()
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for part in crf.parts:
+            part.filter.copy_(torch.randn(part.filter.shape, generator=g, dtype=torch.float64))
+    feats = torch.randn(1, 2, 17, 13, generator=g, dtype=torch.float64)
+
+    def fresh() -> torch.Tensor:
+        maps = [part.unary(feats.to(part.filter.dtype), part.rotator(part.filter)) for part in crf.parts]
+        return torch.stack(maps, 1)
+
+    with torch.no_grad():
+        torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
+        assert all(part._bank_cache for part in crf.parts), "banks were not kept under no_grad"
+        crf.parts[1].filter[1, 3, 1] += 2.0  # part 1 shares a conv2d with part 0
+        torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
+    crf.float()
+    with torch.inference_mode():
+        torch.testing.assert_close(crf.unaries(feats.float()), fresh(), rtol=1e-5, atol=1e-5)
+    crf.double()
+    crf.unaries(feats).sum().backward()
+    assert all(part.filter.grad is not None and bool(part.filter.grad.abs().sum() > 0) for part in crf.parts)
+
+
 @pytest.mark.parametrize("scale", [1.0, 80.0])
 def test_deferred_checks_agree_with_immediate_ones_and_rerun_inaccurate_passes(scale, monkeypatch):
     """On a GPU the sum-product passes read their accuracy flags once per pass (forced here on the

@@ -93,6 +93,7 @@ class Part(nn.Module):
             self.alpha_theta = nn.Parameter(torch.zeros(num_orientations // angle_bin_size))
         self.register_buffer("mu", torch.zeros(2))
         self._stage_cache: dict[str, tuple] = {}
+        self._bank_cache: dict[str, tuple] = {}
 
     @property
     def size(self) -> tuple[int, int]:
@@ -120,8 +121,11 @@ class Part(nn.Module):
     # -- unary -------------------------------------------------------------------------------------
 
     def filter_bank(self) -> Tensor:
-        """The filter rotated to every orientation, ``(T, C, Hc, Wc)`` (anchor at ``rotator.anchor``)."""
-        return self.rotator(self.filter)
+        """The filter rotated to every orientation, ``(T, C, Hc, Wc)`` (anchor at ``rotator.anchor``).
+
+        Under ``torch.no_grad`` or ``torch.inference_mode`` it is kept until the filter changes
+        (rotating ten filters cost a quarter of the direct unaries of small parts)."""
+        return kept_while_unchanged(self._bank_cache, "bank", (self.filter,), lambda: self.rotator(self.filter))
 
     def unary(self, features: Tensor, bank: Tensor | None = None, groups: int = 1) -> Tensor:
         """Filter responses by direct correlation: ``(B, C, H, W) -> (B, T, H', W')``.
