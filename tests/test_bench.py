@@ -6,7 +6,7 @@ import json
 
 import torch
 
-from torchparse.bench import fitted_exponent, human_parser, main, random_tree_crf, timed_together
+from torchparse.bench import fitted_exponent, human_parser, main, random_tree_crf
 
 
 def test_fitted_exponent_recovers_a_power_law():
@@ -23,15 +23,6 @@ def test_human_parser_at_another_orientation_count_keeps_the_trained_weights():
     # resampled on the even orientations, the angular histogram is the trained one
     torch.testing.assert_close(part.alpha_theta[::2], twelve.alpha_theta)
     torch.testing.assert_close(part.filter, twelve.filter)
-
-
-def test_timing_together_runs_the_functions_in_turns():
-    calls: list[str] = []
-    fns = {name: (lambda name=name: calls.append(name)) for name in "abc"}
-    stats = timed_together(fns, torch.device("cpu"), repeat=3, warmup=1)
-    assert calls == list("abc") * 4  # the warm-up round, then three timed rounds, each in turn
-    assert set(stats) == set("abc")
-    assert all(s["runs"] == 3 and 0 <= s["min_s"] <= s["median_s"] <= s["max_s"] for s in stats.values())
 
 
 def test_random_trees_have_the_asked_number_of_parts():

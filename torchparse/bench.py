@@ -63,26 +63,6 @@ def timed(fn: Callable[[], object], device: torch.device, repeat: int = 5, warmu
     return _stats(times)
 
 
-def timed_together(
-    fns: dict[str, Callable[[], object]], device: torch.device, repeat: int = 5, warmup: int = 1
-) -> dict:
-    """:func:`timed` for several functions at once, run in turns (one call of each per round), so
-    that the machine's slow phases fall on all of them alike and their rows stay comparable:
-    ``{name: stats}``."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    _sync(device)
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            _sync(device)
-            times[name].append(time.perf_counter() - start)
-    return {name: _stats(values) for name, values in times.items()}
-
-
 def _stats(times: list[float]) -> dict:
     return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": len(times)}
 
@@ -262,17 +242,15 @@ class Bench:
         self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.forward_unaries(phi)))
         self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
         self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
-        parses = {  # timed in turns: the machine's slow phases fall on every variant alike
-            "full": lambda: final_parse(parser.parse_features(feats, rgb, sizes)),
-            "pose": lambda: final_pose(parser.parse_features(feats, rgb, sizes)),
-            "every": lambda: every_parse(parser.parse_features(feats, rgb, sizes)),
-            "rgb": lambda: final_parse(parser(chunk)),
-        }
-        stats = timed_together(parses, self.device, self.args.repeat)
-        full, whole = stats["full"], stats["rgb"]
+        # Each variant is timed on its own: timed in turns (one call of each per round) every one
+        # of them ran 3-20 % slower, the buffers and caches of one no longer those of the next.
+        full = self.time(lambda: final_parse(parser.parse_features(feats, rgb, sizes)))
         self.add("parse", "full iterative parse (edge + 2 region)", batch, full, "from features, final pose + maps")
-        self.add("parse", "  final pose alone (no final parse maps)", batch, stats["pose"], "from features")
-        self.add("parse", "  with every iteration's pose and maps", batch, stats["every"], "from features, as eval.py")
+        pose = self.time(lambda: final_pose(parser.parse_features(feats, rgb, sizes)))
+        self.add("parse", "  final pose alone (no final parse maps)", batch, pose, "from features")
+        every = self.time(lambda: every_parse(parser.parse_features(feats, rgb, sizes)))
+        self.add("parse", "  with every iteration's pose and maps", batch, every, "from features, as eval.py")
+        whole = self.time(lambda: final_parse(parser(chunk)))
         self.add("parse", "full iterative parse from RGB", batch, whole, f"{batch / whole['median_s']:.1f} images/s")
         if not count_flops:
             return
