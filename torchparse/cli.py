@@ -18,7 +18,16 @@ import torch
 from torch.utils.data import DataLoader
 
 from .allocator import keep_freed_memory
-from .data import CocoKeypoints, FirstImages, LSPDataset, MirroredDataset, ParseDataset, Resized, SyntheticFigures
+from .data import (
+    CocoKeypoints,
+    FirstImages,
+    ImageRange,
+    LSPDataset,
+    MirroredDataset,
+    ParseDataset,
+    Resized,
+    SyntheticFigures,
+)
 from .data.base import JointDataset
 from .data.images import ImageFiles, ImageReadError, image_paths
 from .features import EdgeFeatures
@@ -49,6 +58,7 @@ from .parser import IterativeParser, evaluate_parser, region_data
 from .pose import PartTree, fit_geometry, part_axes
 from .pretrained import PRETRAINED, pretrained, pretrained_checkpoint
 from .region import ColourSettings
+from .stacking import assign_folds, out_of_fold_region_data
 from .viz import parse_figure, save_filter_image, save_rgb
 
 logger = logging.getLogger("torchparse")
@@ -93,6 +103,9 @@ class RunConfig:
     part_tree: str | None = None
     extra: tuple[str, ...] = ()
     extra_images: int | None = None
+    folds: int = 0
+    stacked_iterations: int | None = None
+    validation: int = 0
 
 
 # -- data ------------------------------------------------------------------------------------------
@@ -165,9 +178,15 @@ def load_split(
     limit: int | None = None,
 ) -> Prepared:
     """One split's examples with features computed (and images kept); unreadable images are left
-    out with the reason in ``skipped``."""
-    data = dataset_split(config, split, root)
+    out with the reason in ``skipped``. With ``config.validation = N`` the ``train`` split loses its
+    last ``N`` images to the ``validation`` split."""
+    data = dataset_split(config, "train" if split == "validation" else split, root)
     _check_keypoints(data, part_tree_for(config))
+    if config.validation and split in ("train", "validation"):
+        if not 0 < config.validation < len(data):
+            raise SystemExit(f"--validation {config.validation}: the training split has {len(data)} images")
+        cut = len(data) - config.validation
+        data = ImageRange(data, 0, cut) if split == "train" else ImageRange(data, cut, len(data))
     if config.longest_side:
         data = Resized(data, config.longest_side)
     if limit is not None:
@@ -342,6 +361,27 @@ def _train_parser() -> argparse.ArgumentParser:
     for name in ("lr", "weight_decay", "edge_blur", "colour_prior", "bin_coverage"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
     p.add_argument(
+        "--folds",
+        type=int,
+        default=defaults.folds,
+        help="train the region model on out-of-fold parses: K edge (and region) models, each parsing the images it "
+        "did not train on, for every re-parse the parser runs; 0 parses the training images with the final edge "
+        "model itself (default: %(default)s)",
+    )
+    p.add_argument(
+        "--stacked-iterations",
+        type=int,
+        help="with --folds: the re-parses whose out-of-fold inputs the region model trains on (default: "
+        "--iterations, every re-parse it will run)",
+    )
+    p.add_argument(
+        "--validation",
+        type=int,
+        default=defaults.validation,
+        help="hold out the last N images of the training split (and their mirrors) and report on them instead of "
+        "the test split, to choose settings (default: %(default)s)",
+    )
+    p.add_argument(
         "--labels",
         choices=("soft", "binary"),
         default=defaults.labels,
@@ -382,6 +422,12 @@ def _check_settings(config: RunConfig) -> None:
         for name, low in (("orientations", 1), ("stride", 1), ("region_epochs", 0), ("iterations", 0), ("bin_size", 1))
         if getattr(config, name) < low
     ]
+    if config.folds < 0 or config.folds == 1:
+        problems.append(f"--folds must be 0 (in-sample parses) or at least 2, got {config.folds}")
+    if config.stacked_iterations is not None and config.stacked_iterations < 1:
+        problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
+    if config.validation < 0:
+        problems.append(f"--validation must be >= 0, got {config.validation}")
     if not 0 < config.bin_coverage <= 1:
         problems.append(f"--bin-coverage must be in (0, 1], got {config.bin_coverage}")
     try:
@@ -392,14 +438,19 @@ def _check_settings(config: RunConfig) -> None:
         raise SystemExit("error: " + "; ".join(problems))
 
 
+def _mirrors(config: RunConfig) -> bool:
+    """Whether the training (and validation) images get their mirror images."""
+    return config.mirror and config.dataset != "synthetic"
+
+
 def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
-    mirror = config.mirror and config.dataset != "synthetic"
+    mirror = _mirrors(config)
     parts = [load_split(config, "train", mirror=mirror, features=features)]
     for item in config.extra:
         name, _, root = item.partition("=")
         if name not in DATASETS or not root:
             raise SystemExit(f"--extra must be DATASET=ROOT with DATASET in {DATASETS}, got {item!r}")
-        extra_config = _config_from(_plain(config), dataset=name)
+        extra_config = _config_from(_plain(config), dataset=name, validation=0)
         parts.append(load_split(extra_config, "train", root, mirror, features, config.extra_images))
     data = parts[0] if len(parts) == 1 else concat_prepared(parts)
     data = labelled_poses(data, part_tree_for(config))
@@ -455,18 +506,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     if config.stride > smallest:
         raise SystemExit(f"--stride {config.stride} is larger than the smallest training image side ({smallest} px)")
     if edge_resume is None:
-        tree = part_tree_for(config)
-        geometry = fit_geometry(
-            tree,
-            train_data.joints,
-            train_data.labelled,
-            config.orientations,
-            config.stride,
-            config.bin_size,
-            config.margin_bins,
-            config.bin_coverage,
-        )
-        edge_model = PoseModel(tree, geometry, config.orientations, config.stride, features.channels)
+        edge_model = new_edge_model(config, train_data, features.channels)
     edge_model.to(args.device)
     train_data = reachable_poses(edge_model, train_data)
     payload = {
@@ -474,10 +514,9 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         "parser": {"iterations": config.iterations, "features": features.to_dict()},
     }
 
-    def train_config(epochs: int) -> TrainConfig:
-        return TrainConfig(epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
-
-    history = train(edge_model, train_data, train_config(config.epochs), edge_path, edge_resume, progress, payload)
+    history = train(
+        edge_model, train_data, train_config(config, config.epochs), edge_path, edge_resume, progress, payload
+    )
     logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in history))
     if rank == 0:
         save_filter_image(edge_model.crf, out / "filters-edge.png")
@@ -488,12 +527,15 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
             region_model = RegionModel(edge_model, colour)
         region_model.to(args.device)
         parser = IterativeParser(edge_model, region_model, config.iterations, features)
-        logger.info("label images of the training images from the edge model's parses")
-        region_train = region_data(parser, train_data, evaluation_batch(args.device))
+        if config.folds >= 2:
+            region_train = _stacked_region_data(config, train_data, features, colour, args, progress, payload)
+        else:
+            logger.info("label images of the training images from the edge model's parses")
+            region_train = region_data(parser, train_data, evaluation_batch(args.device))
         history = train(
             region_model,
             region_train,
-            train_config(config.region_epochs),
+            train_config(config, config.region_epochs),
             pipeline_path,
             region_resume,
             progress,
@@ -508,15 +550,78 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         model = parser
     if rank != 0:
         return 0
+    split = "validation" if config.validation else "test"
     try:
-        test_data = load_split(config, "test", features=features)
+        test_data = load_split(config, split, mirror=_mirrors(config) and split == "validation", features=features)
     except ValueError as err:  # e.g. LSP's test half is not in this copy
         print(f"no test metrics: {err}")
         return 0
     metrics = report(model, test_data, evaluation_batch(args.device))
-    print_report(metrics, f"{config.dataset} test ({len(test_data)} images)")
-    (out / "test_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
+    print_report(metrics, f"{config.dataset} {split} ({len(test_data)} images)")
+    (out / f"{split}_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
     return 0
+
+
+def train_config(config: RunConfig, epochs: int) -> TrainConfig:
+    """The optimiser settings of a run, for ``epochs`` epochs."""
+    return TrainConfig(epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+
+
+def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
+    """An untrained edge model whose part geometry is fitted on the poses of ``data``."""
+    tree = part_tree_for(config)
+    geometry = fit_geometry(
+        tree,
+        data.joints,
+        data.labelled,
+        config.orientations,
+        config.stride,
+        config.bin_size,
+        config.margin_bins,
+        config.bin_coverage,
+    )
+    return PoseModel(tree, geometry, config.orientations, config.stride, channels)
+
+
+def _stacked_region_data(
+    config: RunConfig,
+    data: Prepared,
+    features: EdgeFeatures,
+    colour: ColourSettings,
+    args: argparse.Namespace,
+    progress,
+    payload: dict,
+) -> Prepared:
+    """The region model's training inputs out of fold (``--folds K``): every re-parse the parser
+    will run, each from fold models that never saw the image; fold models are checkpointed in
+    ``OUT/folds/`` and picked up again by ``--resume``."""
+    folds_dir = Path(config.out) / "folds"
+
+    def fitted(path: Path, model: PoseModel, part: Prepared, epochs: int) -> None:
+        resume = None
+        if args.resume and path.exists():
+            saved, resume = _load(path, args.device)
+            model.load_state_dict(saved.state_dict())
+        train(model, part, train_config(config, epochs), path, resume, progress, payload)
+
+    def train_edge(fold: int, part: Prepared) -> PoseModel:
+        model = new_edge_model(config, part, features.channels).to(args.device)
+        part = reachable_poses(model, part)
+        fitted(folds_dir / f"edge-{fold}.pt", model, part, config.epochs)
+        return model
+
+    def train_region(fold: int, model: RegionModel, part: Prepared) -> None:
+        fitted(folds_dir / f"region-{fold}.pt", model, part, config.region_epochs)
+
+    def make_parser(edge: PoseModel) -> IterativeParser:
+        return IterativeParser(edge, RegionModel(edge, colour).to(args.device), config.iterations, features)
+
+    fold_of = assign_folds(data.names, config.folds, config.seed)
+    count = config.iterations if config.stacked_iterations is None else config.stacked_iterations
+    logger.info("region model inputs out of %d folds, for %d re-parses", config.folds, count)
+    return out_of_fold_region_data(
+        data, fold_of, train_edge, train_region, make_parser, max(count, 1), evaluation_batch(args.device)
+    )
 
 
 def _plain(config: RunConfig) -> dict:

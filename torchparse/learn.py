@@ -52,6 +52,9 @@ class Prepared:
         joints: ``(N, J, 2)`` float64 keypoints; labelled: ``(N, J)`` bool.
         names: image names.
         images: the RGB uint8 images ``(h, w, 3)`` when kept (the region model needs them).
+        edge_unaries: for a region model's examples, the edge responses ``phi^e`` ``(K, T, h', w')``
+            to use instead of its own edge model's (out-of-fold responses, see
+            :mod:`torchparse.stacking`); ``None``: computed by the region model's edge model.
         skipped: why examples of the source were left out (e.g. an image file that cannot be read).
     """
 
@@ -61,6 +64,7 @@ class Prepared:
     names: list[str]
     images: list[np.ndarray] | None = None
     skipped: list[str] = field(default_factory=list)
+    edge_unaries: list[Tensor] | None = None
 
     def __len__(self) -> int:
         return len(self.features)
@@ -110,12 +114,16 @@ def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
     if len({p.joints.shape[1:] for p in parts}) > 1:
         raise ValueError(f"cannot join data sets with different keypoints: {[p.joints.shape[1:] for p in parts]}")
     images = None if any(p.images is None for p in parts) else [im for p in parts for im in p.images]
+    given = [p.edge_unaries is not None for p in parts]
+    if any(given) and not all(given):
+        raise ValueError("cannot join examples with and without edge_unaries")
     return Prepared(
         [f for p in parts for f in p.features],
         np.concatenate([p.joints for p in parts]),
         np.concatenate([p.labelled for p in parts]),
         [n for p in parts for n in p.names],
         images,
+        edge_unaries=[u for p in parts for u in p.edge_unaries] if all(given) else None,
     )
 
 
@@ -176,6 +184,14 @@ def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[T
     return feats, poses, known, sizes
 
 
+def _batch_edge_unaries(model: PoseModel, data: Prepared, index: list[int]) -> Tensor | None:
+    """The examples' given edge responses ``(B, K, T, H', W')``, zero-padded (the support masks
+    the padding), or ``None`` when the data carry none."""
+    if data.edge_unaries is None:
+        return None
+    return pad_batch([data.edge_unaries[i] for i in index]).to(model._device, model._dtype)
+
+
 def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) -> list[int]:
     """Indices of the examples whose labelled pose the model cannot hold: a pair of labelled parts
     outside the pairwise bins, or labelled parts that no pose joins through the unlabelled
@@ -229,6 +245,7 @@ def subset(data: Prepared, keep: Sequence[int]) -> Prepared:
         data.labelled[keep],
         [data.names[i] for i in keep],
         None if data.images is None else [data.images[i] for i in keep],
+        edge_unaries=None if data.edge_unaries is None else [data.edge_unaries[i] for i in keep],
     )
 
 
@@ -417,7 +434,7 @@ def train(
             for index in iterator:
                 shard, weight = shard_batch(index, rank, world)
                 feats, poses, known, sizes = _batch_inputs(model, data, shard)
-                shard_sum = net(feats, poses, sizes, known) * weight
+                shard_sum = net(feats, poses, sizes, known, _batch_edge_unaries(model, data, shard)) * weight
                 # every process sees the whole batch's loss and anyone's stop request
                 stats = torch.stack([shard_sum.detach().double().cpu(), torch.tensor(float(stop.requested))])
                 if world > 1:
@@ -467,8 +484,10 @@ class _SummedLoss(torch.nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, features: Tensor, poses: Tensor, sizes: list, known: Tensor) -> Tensor:
-        return self.model.nll(features, poses, sizes, known=known).sum()
+    def forward(
+        self, features: Tensor, poses: Tensor, sizes: list, known: Tensor, edge_unaries: Tensor | None = None
+    ) -> Tensor:
+        return self.model.nll(features, poses, sizes, known=known, edge_unaries=edge_unaries).sum()
 
 
 def _rank_and_world() -> tuple[int, int]:

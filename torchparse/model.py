@@ -195,13 +195,19 @@ class PoseModel(nn.Module):
         sizes: Sequence[tuple[int, int]],
         unary: Tensor | None = None,
         known: Tensor | None = None,
+        edge_unaries: Tensor | None = None,
     ) -> Tensor:
         """``-log P(L_gt | I)`` per image, ``(B,)``.
 
         ``known`` ``(B, K)`` marks the labelled parts; the others are latent and marginalised:
-        ``log P(L_known | I) = log Z(labelled parts clamped) - log Z``.
+        ``log P(L_known | I) = log Z(labelled parts clamped) - log Z``. ``edge_unaries``: a region
+        model's edge responses when given (see :meth:`RegionModel.unaries`); an edge model has none.
         """
-        return self.nll_unaries(self.unaries(features, sizes, unary), poses, known)
+        if edge_unaries is None:
+            return self.nll_unaries(self.unaries(features, sizes, unary), poses, known)
+        if not isinstance(self, RegionModel):
+            raise ValueError("edge_unaries are an input of a region model; an edge model computes its own unaries")
+        return self.nll_unaries(self.unaries(features, sizes, unary, edge_unaries=edge_unaries), poses, known)
 
     def nll_unaries(
         self, phi: Tensor, poses: Tensor, known: Tensor | None = None, log_z: Tensor | None = None

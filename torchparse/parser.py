@@ -344,20 +344,59 @@ def _batch(edge: PoseModel, data: Prepared, images: list[np.ndarray], index: lis
     return feats, rgb, [data.sizes[i] for i in index]
 
 
-@torch.no_grad()
-def region_data(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> Prepared:
-    """Training inputs of the region model: for each example, its edge features followed by the
-    label images learned from the *edge model's* parse of it (not from ground truth, as the paper
-    does, so that training sees what a test image will give)."""
+def region_data(
+    parser: IterativeParser,
+    data: Prepared,
+    batch_size: int = 8,
+    iterations: int = 1,
+    with_edge_unaries: bool = False,
+) -> Prepared:
+    """Training inputs of the region model: for each example and each re-parse ``m = 1 ..
+    iterations``, its edge features followed by the label images that re-parse ``m`` reads,
+    learned from the edge model's parse (``m = 1``) and then from the region model's own parses
+    (``m > 1``), never from the ground truth, so that training sees what a new image gives.
+
+    Args:
+        parser: the pipeline that parses the examples (for ``iterations > 1`` its region model
+            must be trained already).
+        data: the examples, with their images.
+        iterations: how many re-parses to collect inputs of.
+        with_edge_unaries: also keep the parser's edge responses ``phi^e`` of every example
+            (``Prepared.edge_unaries``, ``(K, T, h', w')``, one tensor shared by an example's
+            iterations), so that a region model trained on them reads these responses instead of
+            computing its own edge model's (out-of-fold training, :mod:`torchparse.stacking`).
+
+    Returns:
+        ``iterations * N`` examples, iteration by iteration (all examples' first re-parse, then
+        all their second one, ...).
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
     images = _images_of(data)
-    features: list[Tensor] = []
     edge = parser.edge_model
+    features: list[list[Tensor]] = [[] for _ in range(iterations)]
+    responses: list[Tensor] = []
     for index in batches(data, batch_size):
         feats, rgb, sizes = _batch(edge, data, images, index)
-        out = edge.posterior(feats, sizes)
-        _, region_input = parser.region_features(feats, rgb, sizes, out.marginals, edge)
-        features.extend(region_input[b, :, :h, :w].cpu() for b, (h, w) in enumerate(sizes))
-    return Prepared(features, data.joints, data.labelled, data.names, data.images)
+        results = parser.parse_features(feats, rgb, sizes, iterations)
+        for m, result in enumerate(results[1:]):
+            region_input = torch.cat([feats, result.label_images], 1)
+            # a clone outside inference mode: training saves these inputs for its backward pass
+            features[m].extend(region_input[b, :, :h, :w].clone().cpu() for b, (h, w) in enumerate(sizes))
+        if with_edge_unaries:
+            with torch.no_grad():
+                phi = edge.crf.unaries(feats)
+            for b, (h, w) in enumerate(sizes):
+                grid_h, grid_w = edge.crf.grid_size(h, w)
+                responses.append(phi[b, :, :, :grid_h, :grid_w].clone().cpu())
+    return Prepared(
+        [f for per_iteration in features for f in per_iteration],
+        np.concatenate([data.joints] * iterations),
+        np.concatenate([data.labelled] * iterations),
+        list(data.names) * iterations,
+        list(images) * iterations,
+        edge_unaries=responses * iterations if with_edge_unaries else None,
+    )
 
 
 @torch.inference_mode()

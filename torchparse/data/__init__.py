@@ -7,7 +7,15 @@ from .lsp import LSPDataset
 from .matfile import load_mat
 from .parse import ParseDataset
 from .synthetic import SyntheticFigures
-from .transforms import FirstImages, MirroredDataset, Resized, mirror_example, mirror_map_from_names, resize_example
+from .transforms import (
+    FirstImages,
+    ImageRange,
+    MirroredDataset,
+    Resized,
+    mirror_example,
+    mirror_map_from_names,
+    resize_example,
+)
 
 __all__ = [
     "PARSE_JOINTS",
@@ -16,6 +24,7 @@ __all__ = [
     "Example",
     "FirstImages",
     "ImageFiles",
+    "ImageRange",
     "ImageReadError",
     "JointDataset",
     "LSPDataset",

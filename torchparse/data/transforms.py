@@ -12,7 +12,7 @@ import numpy as np
 from .base import Example, JointDataset
 from .parse import check_index
 
-__all__ = ["MIRROR_SUFFIX", "MirroredDataset", "mirror_example", "mirror_map_from_names"]
+__all__ = ["MIRROR_SUFFIX", "FirstImages", "ImageRange", "MirroredDataset", "mirror_example", "mirror_map_from_names"]
 
 MIRROR_SUFFIX = "#mirror"
 
@@ -125,22 +125,33 @@ class MirroredDataset(JointDataset):
         return self.dataset[i] if i < n else mirror_example(self.dataset[i - n], self.mirror_map)
 
 
-class FirstImages(JointDataset):
+class ImageRange(JointDataset):
+    """The examples ``start .. stop - 1`` of a data set (clipped to its length), e.g. a validation
+    split carved from the end of a training split."""
+
+    def __init__(self, dataset: JointDataset, start: int, stop: int) -> None:
+        if not 0 <= start <= stop:
+            raise ValueError(f"need 0 <= start <= stop, got start {start}, stop {stop}")
+        self.dataset = dataset
+        self.start = min(int(start), len(dataset))
+        self.stop = min(int(stop), len(dataset))
+        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
+        self.mirror_map = tuple(getattr(dataset, "mirror_map", ()))
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __getitem__(self, index: int) -> Example:
+        return self.dataset[self.start + check_index(index, len(self))]
+
+
+class FirstImages(ImageRange):
     """The first ``count`` examples of a data set (all of them if it has fewer)."""
 
     def __init__(self, dataset: JointDataset, count: int) -> None:
         if count < 0:
             raise ValueError(f"count must be non-negative, got {count}")
-        self.dataset = dataset
-        self.count = min(int(count), len(dataset))
-        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
-        self.mirror_map = tuple(getattr(dataset, "mirror_map", ()))
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> Example:
-        return self.dataset[check_index(index, self.count)]
+        super().__init__(dataset, 0, count)
 
 
 def resize_example(example: Example, longest_side: int) -> Example:
