@@ -103,6 +103,7 @@ class RunConfig:
     part_tree: str | None = None
     extra: tuple[str, ...] = ()
     extra_images: int | None = None
+    orientation_prior: bool = False
     folds: int = 0
     stacked_iterations: int | None = None
     validation: int = 0
@@ -369,6 +370,11 @@ def _train_parser() -> argparse.ArgumentParser:
         "model itself (default: %(default)s)",
     )
     p.add_argument(
+        "--orientation-prior",
+        action="store_true",
+        help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
+    )
+    p.add_argument(
         "--stacked-iterations",
         type=int,
         help="with --folds: the re-parses whose out-of-fold inputs the region model trains on (default: "
@@ -580,7 +586,9 @@ def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseMode
         config.margin_bins,
         config.bin_coverage,
     )
-    return PoseModel(tree, geometry, config.orientations, config.stride, channels)
+    return PoseModel(
+        tree, geometry, config.orientations, config.stride, channels, orientation_prior=config.orientation_prior
+    )
 
 
 def _stacked_region_data(

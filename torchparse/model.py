@@ -40,6 +40,10 @@ class PoseModel(nn.Module):
         in_channels: feature channels.
         angle_bin_size: orientation steps per angular bin.
         part_channels: optional channels each part's filter sees (see :class:`~torchparse.TreeCRF`).
+        orientation_prior: learn a bias ``b[i, t]`` for every part and absolute orientation
+            (``orientation_prior``, ``(K, T)``, starting at 0), added to each part's unary: the
+            tree's pairwise terms only relate a part to its parent, so without it nothing in the
+            model prefers an upright figure to an upside-down one.
 
     Convention:
         Keypoints are ``(x, y)`` in 0-based pixels of the feature map (= the image). Feature maps
@@ -56,6 +60,7 @@ class PoseModel(nn.Module):
         in_channels: int = 1,
         angle_bin_size: int = 1,
         part_channels: Sequence[Sequence[int]] | None = None,
+        orientation_prior: bool = False,
     ) -> None:
         super().__init__()
         self.tree = tree
@@ -79,7 +84,11 @@ class PoseModel(nn.Module):
             "in_channels": in_channels,
             "angle_bin_size": angle_bin_size,
             "part_channels": None if part_channels is None else [list(c) for c in part_channels],
+            "orientation_prior": bool(orientation_prior),
         }
+        self.orientation_prior = (
+            nn.Parameter(torch.zeros(len(tree.names), num_orientations)) if orientation_prior else None
+        )
 
     @property
     def num_orientations(self) -> int:
@@ -108,6 +117,7 @@ class PoseModel(nn.Module):
             config["in_channels"],
             config["angle_bin_size"],
             config.get("part_channels"),
+            config.get("orientation_prior", False),
         )
 
     # -- between keypoints and states --------------------------------------------------------------
@@ -231,11 +241,23 @@ class PoseModel(nn.Module):
         self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]
     ) -> Tensor | None:
         """``unary`` ``(B, K, T, H', W')`` (or ``None``) plus each image's support for feature maps
-        padded to ``shape`` = ``(H, W)``: ``-inf`` at states outside an image's real size."""
-        support = self.support(sizes, shape)
-        if unary is None or support is None:
-            return support if unary is None else unary
-        return unary + support
+        padded to ``shape`` = ``(H, W)`` (``-inf`` at states outside an image's real size) and the
+        orientation prior, if the model has one."""
+        terms = [t for t in (unary, self.support(sizes, shape), self._prior(len(sizes), shape)) if t is not None]
+        if not terms:
+            return None
+        total = terms[0]
+        for term in terms[1:]:
+            total = total + term
+        return total
+
+    def _prior(self, batch: int, shape: tuple[int, int]) -> Tensor | None:
+        """The orientation prior as an additive unary ``(B, K, T, H', W')`` (a broadcast view)."""
+        if self.orientation_prior is None:
+            return None
+        grid = self.crf.grid_size(*shape)
+        prior = self.orientation_prior.to(self._dtype)[None, :, :, None, None]
+        return prior.expand(batch, -1, -1, *grid)
 
 
 def clamp_unary(phi: Tensor, poses: Tensor, known: Tensor) -> Tensor:
@@ -256,7 +278,7 @@ class RegionModel(PoseModel):
     Its features are the label images of the part groups (one channel per group, each part's filter
     sees its own group's); the frozen edge model's filter responses ``phi^e`` are added as one more
     feature with a learned weight per part. It starts as the edge model itself (the edge model's
-    spatial terms, zero region filters, edge weight 1) and learning moves it from there.
+    spatial terms and orientation prior, zero region filters, edge weight 1) and learning moves it from there.
 
     Args:
         edge_model: the trained edge model Theta^e (kept frozen, saved with this model).
@@ -277,6 +299,7 @@ class RegionModel(PoseModel):
             in_channels=max(groups) + 1,
             angle_bin_size=edge_model.settings["angle_bin_size"],
             part_channels=[[g] for g in groups],
+            orientation_prior=edge_model.settings.get("orientation_prior", False),
         )
         self.edge_model = edge_model.requires_grad_(False)
         self.colour = colour or ColourSettings()
@@ -287,6 +310,8 @@ class RegionModel(PoseModel):
                 for name in ("alpha_y", "alpha_x", "alpha_theta"):
                     if hasattr(theirs, name):
                         getattr(mine, name).copy_(getattr(theirs, name))
+            if self.orientation_prior is not None:
+                self.orientation_prior.copy_(edge_model.orientation_prior)
 
     @property
     def edge_channels(self) -> int:
