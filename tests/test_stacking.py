@@ -186,6 +186,7 @@ def test_train_script_stacks_out_of_fold_reports_on_validation_and_resumes_the_f
     fold_files = [out / "folds" / f"{kind}-{f}.pt" for kind in ("edge", "region") for f in (0, 1)]
     stamps = [p.stat().st_mtime_ns for p in fold_files]
     first = json.loads((out / "validation_metrics.json").read_text())
+    assert "synthetic cross-validation (5 training images, 2 folds)" in printed
     assert train_main([*args, "--resume"]) == 0  # finished fold models are read back, not trained again
     assert [p.stat().st_mtime_ns for p in fold_files] == stamps
     assert json.loads((out / "validation_metrics.json").read_text()) == first

@@ -556,6 +556,12 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         model = parser
     if rank != 0:
         return 0
+    if config.folds >= 2 and config.region_epochs > 0:
+        metrics = _cross_validation(config, train_data, features, args.device)
+        print_report(
+            metrics, f"{config.dataset} cross-validation ({len(train_data)} training images, {config.folds} folds)"
+        )
+        (out / "cross_validation_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
     split = "validation" if config.validation else "test"
     try:
         test_data = load_split(config, split, mirror=_mirrors(config) and split == "validation", features=features)
@@ -589,6 +595,36 @@ def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseMode
     return PoseModel(
         tree, geometry, config.orientations, config.stride, channels, orientation_prior=config.orientation_prior
     )
+
+
+def _cross_validation(config: RunConfig, data: Prepared, features: EdgeFeatures, device: str) -> list[dict]:
+    """Metrics of every iteration of the fold pipelines (``OUT/folds/``) on the training images
+    each held out: a K-fold cross-validation that costs one more parse of the training set. The
+    fold region models are trained on first re-parses only, the final one on every re-parse."""
+    fold_of = assign_folds(data.names, config.folds, config.seed)
+    folds_dir = Path(config.out) / "folds"
+    order, per_fold = [], []
+    for fold in range(config.folds):
+        held = np.flatnonzero(fold_of == fold)
+        region_path = folds_dir / f"region-{fold}.pt"
+        model, _ = _load(region_path if region_path.exists() else folds_dir / f"edge-{fold}.pt", device)
+        part = subset(data, held)
+        if isinstance(model, RegionModel):
+            parser = IterativeParser(model.edge_model, model, config.iterations, features)
+            per_fold.append(evaluate_parser(parser, part, evaluation_batch(device)))
+        else:
+            per_fold.append([evaluate(model, part, evaluation_batch(device))])
+        order.extend(held.tolist())
+    ordered = subset(data, order)
+    return [
+        metrics_of(
+            part_tree_for(config),
+            ordered,
+            np.concatenate([f[i]["joints"] for f in per_fold]),
+            np.concatenate([f[i]["log_prob"] for f in per_fold]),
+        )
+        for i in range(len(per_fold[0]))
+    ]
 
 
 def _stacked_region_data(
