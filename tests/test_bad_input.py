@@ -229,6 +229,11 @@ def test_scripts_end_with_the_reason_for_a_bad_checkpoint(tmp_path):
         (["--batch-size", "0"], "batch_size must be a whole number >= 1"),
         (["--bin-coverage", "1.5"], "--bin-coverage must be in"),
         (["--stride", "500"], "--stride 500 is larger than the smallest training image side"),
+        (["--folds", "1"], "--folds must be 0 (in-sample parses) or at least 2, got 1"),
+        (["--stacked-iterations", "0"], "--stacked-iterations must be >= 1, got 0"),
+        (["--region-weight-decay", "-1"], "--region-weight-decay must be >= 0, got -1.0"),
+        (["--validation", "-2"], "--validation must be >= 0, got -2"),
+        (["--validation", "4"], "--validation 4: the training split has 4 images"),
     ],
 )
 def test_nonsensical_training_options_end_the_run_naming_them(option, message, tmp_path):

@@ -104,6 +104,7 @@ class RunConfig:
     extra: tuple[str, ...] = ()
     extra_images: int | None = None
     orientation_prior: bool = False
+    region_weight_decay: float | None = None
     folds: int = 0
     stacked_iterations: int | None = None
     validation: int = 0
@@ -370,6 +371,12 @@ def _train_parser() -> argparse.ArgumentParser:
         "model itself (default: %(default)s)",
     )
     p.add_argument(
+        "--region-weight-decay",
+        type=float,
+        help="weight decay of the region model's parameters (its pixel-level filters over the label images; "
+        "default: --weight-decay)",
+    )
+    p.add_argument(
         "--orientation-prior",
         action="store_true",
         help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
@@ -430,6 +437,8 @@ def _check_settings(config: RunConfig) -> None:
     ]
     if config.folds < 0 or config.folds == 1:
         problems.append(f"--folds must be 0 (in-sample parses) or at least 2, got {config.folds}")
+    if config.region_weight_decay is not None and config.region_weight_decay < 0:
+        problems.append(f"--region-weight-decay must be >= 0, got {config.region_weight_decay}")
     if config.stacked_iterations is not None and config.stacked_iterations < 1:
         problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
     if config.validation < 0:
@@ -541,7 +550,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         history = train(
             region_model,
             region_train,
-            train_config(config, config.region_epochs),
+            train_config(config, config.region_epochs, region=True),
             pipeline_path,
             region_resume,
             progress,
@@ -574,9 +583,10 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     return 0
 
 
-def train_config(config: RunConfig, epochs: int) -> TrainConfig:
-    """The optimiser settings of a run, for ``epochs`` epochs."""
-    return TrainConfig(epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainConfig:
+    """The optimiser settings of a run, for ``epochs`` epochs (of the region model: ``region``)."""
+    decay = config.region_weight_decay if region and config.region_weight_decay is not None else config.weight_decay
+    return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed)
 
 
 def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
@@ -641,12 +651,12 @@ def _stacked_region_data(
     ``OUT/folds/`` and picked up again by ``--resume``."""
     folds_dir = Path(config.out) / "folds"
 
-    def fitted(path: Path, model: PoseModel, part: Prepared, epochs: int) -> None:
+    def fitted(path: Path, model: PoseModel, part: Prepared, epochs: int, region: bool = False) -> None:
         resume = None
         if args.resume and path.exists():
             saved, resume = _load(path, args.device)
             model.load_state_dict(saved.state_dict())
-        train(model, part, train_config(config, epochs), path, resume, progress, payload)
+        train(model, part, train_config(config, epochs, region), path, resume, progress, payload)
 
     def train_edge(fold: int, part: Prepared) -> PoseModel:
         model = new_edge_model(config, part, features.channels).to(args.device)
@@ -655,7 +665,7 @@ def _stacked_region_data(
         return model
 
     def train_region(fold: int, model: RegionModel, part: Prepared) -> None:
-        fitted(folds_dir / f"region-{fold}.pt", model, part, config.region_epochs)
+        fitted(folds_dir / f"region-{fold}.pt", model, part, config.region_epochs, region=True)
 
     def make_parser(edge: PoseModel) -> IterativeParser:
         return IterativeParser(edge, RegionModel(edge, colour).to(args.device), config.iterations, features)
