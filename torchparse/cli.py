@@ -55,7 +55,7 @@ from .metrics import (
 )
 from .model import PoseModel, RegionModel
 from .parser import IterativeParser, evaluate_parser, region_data
-from .pose import PartTree, fit_geometry, part_axes
+from .pose import PartGeometry, PartTree, fit_geometry, part_axes
 from .pretrained import PRETRAINED, pretrained, pretrained_checkpoint
 from .region import ColourSettings
 from .stacking import assign_folds, out_of_fold_region_data
@@ -543,7 +543,9 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         region_model.to(args.device)
         parser = IterativeParser(edge_model, region_model, config.iterations, features)
         if config.folds >= 2:
-            region_train = _stacked_region_data(config, train_data, features, colour, args, progress, payload)
+            region_train = _stacked_region_data(
+                config, edge_model.geometry, train_data, features, colour, args, progress, payload
+            )
         else:
             logger.info("label images of the training images from the edge model's parses")
             region_train = region_data(parser, train_data, evaluation_batch(args.device))
@@ -602,9 +604,16 @@ def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseMode
         config.margin_bins,
         config.bin_coverage,
     )
-    return PoseModel(
-        tree, geometry, config.orientations, config.stride, channels, orientation_prior=config.orientation_prior
-    )
+    return PoseModel(tree=tree, geometry=geometry, **_edge_model_settings(config, channels))
+
+
+def _edge_model_settings(config: RunConfig, channels: int) -> dict:
+    return {
+        "num_orientations": config.orientations,
+        "stride": config.stride,
+        "in_channels": channels,
+        "orientation_prior": config.orientation_prior,
+    }
 
 
 def _cross_validation(config: RunConfig, data: Prepared, features: EdgeFeatures, device: str) -> list[dict]:
@@ -639,6 +648,7 @@ def _cross_validation(config: RunConfig, data: Prepared, features: EdgeFeatures,
 
 def _stacked_region_data(
     config: RunConfig,
+    geometry: PartGeometry,
     data: Prepared,
     features: EdgeFeatures,
     colour: ColourSettings,
@@ -648,8 +658,15 @@ def _stacked_region_data(
 ) -> Prepared:
     """The region model's training inputs out of fold (``--folds K``): every re-parse the parser
     will run, each from fold models that never saw the image; fold models are checkpointed in
-    ``OUT/folds/`` and picked up again by ``--resume``."""
+    ``OUT/folds/`` and picked up again by ``--resume``.
+
+    The fold models are made to parse as the final models will: they share the final edge model's
+    part geometry (fitted on all training poses: a few numbers per part), and each trains for
+    ``K / (K - 1)`` times the epochs on its ``(K - 1) / K`` of the images, as many optimiser steps
+    as the final model takes (with fewer steps their pairwise terms stay flatter, their parses
+    blurrier, and a region model trained on those parses misreads the final edge model's)."""
     folds_dir = Path(config.out) / "folds"
+    scale = config.folds / (config.folds - 1)
 
     def fitted(path: Path, model: PoseModel, part: Prepared, epochs: int, region: bool = False) -> None:
         resume = None
@@ -659,13 +676,14 @@ def _stacked_region_data(
         train(model, part, train_config(config, epochs, region), path, resume, progress, payload)
 
     def train_edge(fold: int, part: Prepared) -> PoseModel:
-        model = new_edge_model(config, part, features.channels).to(args.device)
-        part = reachable_poses(model, part)
-        fitted(folds_dir / f"edge-{fold}.pt", model, part, config.epochs)
+        model = PoseModel(
+            geometry=geometry, **_edge_model_settings(config, features.channels), tree=part_tree_for(config)
+        ).to(args.device)
+        fitted(folds_dir / f"edge-{fold}.pt", model, part, math.ceil(config.epochs * scale))
         return model
 
     def train_region(fold: int, model: RegionModel, part: Prepared) -> None:
-        fitted(folds_dir / f"region-{fold}.pt", model, part, config.region_epochs, region=True)
+        fitted(folds_dir / f"region-{fold}.pt", model, part, math.ceil(config.region_epochs * scale), region=True)
 
     def make_parser(edge: PoseModel) -> IterativeParser:
         return IterativeParser(edge, RegionModel(edge, colour).to(args.device), config.iterations, features)
