@@ -11,7 +11,7 @@ import torch
 
 from torchparse.data import MirroredDataset, SyntheticFigures
 from torchparse.features import EdgeFeatures
-from torchparse.learn import Prepared, TrainConfig, prepare, subset, train
+from torchparse.learn import Prepared, TrainConfig, load_checkpoint, prepare, subset, train
 from torchparse.model import PoseModel, RegionModel
 from torchparse.parser import IterativeParser, region_data
 from torchparse.pose import PartTree, fit_geometry
@@ -185,6 +185,12 @@ def test_train_script_stacks_out_of_fold_reports_on_validation_and_resumes_the_f
     assert (out / "validation_metrics.json").exists() and not (out / "test_metrics.json").exists()
     fold_files = [out / "folds" / f"{kind}-{f}.pt" for kind in ("edge", "region") for f in (0, 1)]
     stamps = [p.stat().st_mtime_ns for p in fold_files]
+    final, _ = load_checkpoint(out / "edge.pt")
+    for path in fold_files:  # the final edge model's geometry, and as many steps as the final models
+        model, saved = load_checkpoint(path)
+        assert saved["epoch"] == 2 and saved["train_config"]["epochs"] == 2
+        geometry = (model.edge_model if isinstance(model, RegionModel) else model).geometry
+        assert geometry.to_dict() == final.geometry.to_dict()
     first = json.loads((out / "validation_metrics.json").read_text())
     assert "synthetic cross-validation (5 training images, 2 folds)" in printed
     assert train_main([*args, "--resume"]) == 0  # finished fold models are read back, not trained again
