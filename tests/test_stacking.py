@@ -197,6 +197,15 @@ def test_train_script_stacks_out_of_fold_reports_on_validation_and_resumes_the_f
     assert [p.stat().st_mtime_ns for p in fold_files] == stamps
     assert json.loads((out / "validation_metrics.json").read_text()) == first
 
+    from torchparse.cli import export_main
+
+    for given, expected in ((["--iterations", "1"], 1), ([], 2)):
+        assert export_main([str(out / "model.pt"), str(tmp_path / "shipped.pt"), *given]) == 0
+        shipped = torch.load(tmp_path / "shipped.pt", weights_only=True)
+        assert IterativeParser.from_checkpoint(shipped).iterations == expected
+    with pytest.raises(SystemExit, match="--iterations must be >= 0"):
+        export_main([str(out / "model.pt"), str(tmp_path / "x.pt"), "--iterations", "-1"])
+
 
 def test_validation_images_are_the_end_of_the_training_split():
     from torchparse.cli import RunConfig, load_split

@@ -903,11 +903,19 @@ def export_main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
     p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
+    p.add_argument(
+        "--iterations",
+        type=int,
+        help="the exported parser's default number of region re-parses (default: the one it was trained with)",
+    )
     args = p.parse_args(argv)
+    _require_non_negative(args, "iterations")
     model, saved = _load(args.checkpoint, "cpu")
     if not isinstance(model, RegionModel):
         raise SystemExit(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
     parser = IterativeParser.from_checkpoint(saved)
+    if args.iterations is not None:
+        parser.iterations = args.iterations
     payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}
     save_checkpoint(args.out, payload)
     print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1024:.0f} KiB)")
