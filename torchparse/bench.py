@@ -86,12 +86,12 @@ def human_parser(num_orientations: int = 24, device: str | torch.device = "cpu")
     region = RegionModel.from_config(config)
     state = {}
     for name, value in checkpoint["state_dict"].items():
-        if name.endswith("alpha_theta"):
-            # circular linear interpolation of the angular histogram onto the new orientations
+        if name.endswith(("alpha_theta", "orientation_prior")):
+            # circular linear interpolation of the angular weights (last axis) onto the new orientations
             where = torch.arange(num_orientations, dtype=torch.float64) * trained_t / num_orientations
             low = where.floor().long()
             frac = (where - low).to(value.dtype)
-            value = value[low % trained_t] * (1 - frac) + value[(low + 1) % trained_t] * frac
+            value = value[..., low % trained_t] * (1 - frac) + value[..., (low + 1) % trained_t] * frac
         state[name] = value
     region.load_state_dict(state)
     parser = IterativeParser(region.edge_model, region, 2, EdgeFeatures(**checkpoint["parser"]["features"]))
