@@ -38,8 +38,10 @@ def test_the_pretrained_model_loads_and_parses_an_image(parser):
         torch.testing.assert_close(r.marginals.sum((2, 3, 4)), torch.ones(1, 10), rtol=1e-4, atol=1e-4)
         assert bool(torch.isfinite(r.log_partition).all())
         assert r.parse_maps.shape == (1, 10, *image.shape[:2])
-        inside = (r.map_joints[0] >= -1e-6) & (r.map_joints[0] <= np.array(image.shape[1::-1]) + 1e-6)
-        assert inside[:, 1].all()  # every part anchor lies in the image, so joints are near it
+        # every part's anchor lies in the image, so a joint is at most a part's length outside it
+        reach = max(length for length, _ in parser.edge_model.crf.skeleton.part_sizes)
+        joints = r.map_joints[0]
+        assert ((joints >= -reach) & (joints <= np.array(image.shape[1::-1]) + reach)).all(), joints
     with pytest.raises(ValueError, match="no pretrained model"):
         tp.pretrained("nonsense")
 
