@@ -604,16 +604,19 @@ def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseMode
         config.margin_bins,
         config.bin_coverage,
     )
-    return PoseModel(tree=tree, geometry=geometry, **_edge_model_settings(config, channels))
+    return edge_model_of(config, geometry, channels)
 
 
-def _edge_model_settings(config: RunConfig, channels: int) -> dict:
-    return {
-        "num_orientations": config.orientations,
-        "stride": config.stride,
-        "in_channels": channels,
-        "orientation_prior": config.orientation_prior,
-    }
+def edge_model_of(config: RunConfig, geometry: PartGeometry, channels: int) -> PoseModel:
+    """An untrained edge model of a run with the given part geometry."""
+    return PoseModel(
+        part_tree_for(config),
+        geometry,
+        config.orientations,
+        config.stride,
+        channels,
+        orientation_prior=config.orientation_prior,
+    )
 
 
 def _cross_validation(config: RunConfig, data: Prepared, features: EdgeFeatures, device: str) -> list[dict]:
@@ -676,9 +679,7 @@ def _stacked_region_data(
         train(model, part, train_config(config, epochs, region), path, resume, progress, payload)
 
     def train_edge(fold: int, part: Prepared) -> PoseModel:
-        model = PoseModel(
-            geometry=geometry, **_edge_model_settings(config, features.channels), tree=part_tree_for(config)
-        ).to(args.device)
+        model = edge_model_of(config, geometry, features.channels).to(args.device)
         fitted(folds_dir / f"edge-{fold}.pt", model, part, math.ceil(config.epochs * scale))
         return model
 

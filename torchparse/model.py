@@ -194,8 +194,17 @@ class PoseModel(nn.Module):
                     "includes this pose or add margin bins"
                 )
 
-    def unaries(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
-        """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it)."""
+    def unaries(
+        self,
+        features: Tensor,
+        sizes: Sequence[tuple[int, int]],
+        unary: Tensor | None = None,
+        edge_unaries: Tensor | None = None,
+    ) -> Tensor:
+        """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it).
+        ``edge_unaries`` are a region model's input (:meth:`RegionModel.unaries`), refused here."""
+        if edge_unaries is not None:
+            raise ValueError("edge_unaries are an input of a region model; an edge model computes its own unaries")
         return self.crf.unaries(features, self.with_support(unary, sizes, tuple(features.shape[-2:])))
 
     def nll(
@@ -213,10 +222,6 @@ class PoseModel(nn.Module):
         ``log P(L_known | I) = log Z(labelled parts clamped) - log Z``. ``edge_unaries``: a region
         model's edge responses when given (see :meth:`RegionModel.unaries`); an edge model has none.
         """
-        if edge_unaries is None:
-            return self.nll_unaries(self.unaries(features, sizes, unary), poses, known)
-        if not isinstance(self, RegionModel):
-            raise ValueError("edge_unaries are an input of a region model; an edge model computes its own unaries")
         return self.nll_unaries(self.unaries(features, sizes, unary, edge_unaries=edge_unaries), poses, known)
 
     def nll_unaries(
@@ -244,12 +249,7 @@ class PoseModel(nn.Module):
         padded to ``shape`` = ``(H, W)`` (``-inf`` at states outside an image's real size) and the
         orientation prior, if the model has one."""
         terms = [t for t in (unary, self.support(sizes, shape), self._prior(len(sizes), shape)) if t is not None]
-        if not terms:
-            return None
-        total = terms[0]
-        for term in terms[1:]:
-            total = total + term
-        return total
+        return sum(terms[1:], terms[0]) if terms else None
 
     def _prior(self, batch: int, shape: tuple[int, int]) -> Tensor | None:
         """The orientation prior as an additive unary ``(B, K, T, H', W')`` (a broadcast view)."""
