@@ -44,15 +44,21 @@ def workloads(name: str, parse_root: str) -> dict:
     feats, rgb, sizes = parser.prepare(images[:1])
     edge = parser.edge_model
     crf = edge.crf
+    if hasattr(crf, "distribution"):
+        marginals_of, map_of = (lambda phi: crf.distribution(phi).marginals), (lambda phi: crf.distribution(phi).argmax)
+        samples_of = lambda phi: crf.distribution(phi).sample(100)  # noqa: E731
+    else:  # a checkout from before PoseDistribution
+        marginals_of, map_of = (lambda phi: crf.forward_unaries(phi).marginals), crf.map_unaries
+        samples_of = lambda phi: crf.sample_unaries(phi, 100)  # noqa: E731
     with torch.inference_mode():
         phi = edge.with_support(crf.unaries(feats), sizes, tuple(feats.shape[-2:]))
-        marginals = crf.forward_unaries(phi).marginals
+        marginals = marginals_of(phi)
     return {
         "parse": lambda: bench.final_parse(parser.parse_features(feats, rgb, sizes)),
-        "sum-product": lambda: crf.forward_unaries(phi),
-        "map": lambda: crf.map_unaries(phi),
+        "sum-product": lambda: marginals_of(phi),
+        "map": lambda: map_of(phi),
         "unaries": lambda: crf.unaries(feats),
-        "samples": lambda: crf.sample_unaries(phi, 100),
+        "samples": lambda: samples_of(phi),
         "parse-maps": lambda: region.parse_maps(marginals, crf, tuple(feats.shape[-2:])),
     }
 

@@ -71,7 +71,7 @@ def _brute_force(crf, features, unary):
     _, K, T, H, W = phi.shape
     poses = enumerate_poses(K, T, H, W).to(phi.device)
     scores = torch.cat(
-        [crf.score_unaries(phi.expand(len(chunk), -1, -1, -1, -1), chunk) for chunk in poses.split(4096)]
+        [crf.distribution(phi.expand(len(chunk), -1, -1, -1, -1)).score(chunk) for chunk in poses.split(4096)]
     )
     return poses, scores
 

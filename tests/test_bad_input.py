@@ -264,7 +264,7 @@ def test_train_config_checks_its_values():
 
 
 def test_a_data_set_with_an_unreadable_image_is_evaluated_without_it(tmp_path, colour_image, caplog):
-    from torchparse.cli import RunConfig, load_split
+    from torchparse.cli import RunConfig, UsageError, load_split
 
     (tmp_path / "images").mkdir()
     _write(tmp_path / "images" / "a.png", colour_image)
@@ -295,13 +295,13 @@ def test_a_data_set_with_an_unreadable_image_is_evaluated_without_it(tmp_path, c
     # a part tree over other keypoint names than the file's is refused, naming them
     stick = {"name": "stick", "parent": None, "proximal": ["top"], "distal": ["tail"]}
     (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["top", "tail"], "parts": [stick]}))
-    with pytest.raises(SystemExit, match=r"the data set has no \['tail'\]"):
+    with pytest.raises(UsageError, match=r"the data set has no \['tail'\]"):
         load_split(config, "test")
     (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["top", "tail"]}))
-    with pytest.raises(SystemExit, match=r"--part-tree .*tree\.json: part 'stick' uses keypoint 'bottom'"):
+    with pytest.raises(UsageError, match=r"--part-tree .*tree\.json: part 'stick' uses keypoint 'bottom'"):
         load_split(config, "test")
     (tmp_path / "tree.json").write_text(json.dumps({**tree, "keypoints": ["bottom", "top"]}))
-    with pytest.raises(SystemExit, match="another order"):
+    with pytest.raises(UsageError, match="another order"):
         load_split(config, "test")
 
 

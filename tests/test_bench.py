@@ -22,7 +22,8 @@ def test_human_parser_at_another_orientation_count_keeps_the_trained_weights():
     twelve = human_parser(12).edge_model.crf.parts[1]
     # resampled on the even orientations, the angular histogram is the trained one
     torch.testing.assert_close(part.alpha_theta[::2], twelve.alpha_theta)
-    torch.testing.assert_close(part.filter, twelve.filter)
+    filters = parser.edge_model.crf.filter_bank.filters
+    torch.testing.assert_close(filters[1], human_parser(12).edge_model.crf.filter_bank.filters[1])
 
 
 def test_random_trees_have_the_asked_number_of_parts():

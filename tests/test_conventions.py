@@ -24,7 +24,7 @@ import math
 import pytest
 import torch
 
-from torchparse import FilterRotator, Part, Skeleton, TreeCRF
+from torchparse import BinnedPairwise, FilterRotator, Part, Skeleton, TreeCRF, oriented_filter_responses
 
 F64 = torch.float64
 
@@ -170,7 +170,8 @@ def randomize(crf: TreeCRF, mus, seed: int) -> None:
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for i, part in enumerate(crf.parts):
-            part.filter.copy_(torch.randn(part.filter.shape, generator=g, dtype=F64))
+            filt = crf.filter_bank.filters[i]
+            filt.copy_(torch.randn(filt.shape, generator=g, dtype=F64))
             if part.has_parent:
                 for alpha in (part.alpha_y, part.alpha_x, part.alpha_theta):
                     alpha.copy_(torch.randn(alpha.shape, generator=g, dtype=F64))
@@ -178,13 +179,28 @@ def randomize(crf: TreeCRF, mus, seed: int) -> None:
 
 
 def make_part(num_t, stride, num_bins, bin_size, angle_bin_size, mu, seed=0) -> Part:
-    part = Part((3, 2), 1, num_t, stride, num_bins, bin_size, angle_bin_size).double()
+    part = Part(num_t, stride, num_bins, bin_size, angle_bin_size).double()
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for alpha in (part.alpha_y, part.alpha_x, part.alpha_theta):
             alpha.copy_(torch.randn(alpha.shape, generator=g, dtype=F64))
     part.set_mean_offset(mu)
     return part
+
+
+def psi(part: Part, child: torch.Tensor, parent: torch.Tensor) -> torch.Tensor:
+    """The part's pairwise term of child and parent states ``(N, 3)``, through BinnedPairwise."""
+    alpha_y, alpha_x, alpha_theta, offsets, bins = part.term()
+    pw = BinnedPairwise(
+        [-1, 0],
+        [None, alpha_y],
+        [None, alpha_x],
+        [None, alpha_theta],
+        [None, offsets],
+        [None, bins],
+        part.angle_bin_size,
+    )
+    return pw.score(1, child, parent)
 
 
 def _pairs(v):
@@ -350,7 +366,7 @@ def test_rotator_linear_and_gradcheck(size, num_t):
     ],
 )
 def test_offsets_hand_computed(mu, num_t, stride, expected):
-    part = Part((2, 2), 1, num_t, stride=stride).double()
+    part = Part(num_t, stride=stride).double()
     part.set_mean_offset(mu)
     got = part.offsets()
     assert got.dtype == torch.long
@@ -364,7 +380,7 @@ def test_offsets_match_reference(num_t, stride):
     mus = [(7, -3), (0, 5), (-4.5, 1.5), (3, 3)]
     mus += [tuple(round(v, 3) for v in (torch.rand(2, generator=g, dtype=F64) * 20 - 10).tolist()) for _ in range(4)]
     for mu in mus:
-        part = Part((2, 2), 1, num_t, stride=stride).double()
+        part = Part(num_t, stride=stride).double()
         part.set_mean_offset(mu)
         expected = ref_offsets(mu, num_t, stride)
         assert part.offsets().tolist() == [list(e) for e in expected], f"mu={mu}"
@@ -377,7 +393,7 @@ def test_offsets_match_reference(num_t, stride):
 
 def test_pairwise_spatial_bins_hand_computed():
     # n = 3, b = 2: bins -1, 0, 1 hold deviations -3..-2, -1..0, 1..2; n = 3, b = 3: -4..-2, -1..1, 2..4.
-    part = Part((2, 2), 1, 4, num_bins=3, bin_size=(2, 3)).double()
+    part = Part(4, num_bins=3, bin_size=(2, 3)).double()
     with torch.no_grad():
         part.alpha_y.copy_(torch.tensor([100.0, 200.0, 300.0]))
         part.alpha_x.copy_(torch.tensor([1.0, 2.0, 3.0]))
@@ -391,7 +407,7 @@ def test_pairwise_spatial_bins_hand_computed():
             child.append((0, 10 + dy, 10 + dx))
             par.append(parent)
             want.append(-math.inf if ey is None or ex is None else ey + ex)
-    got = part.pairwise(torch.tensor(child), torch.tensor(par))
+    got = psi(part, torch.tensor(child), torch.tensor(par))
     assert got.tolist() == want
 
 
@@ -405,13 +421,13 @@ def test_pairwise_spatial_bins_hand_computed():
     ],
 )
 def test_pairwise_angle_bins_hand_computed(num_t, b_theta, expected):
-    part = Part((2, 2), 1, num_t, num_bins=1, bin_size=1, angle_bin_size=b_theta).double()
+    part = Part(num_t, num_bins=1, bin_size=1, angle_bin_size=b_theta).double()
     with torch.no_grad():
         part.alpha_theta.copy_(torch.arange(1, num_t // b_theta + 1, dtype=F64) * 10)
     for tp in range(num_t):  # d is relative: the same for every parent orientation
         child = torch.tensor([((tp + d) % num_t, 3, 3) for d in range(num_t)])
         parent = torch.tensor([(tp, 3, 3)] * num_t)
-        assert part.pairwise(child, parent).tolist() == expected, f"parent t'={tp}"
+        assert psi(part, child, parent).tolist() == expected, f"parent t'={tp}"
 
 
 PAIRWISE_CASES = [
@@ -433,7 +449,7 @@ def test_pairwise_matches_reference(num_t, stride, num_bins, bin_size, b_theta, 
     states = states_of(num_t, 5, 5)
     child = torch.tensor([s for s in states for _ in states])
     parent = torch.tensor([p for _ in states for p in states])
-    got = part.pairwise(child, parent).tolist()
+    got = psi(part, child, parent).tolist()
     want = [ref.psi(c, p) for c in states for p in states]
     finite = sum(math.isfinite(v) for v in want)
     assert 0 < finite < len(want)  # both supported and unsupported pairs are exercised
@@ -453,9 +469,9 @@ MUS4 = [None, (-2, 0), (1, 2), (3, 1)]
 
 def ref_unaries(crf: TreeCRF, feats: torch.Tensor) -> torch.Tensor:
     maps = []
-    for part in crf.parts:
-        bank = part.filter_bank().detach()
-        maps.append(ref_correlate(bank, part.rotator.anchor, feats, crf.stride))
+    for i in range(crf.num_parts):
+        bank = crf.filter_bank.bank(i).detach()
+        maps.append(ref_correlate(bank, crf.filter_bank.rotators[i].anchor, feats, crf.stride))
     return torch.stack(maps, 1)
 
 
@@ -612,14 +628,13 @@ def test_t1_unary_is_plain_correlation(size):
     feats = torch.randn(2, 2, 5, 6, dtype=F64, generator=g)
     filt = torch.randn(2, *size, dtype=F64, generator=g)
     expected = plain_correlation(filt, feats)
-    part = Part(size, 2, 1, has_parent=False).double()
-    with torch.no_grad():
-        part.filter.copy_(filt)
-    torch.testing.assert_close(part.unary(feats)[:, 0], expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        oriented_filter_responses(feats, [filt], 1, method="direct")[:, 0, 0], expected, rtol=1e-12, atol=1e-12
+    )
     for method in ("direct", "fft"):
         crf = TreeCRF(Skeleton(["p"], [-1], [size]), 2, 1, 1, unary_method=method).double()
         with torch.no_grad():
-            crf.parts[0].filter.copy_(filt)
+            crf.filter_bank.filters[0].copy_(filt)
         torch.testing.assert_close(crf.unaries(feats)[:, 0, 0], expected, rtol=1e-10, atol=1e-10, msg=method)
 
 
@@ -629,10 +644,7 @@ def test_t1_unary_single_pixel_probe():
     filt = torch.arange(1.0, 7.0, dtype=F64).view(1, 2, 3)  # [[1, 2, 3], [4, 5, 6]], anchor (0, 1) holds 2
     feats = torch.zeros(1, 1, 5, 6, dtype=F64)
     feats[0, 0, 2, 3] = 1.0
-    part = Part((2, 3), 1, 1, has_parent=False).double()
-    with torch.no_grad():
-        part.filter.copy_(filt)
-    out = part.unary(feats)[0, 0]
+    out = oriented_filter_responses(feats, [filt], 1, method="direct")[0, 0, 0]
     expected = torch.zeros(5, 6, dtype=F64)
     expected[2, 2:5] = torch.tensor([3.0, 2.0, 1.0])
     expected[1, 2:5] = torch.tensor([6.0, 5.0, 4.0])
@@ -787,6 +799,6 @@ def test_bad_skeleton(names, parents, sizes, match):
 )
 def test_bad_part(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        Part((3, 2), 1, 4, **kwargs)
+        Part(4, **kwargs)
     with pytest.raises(ValueError, match=match):
         TreeCRF(Skeleton(**CHAIN3), 1, 4, **kwargs)

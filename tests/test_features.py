@@ -180,7 +180,7 @@ def test_oriented_features_run_through_a_tree_crf():
     features, _ = oriented_edges([image], num_bins=4)
     crf = tp.TreeCRF(tp.Skeleton(["a", "b"], [-1, 0], [(3, 3), (3, 1)]), in_channels=4, num_orientations=4)
     with torch.no_grad():
-        crf.parts[0].filter[0].fill_(1.0)
+        crf.filter_bank.filters[0][0].fill_(1.0)
     out = crf(features)
     assert out.marginals.shape == (1, 2, 4, 60, 50)
     assert torch.isfinite(out.log_partition).all()
@@ -202,10 +202,10 @@ def small_crf(channels: int = 1) -> tp.TreeCRF:
     sk = tp.Skeleton(["torso", "left_arm"], [-1, 0], [(4, 3), (3, 2)])
     crf = tp.TreeCRF(sk, in_channels=channels, num_orientations=4)
     with torch.no_grad():
-        crf.parts[0].filter.zero_()
-        crf.parts[0].filter[0, 0, 0] = 2.0  # positive: light
-        crf.parts[0].filter[0, 3, 2] = -1.0  # negative: dark
-        crf.parts[1].filter.fill_(-0.5)
+        crf.filter_bank.filters[0].zero_()
+        crf.filter_bank.filters[0][0, 0, 0] = 2.0  # positive: light
+        crf.filter_bank.filters[0][0, 3, 2] = -1.0  # negative: dark
+        crf.filter_bank.filters[1].fill_(-0.5)
     return crf
 
 

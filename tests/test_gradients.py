@@ -34,7 +34,7 @@ def _functional(crf, names):
 @pytest.mark.parametrize("which", ["filter", "alpha", "features"])
 def test_gradcheck(case, which):
     crf, feats, weights = _inputs(case)
-    names = [n for n, _ in crf.named_parameters() if (which == "filter") == n.endswith("filter")]
+    names = [n for n, _ in crf.named_parameters() if (which == "filter") == n.startswith("filter_bank.")]
     if which == "features":
         names = []
         feats.requires_grad_(True)
@@ -66,7 +66,7 @@ def test_alpha_gradient_is_expected_bin_count():
     (grad,) = torch.autograd.grad(crf.log_partition(feats).sum(), part.alpha_y)
     poses, scores = brute_force(crf, feats)
     prob = (scores - torch.logsumexp(scores, 0)).exp()
-    (_ky, sy), _ = part.spatial_kernels()
+    (_ky, sy), _ = crf.pairwise().spatial_kernels(2)
     oy = part.offsets()[poses[:, 1, 0], 0]
     q = poses[:, 2, 1] - poses[:, 1, 1] - oy - sy
     ok = torch.isfinite(scores)

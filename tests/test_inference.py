@@ -6,6 +6,9 @@ import pytest
 import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
+from torchparse import LogSemiring
+from torchparse.passing import downward, upward
+
 # tree, T, stride, feature (H, W), num_bins, bin_size, angle_bin_size
 CASES = [
     ("chain", 1, 1, (3, 3), 3, 1, 1),
@@ -154,9 +157,10 @@ def test_every_part_carries_the_same_partition_function(case):
     """Unnormalised beliefs of every part sum to Z: catches a mis-scaled downward message."""
     crf, feats, unary = _setup(case, seed=5, with_unary=True)
     phi = crf.unaries(feats, unary)
-    beliefs, messages = crf._upward(phi, __import__("torchparse").LogSemiring)
-    outside = crf._downward(phi, messages)
-    log_z = crf.log_partition_unaries(phi)
+    pairwise = crf.pairwise()
+    beliefs, messages = upward(phi, pairwise, LogSemiring)
+    outside = downward(phi, messages, pairwise, LogSemiring)
+    log_z = crf.distribution(phi).log_partition
     for b, o in zip(beliefs, outside, strict=True):
         torch.testing.assert_close(torch.logsumexp((b + o).flatten(1), 1), log_z, rtol=1e-12, atol=1e-12)
 
@@ -178,10 +182,10 @@ def test_part_channels_read_only_their_own_features(method):
     """By FFT each part's own channels are transformed: parts 1 and 2, and 0 and 3, share a reach
     but not their channels."""
     crf = make_crf("branch", 3, num_bins=3, part_channels=[[0], [1, 2], [2], [0, 1]], C=3, unary_method=method)
-    assert crf.parts[1].reach == crf.parts[2].reach and crf.parts[0].reach == crf.parts[3].reach
+    assert crf.filter_bank.reach(1) == crf.filter_bank.reach(2) and crf.filter_bank.reach(0) == crf.filter_bank.reach(3)
     g = torch.Generator().manual_seed(0)
     feats = torch.randn(1, 3, 3, 3, generator=g, dtype=torch.float64)
-    assert crf.parts[1].filter.shape[0] == 2
+    assert crf.filter_bank.filters[1].shape[0] == 2
     out = crf(feats)
     _poses, scores = brute_force(crf, feats)
     torch.testing.assert_close(out.log_partition[0], torch.logsumexp(scores, 0), rtol=1e-10, atol=1e-10)
@@ -216,15 +220,14 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
 
     def both() -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
-            kept = crf.forward_unaries(phi).log_partition
-            for p in crf.parts:
-                p._stage_cache.clear()  # built anew
-            return kept, crf.forward_unaries(phi).log_partition
+            kept = crf.distribution(phi).log_partition
+            crf._kept.clear()  # built anew
+            return kept, crf.distribution(phi).log_partition
 
     kept, fresh = both()
     torch.testing.assert_close(kept, fresh, rtol=0, atol=0)
     part = crf.parts[2]
-    assert part._stage_cache, "stages were not kept under no_grad"
+    assert crf._kept, "stages were not kept under no_grad"
     with torch.no_grad():
         part.alpha_x[0] += 2.0
     changed, fresh = both()
@@ -236,7 +239,7 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     assert not torch.equal(moved, changed)
     crf.float()
     with torch.no_grad():
-        assert crf.forward_unaries(phi.float()).log_partition.dtype == torch.float32
+        assert crf.distribution(phi.float()).log_partition.dtype == torch.float32
 
 
 def test_stages_and_spectra_kept_under_inference_mode_do_not_reach_autograd():

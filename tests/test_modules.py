@@ -58,9 +58,10 @@ def test_bad_symmetric_pairs(pairs, match):
 def test_tree_crf_is_an_ordinary_module():
     crf = tp.TreeCRF(tp.Skeleton.human10(), in_channels=2, num_orientations=6, stride=4)
     names = {n for n, _ in crf.named_parameters()}
-    assert "parts.0.filter" in names and "parts.0.alpha_y" not in names  # the root has no pairwise term
-    assert {"parts.3.filter", "parts.3.alpha_y", "parts.3.alpha_x", "parts.3.alpha_theta"} <= names
+    assert "filter_bank.filters.0" in names and "parts.0.alpha_y" not in names  # the root has no pairwise term
+    assert {"filter_bank.filters.3", "parts.3.alpha_y", "parts.3.alpha_x", "parts.3.alpha_theta"} <= names
     assert all(isinstance(p, tp.Part) for p in crf.parts)
+    assert isinstance(crf.filter_bank, tp.OrientedFilterBank)
     with torch.no_grad():
         for p in crf.parameters():
             p.normal_()
@@ -113,3 +114,20 @@ def test_human_model_end_to_end_on_a_realistic_map():
     feats.requires_grad_(True)
     crf(feats).marginals[:, 1, :, 10, 10].sum().backward()
     assert feats.grad is not None and torch.isfinite(feats.grad).all() and feats.grad.abs().sum() > 0
+
+
+def test_checkpoints_with_filters_in_the_parts_still_load():
+    """State dicts written when each part held its filter (``parts.i.filter``) load into the bank."""
+    crf = tp.TreeCRF(tp.Skeleton.human10(), in_channels=2, num_orientations=6, stride=4)
+    with torch.no_grad():
+        for p in crf.parameters():
+            p.normal_()
+    old = {
+        (k.replace("filter_bank.filters.", "parts.") + ".filter" if k.startswith("filter_bank.filters.") else k): v
+        for k, v in crf.state_dict().items()
+    }
+    assert "parts.4.filter" in old and not any(k.startswith("filter_bank") for k in old)
+    again = tp.TreeCRF(tp.Skeleton.human10(), in_channels=2, num_orientations=6, stride=4)
+    again.load_state_dict(old)
+    for mine, theirs in zip(again.filter_bank.filters, crf.filter_bank.filters, strict=True):
+        assert torch.equal(mine, theirs)

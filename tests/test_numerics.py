@@ -9,6 +9,7 @@ import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
 import torchparse as tp
+from torchparse.passing import downward, upward
 from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring
 
 
@@ -106,7 +107,7 @@ def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channel
     for crf in crfs.values():
         crf.load_state_dict(crfs["direct"].state_dict())
     # the long part's canvas (69 x 69) is past the threshold at strides 1 to 3, not at 8
-    assert [crfs["auto"]._use_fft(p) for p in crfs["auto"].parts] == [False, False, False, stride < 8]
+    assert [crfs["auto"].filter_bank.uses_fft(i) for i in range(4)] == [False, False, False, stride < 8]
     feats = torch.randn(2, channels, 45, 37, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-45 // stride), -(-37 // stride), generator=g, dtype=torch.float64)
     _assert_same_unaries_and_gradients(crfs, feats, weights)
@@ -125,8 +126,8 @@ def test_parts_sharing_a_canvas_are_correlated_together_with_the_same_numbers(st
             p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
     crfs["fft"].load_state_dict(crfs["direct"].state_dict())
     merged = []
-    original = tp.TreeCRF._direct_unaries
-    monkeypatch.setattr(tp.TreeCRF, "_direct_unaries", lambda self, m, f: merged.append(m) or original(self, m, f))
+    original = tp.OrientedFilterBank._direct
+    monkeypatch.setattr(tp.OrientedFilterBank, "_direct", lambda self, m, f: merged.append(m) or original(self, m, f))
     feats = torch.randn(2, 3, 21, 17, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-21 // stride), -(-17 // stride), generator=g, dtype=torch.float64)
     _assert_same_unaries_and_gradients(crfs, feats, weights)
@@ -168,9 +169,9 @@ def test_kept_filter_spectra_follow_the_filters_and_the_image_size(stride):
 
     small = torch.randn(1, 2, 13, 11, generator=g, dtype=torch.float64)  # smaller than the filter canvases
     check(small)
-    assert fft._filter_spectra, "spectra were not kept under no_grad"
+    assert fft.filter_bank._kept, "spectra were not kept under no_grad"
     with torch.no_grad():
-        fft.parts[1].filter[0, 2, 1] += 3.0
+        fft.filter_bank.filters[1][0, 2, 1] += 3.0
     check(small)
     check(torch.randn(2, 2, 30, 21, generator=g, dtype=torch.float64))
 
@@ -183,25 +184,25 @@ def test_kept_filter_banks_follow_the_filters_dtype_and_device():
     crf = tp.TreeCRF(sk, in_channels=2, num_orientations=4, stride=2, unary_method="direct").double()
     g = torch.Generator().manual_seed(5)
     with torch.no_grad():
-        for part in crf.parts:
-            part.filter.copy_(torch.randn(part.filter.shape, generator=g, dtype=torch.float64))
+        for f in crf.filter_bank.filters:
+            f.copy_(torch.randn(f.shape, generator=g, dtype=torch.float64))
     feats = torch.randn(1, 2, 17, 13, generator=g, dtype=torch.float64)
 
     def fresh() -> torch.Tensor:
-        maps = [part.unary(feats.to(part.filter.dtype), part.rotator(part.filter)) for part in crf.parts]
-        return torch.stack(maps, 1)
+        filters = list(crf.filter_bank.filters)
+        return tp.oriented_filter_responses(feats.to(filters[0].dtype), filters, 4, stride=2, method="direct")
 
     with torch.no_grad():
         torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
-        assert all(part._bank_cache for part in crf.parts), "banks were not kept under no_grad"
-        crf.parts[1].filter[1, 3, 1] += 2.0  # part 1 shares a conv2d with part 0
+        assert all(("bank", i) in crf.filter_bank._kept for i in range(3)), "banks were not kept under no_grad"
+        crf.filter_bank.filters[1][1, 3, 1] += 2.0  # part 1 shares a conv2d with part 0
         torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
     crf.float()
     with torch.inference_mode():
         torch.testing.assert_close(crf.unaries(feats.float()), fresh(), rtol=1e-5, atol=1e-5)
     crf.double()
     crf.unaries(feats).sum().backward()
-    assert all(part.filter.grad is not None and bool(part.filter.grad.abs().sum() > 0) for part in crf.parts)
+    assert all(f.grad is not None and bool(f.grad.abs().sum() > 0) for f in crf.filter_bank.filters)
 
 
 @pytest.mark.parametrize("scale", [1.0, 80.0])
@@ -214,13 +215,14 @@ def test_deferred_checks_agree_with_immediate_ones_and_rerun_inaccurate_passes(s
     phi = torch.randn(2, 4, 4, 11, 9, generator=g) * scale
     phi[1, :, :, 8:] = -math.inf  # a batch's padding
     crf.defer_checks = False
-    want = crf.forward_unaries(phi)
-    want_log_z = crf.log_partition_unaries(phi)
+    want = crf.distribution(phi)
+    want_log_z = crf.distribution(phi).log_partition
     reads = []
     real = DeferredChecks.inaccurate
     monkeypatch.setattr(DeferredChecks, "inaccurate", lambda self: reads.append(real(self)) or reads[-1])
     crf.defer_checks = True
-    got = crf.forward_unaries(phi)
+    got = crf.distribution(phi)
+    _ = got.marginals
     assert reads == [scale > 1.0]  # one read for the whole pass; a rerun where it was inaccurate
     torch.testing.assert_close(got.log_partition, want.log_partition, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(got.marginals, want.marginals, rtol=1e-4, atol=1e-5)
@@ -228,8 +230,8 @@ def test_deferred_checks_agree_with_immediate_ones_and_rerun_inaccurate_passes(s
     finite = torch.isfinite(want.log_marginals)
     assert torch.equal(torch.isfinite(got.log_marginals), finite)
     torch.testing.assert_close(got.log_marginals[finite], want.log_marginals[finite], rtol=1e-4, atol=1e-3)
-    torch.testing.assert_close(crf.log_partition_unaries(phi), want_log_z, rtol=1e-5, atol=1e-4)
-    assert crf.sample_unaries(phi, 3, torch.Generator().manual_seed(0)).shape == (3, 2, 4, 3)
+    torch.testing.assert_close(crf.distribution(phi).log_partition, want_log_z, rtol=1e-5, atol=1e-4)
+    assert crf.distribution(phi).sample(3, torch.Generator().manual_seed(0)).shape == (3, 2, 4, 3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no GPU on this machine)")
@@ -238,22 +240,23 @@ def test_a_cuda_parse_pass_reads_nothing_back_inside_its_loop():
     feats = torch.randn(2, 2, 24, 20, device="cuda")
     with torch.no_grad():
         phi = crf.unaries(feats)
-        crf.forward_unaries(phi)  # stages and spectra built (they read their offsets once)
-        crf.map_unaries(phi)
+        _ = crf.distribution(phi).marginals  # stages and spectra built (they read their offsets once)
+        _ = crf.distribution(phi).argmax
         torch.cuda.synchronize()
         torch.cuda.set_sync_debug_mode("error")
         try:
             crf.unaries(feats, check_values=False)
+            pairwise = crf.pairwise()
             with DeferredChecks():
-                _, messages = crf._upward(phi, LogSemiring)
-                crf._downward(phi, messages)
-            crf._upward(phi, MaxSemiring)
+                _, messages = upward(phi, pairwise, LogSemiring)
+                downward(phi, messages, pairwise, LogSemiring)
+            upward(phi, pairwise, MaxSemiring)
         finally:
             torch.cuda.set_sync_debug_mode(0)
 
 
 def test_fft_lengths_are_the_smallest_even_5_smooth_ones():
-    from torchparse.crf import fast_length
+    from torchparse.filters import fast_length
 
     def smooth_even(m: int) -> bool:
         if m % 2:

@@ -10,8 +10,7 @@ import torch
 from helpers import brute_force, make_crf
 
 import torchparse as tp
-from torchparse import region
-from torchparse.crf import TreeCRF
+from torchparse import passing, region
 from torchparse.data import SyntheticFigures
 from torchparse.features import EdgeFeatures
 from torchparse.learn import prepare
@@ -27,6 +26,7 @@ from torchparse.region import (
     part_groups,
     part_masks,
 )
+from torchparse.semiring import MaxSemiring
 
 
 def _crf(T: int, stride: int) -> tp.TreeCRF:
@@ -39,7 +39,7 @@ def _rendered(marginals: torch.Tensor, crf: tp.TreeCRF, size: tuple[int, int]) -
     B, K, T, Hg, Wg = marginals.shape
     out = torch.zeros(B, K, *size, dtype=marginals.dtype)
     for k, mask in enumerate(part_masks(crf)):
-        ay, ax = crf.parts[k].rotator.anchor
+        ay, ax = crf.filter_bank.rotators[k].anchor
         hc, wc = mask.shape[-2:]
         for b in range(B):
             for t in range(T):
@@ -112,9 +112,9 @@ def test_rectangles_that_are_not_point_reflections_are_left_to_the_torch_loop(mo
 
 def test_part_masks_are_the_part_rectangles():
     crf = _crf(4, 1)
-    for part, mask in zip(crf.parts, part_masks(crf), strict=True):
-        h, w = part.size
-        ay, ax = part.rotator.anchor
+    for rot, mask in zip(crf.filter_bank.rotators, part_masks(crf), strict=True):
+        h, w = rot.size
+        ay, ax = rot.anchor
         upright = torch.zeros_like(mask[0])
         upright[ay : ay + h, ax - w // 2 : ax - w // 2 + w] = 1  # theta = 0 points down the image
         torch.testing.assert_close(mask[0], upright)
@@ -195,8 +195,8 @@ def test_latent_parts_are_marginalised_exactly(known):
     truth = poses[17][None]
     mask = torch.tensor(known)[None]
     phi = crf.unaries(features)
-    clamped = crf.log_partition_unaries(phi + clamp_unary(phi, truth, mask))
-    log_p = clamped - crf.log_partition_unaries(phi)
+    clamped = crf.distribution(phi + clamp_unary(phi, truth, mask)).log_partition
+    log_p = clamped - crf.distribution(phi).log_partition
     match = (poses[:, mask[0]] == truth[:, mask[0]]).all(-1).all(-1)
     expected = torch.logsumexp(scores[match], 0) - torch.logsumexp(scores, 0)
     torch.testing.assert_close(log_p[0], expected)
@@ -222,7 +222,7 @@ def test_the_region_model_starts_as_the_edge_model():
     both = torch.cat([feats, labels], 1)
     torch.testing.assert_close(region.unaries(both, sizes), edge.unaries(feats, sizes))
     with torch.no_grad():
-        region.crf.parts[3].filter.add_(0.1)
+        region.crf.filter_bank.filters[3].add_(0.1)
     assert not torch.allclose(region.unaries(both, sizes), edge.unaries(feats, sizes))
     assert not any(p.requires_grad for p in region.edge_model.parameters())
     with pytest.raises(ValueError, match="C_e \\+ G"):
@@ -320,21 +320,21 @@ def test_parse_results_compute_the_pose_and_parse_maps_when_read_and_equal_the_d
     parser = IterativeParser(edge, region, iterations=2, features=EdgeFeatures(blur=1.0))
     images = [data[0].image, data[1].image[:30, :33]]
     calls = []
-    real_map = TreeCRF.map_unaries
-    monkeypatch.setattr(TreeCRF, "map_unaries", lambda crf, phi: calls.append(crf) or real_map(crf, phi))
+    real_descend = passing.descend
+    monkeypatch.setattr("torchparse.distribution.descend", lambda *args: calls.append(args[2]) or real_descend(*args))
     out = parser(images)
     assert calls == []  # nothing read yet: no max-product pass has run
     final = out[-1].map_poses
-    assert calls == [region.crf] and torch.equal(out[-1].map_poses, final) and len(calls) == 1
+    assert calls == [MaxSemiring] and torch.equal(out[-1].map_poses, final) and len(calls) == 1
     feats, _, sizes = parser.prepare(images)
     with torch.inference_mode():
         edge_phi = edge.unaries(feats, sizes)
-        torch.testing.assert_close(out[0].marginals, edge.crf.forward_unaries(edge_phi).marginals)
-        assert torch.equal(out[0].map_poses, edge.crf.map_unaries(edge_phi))
+        torch.testing.assert_close(out[0].marginals, edge.crf.distribution(edge_phi).marginals)
+        assert torch.equal(out[0].map_poses, edge.crf.distribution(edge_phi).argmax)
         maps = parse_maps(out[0].marginals, edge.crf, tuple(feats.shape[-2:]))
         torch.testing.assert_close(out[0].parse_maps[0], maps[0])
         region_phi = region.unaries(torch.cat([feats, out[2].label_images], 1), sizes)
-        assert torch.equal(final, region.crf.map_unaries(region_phi))
+        assert torch.equal(final, region.crf.distribution(region_phi).argmax)
     assert out[0].map_joints.shape == (2, 14, 2) and "iteration=2" in repr(out[2])
     restored = pickle.loads(pickle.dumps(out[1]))  # values travel, the models behind them do not
     assert torch.equal(restored.map_poses, out[1].map_poses) and restored.map_joints.shape == (2, 14, 2)

@@ -208,12 +208,12 @@ def test_train_script_stacks_out_of_fold_reports_on_validation_and_resumes_the_f
 
 
 def test_validation_images_are_the_end_of_the_training_split():
-    from torchparse.cli import RunConfig, load_split
+    from torchparse.cli import RunConfig, UsageError, load_split
 
     config = RunConfig(train_images=7, validation=2, image_size=(48, 40))
     train_part = load_split(config, "train")
     held = load_split(config, "validation")
     everything = load_split(RunConfig(train_images=7, image_size=(48, 40)), "train")
     assert everything.names == train_part.names + held.names and len(held) == 2
-    with pytest.raises(SystemExit, match="--validation 7: the training split has 7 images"):
+    with pytest.raises(UsageError, match="--validation 7: the training split has 7 images"):
         load_split(RunConfig(train_images=7, validation=7, image_size=(48, 40)), "validation")

@@ -6,9 +6,12 @@ CRF learning, and iterative parsing with per-image colour models (``IterativePar
 """
 
 from .allocator import keep_freed_memory
-from .crf import CRFOutput, TreeCRF
+from .crf import TreeCRF
+from .distribution import PoseDistribution
 from .features import EdgeFeatures
+from .filters import OrientedFilterBank, oriented_filter_responses
 from .model import PoseModel, RegionModel, UnsupportedPoseError
+from .pairwise import BinnedPairwise
 from .parser import IterativeParser, ParseResult, load_parser
 from .part import Part
 from .pose import PartGeometry, PartSpec, PartTree, fit_geometry
@@ -20,18 +23,20 @@ from .skeleton import HUMAN10_NAMES, Skeleton
 
 __all__ = [
     "HUMAN10_NAMES",
-    "CRFOutput",
+    "BinnedPairwise",
     "ColourSettings",
     "EdgeFeatures",
     "FilterRotator",
     "IterativeParser",
     "LogSemiring",
     "MaxSemiring",
+    "OrientedFilterBank",
     "ParseResult",
     "Part",
     "PartGeometry",
     "PartSpec",
     "PartTree",
+    "PoseDistribution",
     "PoseModel",
     "RegionModel",
     "Skeleton",
@@ -41,6 +46,7 @@ __all__ = [
     "keep_freed_memory",
     "load_parser",
     "orientation_angles",
+    "oriented_filter_responses",
     "parse_maps",
     "pretrained",
 ]

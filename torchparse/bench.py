@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -135,8 +136,8 @@ def random_tree_crf(
     crf = TreeCRF(skeleton, channels, num_orientations, stride=2, num_bins=7, bin_size=2, part_channels=part_channels)
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for part in crf.parts:
-            part.filter.copy_(torch.randn(part.filter.shape, generator=gen) * 0.3)
+        for part, filt in zip(crf.parts, crf.filter_bank.filters, strict=True):
+            filt.copy_(torch.randn(filt.shape, generator=gen) * 0.3)
             part.set_mean_offset([float(v) for v in rng.uniform(-12, 12, 2)])
             for name in ("alpha_y", "alpha_x", "alpha_theta"):
                 if hasattr(part, name):
@@ -160,26 +161,34 @@ def per_part_unaries(
     """The unaries ``(B, K, T, H', W')`` by one conv2d per part with its rotated bank (optionally
     on tensors in ``memory_format``)."""
     maps = []
-    for i, (part, bank) in enumerate(zip(crf.parts, banks, strict=True)):
-        own = crf._own_channels(i, features)
+    for i, bank in enumerate(banks):
+        own = crf.filter_bank._own_channels(i, features)
         if memory_format is not None:
             own, bank = own.contiguous(memory_format=memory_format), bank.contiguous(memory_format=memory_format)
-        maps.append(part.unary(own, bank))
+        maps.append(_conv(crf, i, own, bank))
     return torch.stack(maps, 1)
+
+
+def _conv(crf: TreeCRF, i: int, features: torch.Tensor, bank: torch.Tensor, groups: int = 1) -> torch.Tensor:
+    """``features`` correlated with ``bank`` on part ``i``'s canvas and anchor, as ``groups`` groups."""
+    rot = crf.filter_bank.rotators[i]
+    (hc, wc), (ay, ax) = rot.canvas_size, rot.anchor
+    padded = F.pad(features, (ax, wc - 1 - ax, ay, hc - 1 - ay))
+    return F.conv2d(padded, bank, stride=crf.stride, groups=groups)
 
 
 def grouped_unaries(crf: TreeCRF, features: torch.Tensor, banks: list[torch.Tensor]) -> torch.Tensor:
     """The unaries by one grouped conv2d per canvas and anchor, each part sharing them a group
     reading its own channels (what the library does not do: it gained nothing here)."""
     together: dict[tuple, list[int]] = {}
-    for i, part in enumerate(crf.parts):
-        key = (part.rotator.canvas_size, part.rotator.anchor, len(crf.part_channels[i]))
+    for i, rot in enumerate(crf.filter_bank.rotators):
+        key = (rot.canvas_size, rot.anchor, len(crf.part_channels[i]))
         together.setdefault(key, []).append(i)
     maps: list[torch.Tensor] = [features] * crf.num_parts
     for members in together.values():
-        own = torch.cat([crf._own_channels(i, features) for i in members], 1)
+        own = torch.cat([crf.filter_bank._own_channels(i, features) for i in members], 1)
         bank = torch.cat([banks[i] for i in members])
-        out = crf.parts[members[0]].unary(own, bank, groups=len(members))
+        out = _conv(crf, members[0], own, bank, groups=len(members))
         for i, response in zip(members, out.split(crf.num_orientations, 1), strict=True):
             maps[i] = response
     return torch.stack(maps, 1)
@@ -239,9 +248,11 @@ class Bench:
         feats, rgb = feats.to(self.device), rgb.to(self.device)
         self.add("parse", "unary filter responses (10 parts)", batch, self.time(lambda: edge.unaries(feats, sizes)))
         phi = edge.unaries(feats, sizes)
-        self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.forward_unaries(phi)))
-        self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.map_unaries(phi)))
-        self.add("parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.sample_unaries(phi, 100)))
+        self.add("parse", "sum-product (upward + downward)", batch, self.time(lambda: crf.distribution(phi).marginals))
+        self.add("parse", "MAP (max-product + backtracking)", batch, self.time(lambda: crf.distribution(phi).argmax))
+        self.add(
+            "parse", "100 samples (upward + ancestral)", batch, self.time(lambda: crf.distribution(phi).sample(100))
+        )
         # Each variant is timed on its own: timed in turns (one call of each per round) every one
         # of them ran 3-20 % slower, the buffers and caches of one no longer those of the next.
         full = self.time(lambda: final_parse(parser.parse_features(feats, rgb, sizes)))
@@ -302,7 +313,7 @@ class Bench:
                 self._unary_methods(name, crf, x)
 
     def _unary_methods(self, name: str, crf: TreeCRF, x: torch.Tensor) -> None:
-        banks = [part.filter_bank() for part in crf.parts]
+        banks = [crf.filter_bank.bank(i) for i in range(crf.num_parts)]
         reference = _unaries_by(crf, "fft", x)
         methods = {
             "FFT": lambda: _unaries_by(crf, "fft", x),
@@ -312,7 +323,7 @@ class Bench:
         }
         if len(set(crf.part_channels)) > 1:  # parts reading different channels: as the groups of one conv2d
             methods["grouped conv2d"] = lambda: grouped_unaries(crf, x, banks)
-        picked = sorted({"FFT" if crf._use_fft(part) else "direct" for part in crf.parts})
+        picked = sorted({"FFT" if crf.filter_bank.uses_fft(i) else "direct" for i in range(crf.num_parts)})
         for what, method in methods.items():
             difference = float((method() - reference).abs().amax())
             note = f"max |diff| {difference:.1e}" + (f"; 'auto' picks {' and '.join(picked)}" if what == "FFT" else "")

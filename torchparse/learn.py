@@ -1,31 +1,32 @@
 """CRF parameter estimation (the paper's "Learning"): minimise the mean of -log P(L_gt | I).
 
-``prepare`` turns labelled examples into feature maps once; ``train`` fits a :class:`PoseModel`
-with torch.optim on minibatches, seeded and reproducible, checkpointing atomically after every
-epoch; ``evaluate`` reports the paper's score, strict PCP and PCK.
+``train`` fits a :class:`PoseModel` on examples prepared once (``prepare``, from
+:mod:`torchparse.batching`) with torch.optim on minibatches, seeded and reproducible,
+checkpointing atomically after every epoch (:mod:`torchparse.checkpoint`); ``evaluate`` reports
+the paper's score, strict PCP and PCK.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import os
-import pickle
 import signal
-import tempfile
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from .data.base import Example
-from .model import PoseModel, UnsupportedPoseError, model_from_config
+from .batching import Prepared, batches, concat_prepared, pad_batch, prepare, subset
+from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint, read_checkpoint, save_checkpoint
+from .model import PoseModel, UnsupportedPoseError
 
+# Re-exported with the training API: prepared examples (torchparse.batching) and checkpoint files
+# (torchparse.checkpoint), which parsing uses too without importing training.
 __all__ = [
+    "CHECKPOINT_FORMAT",
     "Prepared",
     "TrainConfig",
     "TrainingInterruptedError",
@@ -33,112 +34,16 @@ __all__ = [
     "concat_prepared",
     "evaluate",
     "load_checkpoint",
+    "pad_batch",
     "prepare",
     "read_checkpoint",
     "save_checkpoint",
     "shard_batch",
+    "subset",
     "train",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class Prepared:
-    """Examples with their features computed once: all lists of the same length ``N``.
-
-    Attributes:
-        features: ``N`` tensors ``(C, h, w)``.
-        joints: ``(N, J, 2)`` float64 keypoints; labelled: ``(N, J)`` bool.
-        names: image names.
-        images: the RGB uint8 images ``(h, w, 3)`` when kept (the region model needs them).
-        edge_unaries: for a region model's examples, the edge responses ``phi^e`` ``(K, T, h', w')``
-            to use instead of its own edge model's (out-of-fold responses, see
-            :mod:`torchparse.stacking`); ``None``: computed by the region model's edge model.
-        skipped: why examples of the source were left out (e.g. an image file that cannot be read).
-    """
-
-    features: list[Tensor]
-    joints: np.ndarray
-    labelled: np.ndarray
-    names: list[str]
-    images: list[np.ndarray] | None = None
-    skipped: list[str] = field(default_factory=list)
-    edge_unaries: list[Tensor] | None = None
-
-    def __len__(self) -> int:
-        return len(self.features)
-
-    @property
-    def sizes(self) -> list[tuple[int, int]]:
-        """Each example's real ``(h, w)``."""
-        return [tuple(f.shape[-2:]) for f in self.features]
-
-
-def prepare(
-    examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor], keep_images: bool = False
-) -> Prepared:
-    """Compute features ``(C, h, w)`` of every example's image with ``featurize`` (and keep the
-    images themselves if asked)."""
-    feats = [featurize(e.image) for e in examples]
-    joints = np.stack([e.joints for e in examples]) if examples else np.zeros((0, 0, 2))
-    labelled = np.stack([e.labelled for e in examples]) if examples else np.zeros((0, 0), bool)
-    labelled = labelled & np.isfinite(joints).all(-1)  # a joint without coordinates cannot be labelled
-    _report_joints_outside(examples, joints, labelled)
-    images = [e.image for e in examples] if keep_images else None
-    return Prepared(feats, joints, labelled, [e.name for e in examples], images)
-
-
-def _report_joints_outside(examples: Sequence[Example], joints: np.ndarray, labelled: np.ndarray) -> None:
-    """Warn (naming an example) about labelled joints outside their image: their parts' anchors
-    are clamped into the image when poses are encoded."""
-    outside = []
-    for i, example in enumerate(examples):
-        height, width = example.image.shape[:2]
-        x, y = joints[i, :, 0], joints[i, :, 1]
-        off = labelled[i] & ((x < -0.5) | (y < -0.5) | (x > width - 0.5) | (y > height - 0.5))
-        if off.any():
-            j = int(np.flatnonzero(off)[0])
-            outside.append(f"{example.name}: joint {j} at ({x[j]:.1f}, {y[j]:.1f}) in a {width} x {height} image")
-    if outside:
-        logger.warning(
-            "%d of %d images have labelled joints outside the image, e.g. %s; their parts are clamped into the image",
-            len(outside),
-            len(examples),
-            outside[0],
-        )
-
-
-def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
-    """One :class:`Prepared` holding the examples of all ``parts`` in order (same keypoint set)."""
-    if len({p.joints.shape[1:] for p in parts}) > 1:
-        raise ValueError(f"cannot join data sets with different keypoints: {[p.joints.shape[1:] for p in parts]}")
-    images = None if any(p.images is None for p in parts) else [im for p in parts for im in p.images]
-    given = [p.edge_unaries is not None for p in parts]
-    if any(given) and not all(given):
-        raise ValueError("cannot join examples with and without edge_unaries")
-    return Prepared(
-        [f for p in parts for f in p.features],
-        np.concatenate([p.joints for p in parts]),
-        np.concatenate([p.labelled for p in parts]),
-        [n for p in parts for n in p.names],
-        images,
-        edge_unaries=[u for p in parts for u in p.edge_unaries] if all(given) else None,
-    )
-
-
-def pad_batch(features: Sequence[Tensor]) -> Tensor:
-    """Stack ``(C, h, w)`` maps into ``(B, C, H, W)``, zero-padding bottom and right."""
-    height = max(f.shape[-2] for f in features)
-    width = max(f.shape[-1] for f in features)
-    return torch.stack([F.pad(f, (0, width - f.shape[-1], 0, height - f.shape[-2])) for f in features])
-
-
-def batches(data: Prepared, batch_size: int, order: Sequence[int] | None = None) -> Iterator[list[int]]:
-    """Index lists of consecutive minibatches over ``order`` (default: data order)."""
-    order = list(range(len(data))) if order is None else list(order)
-    for start in range(0, len(order), batch_size):
-        yield order[start : start + batch_size]
 
 
 @dataclass
@@ -200,10 +105,10 @@ def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) ->
     for index in batches(data, batch_size):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
         outside = torch.zeros(len(index), dtype=torch.bool, device=poses.device)
-        for i, part in enumerate(model.crf.parts):
-            j = model.crf.skeleton.parents[i]
+        pairwise = model.crf.pairwise()
+        for i, j in enumerate(model.crf.skeleton.parents):
             if j >= 0:
-                outside |= torch.isinf(part.pairwise(poses[:, i], poses[:, j])) & known[:, i] & known[:, j]
+                outside |= torch.isinf(pairwise.score(i, poses[:, i], poses[:, j])) & known[:, i] & known[:, j]
         bad.extend(index[b] for b in outside.nonzero().flatten().tolist())
         keep = ~outside
         feats, poses, known = feats[keep], poses[keep], known[keep]
@@ -234,97 +139,6 @@ def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64)
             f"images {[data.names[i] for i in unreachable]}: no pose of the model joins their labelled parts "
             "through the unlabelled ones; leave them out (see unreachable_poses) or widen the bins"
         )
-
-
-def subset(data: Prepared, keep: Sequence[int]) -> Prepared:
-    """The examples ``keep`` of ``data``, in that order."""
-    keep = [int(i) for i in keep]
-    return Prepared(
-        [data.features[i] for i in keep],
-        data.joints[keep],
-        data.labelled[keep],
-        [data.names[i] for i in keep],
-        None if data.images is None else [data.images[i] for i in keep],
-        edge_unaries=None if data.edge_unaries is None else [data.edge_unaries[i] for i in keep],
-    )
-
-
-CHECKPOINT_FORMAT = 1
-"""Version of the checkpoint layout this torchparse writes (files without one are version 1)."""
-
-
-def save_checkpoint(path: str | Path, payload: dict) -> None:
-    """Write ``payload`` with ``torch.save`` atomically: a temporary file, then a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save({"format": CHECKPOINT_FORMAT, **payload}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """The checkpoint dict at ``path``, loaded with ``weights_only=True`` only.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: naming the file, for a file that is truncated or not a checkpoint, one that
-            carries pickled Python objects (refused: they could run code), or one written by a
-            newer torchparse.
-    """
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # the weights-only unpickler raises many kinds on a corrupt file
-        if isinstance(err, pickle.UnpicklingError) and "global" in str(err).lower():
-            raise ValueError(
-                f"refusing {path}: it carries pickled Python objects beyond tensors and plain data, and "
-                f"torchparse loads checkpoints with weights_only=True only ({_first_line(err)})"
-            ) from None
-        raise ValueError(f"cannot read {path}: truncated or not a torch checkpoint ({_first_line(err)})") from None
-    if not isinstance(checkpoint, dict) or "model_config" not in checkpoint:
-        raise ValueError(f"{path} is not a torchparse checkpoint (no 'model_config')")
-    version = checkpoint.get("format", 1)
-    if not isinstance(version, int) or version > CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{path} was written by a newer torchparse (checkpoint format {version}); this one reads "
-            f"format {CHECKPOINT_FORMAT}: upgrade torchparse"
-        )
-    return checkpoint
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return f"{type(err).__name__}: {text.splitlines()[0] if text else ''}"
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[PoseModel, dict]:
-    """Load a model saved by :func:`train`; returns ``(model, checkpoint dict)``.
-
-    Raises:
-        FileNotFoundError, ValueError: see :func:`read_checkpoint`; also for settings that describe
-            no model, or weights that do not fit the model the settings describe.
-    """
-    checkpoint = read_checkpoint(path, map_location)
-    try:
-        model = model_from_config(checkpoint["model_config"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{path}: its settings do not describe a torchparse model ({err!r})") from None
-    try:
-        model.load_state_dict(checkpoint["state_dict"])
-    except (KeyError, RuntimeError) as err:
-        raise ValueError(
-            f"{path}: the weights do not fit the model its settings describe (edited, or from another skeleton "
-            f"or version?): {_first_line(err)}"
-        ) from None
-    return model, checkpoint
 
 
 class TrainingInterruptedError(Exception):

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data.base import PARSE_JOINTS
 from .pose import PartTree
+from .skeleton import PARSE_JOINTS
 
 __all__ = [
     "PARSE_STICKS",

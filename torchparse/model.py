@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .crf import CRFOutput, TreeCRF
+from .crf import TreeCRF
+from .distribution import PoseDistribution
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
 from .region import ColourSettings, part_groups
 from .semiring import _needs_grad
@@ -136,11 +137,11 @@ class PoseModel(nn.Module):
 
     @property
     def _device(self) -> torch.device:
-        return self.crf.parts[0].filter.device
+        return self.crf.filter_bank.filters[0].device
 
     @property
     def _dtype(self) -> torch.dtype:
-        return self.crf.parts[0].filter.dtype
+        return self.crf.filter_bank.filters[0].dtype
 
     def encode(
         self, joints: np.ndarray, labelled: np.ndarray | None, sizes: Sequence[tuple[int, int]]
@@ -173,17 +174,18 @@ class PoseModel(nn.Module):
     def check_supported(self, poses: Tensor, names: Sequence[str] | None = None, known: Tensor | None = None) -> None:
         """Raise :class:`UnsupportedPoseError` naming the image and part of any pose that the
         pairwise bins cannot hold (only between parts that are both ``known``, when given)."""
+        pairwise = self.crf.pairwise()
         for i, part in enumerate(self.crf.parts):
             j = self.crf.skeleton.parents[i]
             if j < 0:
                 continue
-            bad = torch.isinf(part.pairwise(poses[:, i], poses[:, j]))
+            bad = torch.isinf(pairwise.score(i, poses[:, i], poses[:, j]))
             if known is not None:
                 bad &= known[:, i] & known[:, j]
             if bool(bad.any()):
                 b = int(bad.nonzero()[0])
                 who = names[b] if names is not None else f"#{b}"
-                (ky, sy), (kx, sx) = part.spatial_kernels()
+                (ky, sy), (kx, sx) = pairwise.spatial_kernels(i)
                 oy, ox = (int(v) for v in part.offsets()[poses[b, j, 0]])
                 dy = int(poses[b, i, 1] - poses[b, j, 1]) - oy
                 dx = int(poses[b, i, 2] - poses[b, j, 2]) - ox
@@ -228,19 +230,22 @@ class PoseModel(nn.Module):
         self, phi: Tensor, poses: Tensor, known: Tensor | None = None, log_z: Tensor | None = None
     ) -> Tensor:
         """:meth:`nll` given unaries ``(B, K, T, H', W')`` (and optionally their log Z)."""
-        log_z = self.crf.log_partition_unaries(phi) if log_z is None else log_z
+        posterior = self.crf.distribution(phi)
+        log_z = posterior.log_partition if log_z is None else log_z
         if known is None or bool(known.all()):
-            return log_z - self.crf.score_unaries(phi, poses)
-        return log_z - self.crf.log_partition_unaries(phi + clamp_unary(phi, poses, known))
+            return log_z - posterior.score(poses)
+        return log_z - self.crf.distribution(phi + clamp_unary(phi, poses, known)).log_partition
 
-    def posterior(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> CRFOutput:
-        """Exact sum-product on the image: log Z ``(B,)`` and marginals ``(B, K, T, H', W')``."""
-        return self.crf.forward_unaries(self.unaries(features, sizes, unary))
+    def posterior(
+        self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None
+    ) -> PoseDistribution:
+        """P(L | I) of each image, its support kept (see :class:`~torchparse.PoseDistribution`)."""
+        return self.crf.distribution(self.unaries(features, sizes, unary))
 
     @torch.no_grad()
     def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
         """MAP poses, long ``(B, K, 3)``."""
-        return self.crf.map_unaries(self.unaries(features, sizes, unary))
+        return self.posterior(features, sizes, unary).argmax
 
     def with_support(
         self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]

@@ -17,9 +17,10 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from .crf import CRFOutput
+from .batching import Prepared, batches, pad_batch
+from .checkpoint import load_checkpoint
+from .distribution import PoseDistribution
 from .features import EdgeFeatures
-from .learn import Prepared, batches, load_checkpoint, pad_batch
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images, parse_maps
 
@@ -31,16 +32,20 @@ logger = logging.getLogger(__name__)
 class ParseResult:
     """One iteration's parse of a batch of ``B`` images (iteration 0: the edge model).
 
-    The most likely pose and the parse maps are computed when first read (each is a whole
-    max-product pass or a convolution of every marginal), so that a parse whose intermediate
-    iterations only feed the next one pays for them only where they are used.
+    Built on the iteration's :class:`~torchparse.PoseDistribution`: the most likely pose, the
+    entropy and the parse maps are computed when first read (each is a whole pass or a
+    convolution of every marginal), so that a parse whose intermediate iterations only feed the
+    next one pays for them only where they are used.
 
     Attributes:
         iteration: 0 for the edge model, ``r >= 1`` for the r-th region re-parse.
+        distribution: P(L | I) of this iteration (``None`` in an unpickled result, which keeps
+            the values instead).
         log_partition: ``(B,)`` log Z.
         marginals: ``(B, K, T, H', W')`` P(l_i | I).
         map_poses: long ``(B, K, 3)`` the most likely pose as ``(t, y, x)`` states.
         map_joints: ``(B, J, 2)`` float64 its keypoints ``(x, y)`` in pixels.
+        entropy: ``(B,)`` the exact entropy of P(L | I), in nats.
         parse_maps: ``(B, K, H, W)`` eq. 7, from this iteration's marginals (0 outside each image).
         label_images: ``(B, G, H, W)`` the label images this iteration parsed (``None`` for 0).
         samples: long ``(n, B, K, 3)`` poses drawn from P(L | I) (``None`` unless asked for).
@@ -51,52 +56,63 @@ class ParseResult:
     def __init__(
         self,
         iteration: int,
-        log_partition: Tensor,
-        marginals: Tensor,
-        map_poses: Tensor | Callable[[], Tensor],
+        distribution: PoseDistribution,
         decode: Callable[[Tensor], np.ndarray],
-        parse_maps: Tensor | Callable[[], Tensor],
+        parse_maps: Callable[[], Tensor],
         label_images: Tensor | None = None,
         samples: Tensor | None = None,
         log_prob: Tensor | None = None,
     ) -> None:
         self.iteration = iteration
-        self.log_partition = log_partition
-        self.marginals = marginals
+        self.distribution: PoseDistribution | None = distribution
         self.label_images = label_images
         self.samples = samples
         self.log_prob = log_prob
-        self._pending = {"map_poses": map_poses, "parse_maps": parse_maps}
         self._decode = decode
+        self._parse_maps = parse_maps
+        self._values: dict[str, Tensor | np.ndarray] = {}
 
-    def _value(self, name: str) -> Tensor:
-        value = self._pending[name]
-        if callable(value):
+    def _value(self, name: str, compute: Callable[[], Tensor | np.ndarray]):
+        if name not in self._values:
             with torch.inference_mode():
-                value = self._pending[name] = value()
-        return value
+                self._values[name] = compute()
+        return self._values[name]
+
+    @property
+    def log_partition(self) -> Tensor:
+        """``(B,)`` log Z."""
+        return self._value("log_partition", lambda: self.distribution.log_partition)
+
+    @property
+    def marginals(self) -> Tensor:
+        """``(B, K, T, H', W')`` P(l_i | I)."""
+        return self._value("marginals", lambda: self.distribution.marginals)
 
     @property
     def map_poses(self) -> Tensor:
         """Long ``(B, K, 3)``: the most likely pose (max-product, on first access)."""
-        return self._value("map_poses")
+        return self._value("map_poses", lambda: self.distribution.argmax)
 
     @property
     def map_joints(self) -> np.ndarray:
         """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels."""
-        if "map_joints" not in self._pending:
-            self._pending["map_joints"] = self._decode(self.map_poses)
-        return self._pending["map_joints"]
+        return self._value("map_joints", lambda: self._decode(self.map_poses))
+
+    @property
+    def entropy(self) -> Tensor:
+        """``(B,)`` the exact entropy of P(L | I) in nats (on first access)."""
+        return self._value("entropy", lambda: self.distribution.entropy)
 
     @property
     def parse_maps(self) -> Tensor:
         """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image."""
-        return self._value("parse_maps")
+        return self._value("parse_maps", self._parse_maps)
 
     def __getstate__(self) -> dict:
-        """Everything computed (a pickled result carries values, not the models behind them)."""
-        _ = self.map_poses, self.map_joints, self.parse_maps
-        return {**self.__dict__, "_decode": None}
+        """Everything but the entropy computed (a pickled result carries values, not the models
+        and distribution behind them)."""
+        _ = self.log_partition, self.marginals, self.map_joints, self.parse_maps
+        return {**self.__dict__, "distribution": None, "_decode": None, "_parse_maps": None}
 
     def __repr__(self) -> str:
         shape = tuple(self.marginals.shape)
@@ -240,15 +256,16 @@ class IterativeParser(nn.Module):
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
         results = []
         for iteration in range(iterations + 1):
+            posterior = model.crf.distribution(phi)
             with record_function("torchparse.sum_product"):
-                out = model.crf.forward_unaries(phi)
-            maps = _ParseMaps(out.marginals, model, valid)
-            results.append(self._result(iteration, model, phi, out, maps, labels, num_samples, truth, generator))
+                marginals = posterior.marginals
+            maps = _ParseMaps(marginals, model, valid)
+            results.append(self._result(iteration, model, posterior, maps, labels, num_samples, truth, generator))
             if iteration == iterations:
                 break
             coverage = maps()  # timed as its own stage
             with record_function("torchparse.colour_models"):
-                labels, region_input = self.region_features(edge_features, rgb, sizes, out.marginals, model, coverage)
+                labels, region_input = self.region_features(edge_features, rgb, sizes, marginals, model, coverage)
             model = self.region_model
             shared = edge_phi if self.region_model.edge_model is self.edge_model else None
             with record_function("torchparse.unaries"):
@@ -256,23 +273,15 @@ class IterativeParser(nn.Module):
                 phi = model.unaries(region_input, sizes, edge_unaries=shared, check_values=False)
         return results
 
-    def _result(self, iteration, model, phi, out: CRFOutput, maps, labels, num_samples, truth, generator):
+    def _result(self, iteration, model, posterior, maps, labels, num_samples, truth, generator) -> ParseResult:
         samples = None
         if num_samples:
             with record_function("torchparse.samples"):
-                samples = model.crf.sample_unaries(phi, num_samples, generator)
+                samples = posterior.sample(num_samples, generator)
         log_prob = None
         if truth is not None:
-            log_prob = -model.nll_unaries(phi, truth[0], truth[1], out.log_partition)
-
-        def most_likely() -> Tensor:
-            with record_function("torchparse.map"):
-                return model.crf.map_unaries(phi)
-
-        lazy = {"map_poses": most_likely, "decode": model.decode, "parse_maps": maps.inside}
-        return ParseResult(
-            iteration, out.log_partition, out.marginals, **lazy, label_images=labels, samples=samples, log_prob=log_prob
-        )
+            log_prob = -model.nll_unaries(posterior.unaries, truth[0], truth[1], posterior.log_partition)
+        return ParseResult(iteration, posterior, model.decode, maps.inside, labels, samples, log_prob)
 
     # -- plain-data form ---------------------------------------------------------------------------
 

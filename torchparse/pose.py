@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .part import rotated_offsets
+from .skeleton import PARSE_JOINTS, PARSE_MIRROR
 
 __all__ = [
     "PartGeometry",
@@ -169,7 +170,6 @@ class PartTree:
     @classmethod
     def human10(cls) -> PartTree:
         """The paper's 10-part human over the 14 PARSE/LSP joints (part order of ``Skeleton.human10``)."""
-        from .data.base import PARSE_JOINTS, PARSE_MIRROR  # here: the data package imports this module
 
         def side(s: str) -> list[PartSpec]:
             return [

@@ -24,7 +24,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import native
-from .crf import TreeCRF, fast_length
+from .crf import TreeCRF
+from .filters import fast_length
 from .rotation import FilterRotator
 from .semiring import _needs_grad
 from .skeleton import Skeleton
@@ -55,9 +56,10 @@ def rectangle_masks(
 
 def part_masks(crf: TreeCRF) -> list[Tensor]:
     """Each part's rectangle (its filter's footprint) at every orientation: ``K`` tensors
-    ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.parts[i].rotator.anchor``."""
-    like = crf.parts[0].filter
-    return [rectangle_masks(part.size, crf.num_orientations, like.dtype, like.device) for part in crf.parts]
+    ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.filter_bank.rotators[i].anchor``."""
+    like = crf.filter_bank.filters[0]
+    rotators = crf.filter_bank.rotators
+    return [rectangle_masks(rot.size, crf.num_orientations, like.dtype, like.device) for rot in rotators]
 
 
 def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> Tensor:
@@ -82,17 +84,18 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     # (the masks' spectra, read once per orientation, are what this is bound by); parts whose
     # grids coincide are painted together.
     groups: dict[tuple[int, int], list[int]] = {}
-    for i, part in enumerate(crf.parts):
-        reach = -(-max(part.rotator.canvas_size) // step)
+    rotators = crf.filter_bank.rotators
+    for i, rot in enumerate(rotators):
+        reach = -(-max(rot.canvas_size) // step)
         groups.setdefault(tuple(fast_length(n + reach) for n in marginals.shape[-2:]), []).append(i)
     maps: list[Tensor] = [marginals] * crf.num_parts
     for size, members in groups.items():
         # a run of consecutive parts is a view, not a copy
         run = members == list(range(members[0], members[0] + len(members)))
         chosen = marginals[:, members[0] : members[-1] + 1] if run else marginals[:, members]
-        painted = _painted(chosen, tuple(crf.parts[i].size for i in members), step, size)
+        painted = _painted(chosen, tuple(rotators[i].size for i in members), step, size)
         for j, i in enumerate(members):
-            ay, ax = crf.parts[i].rotator.anchor
+            ay, ax = rotators[i].anchor
             # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
             pad = (0, max(0, ax + width - painted.shape[-1]), 0, max(0, ay + height - painted.shape[-2]))
             maps[i] = F.pad(painted[:, j], pad)[:, ay : ay + height, ax : ax + width]

@@ -76,7 +76,12 @@ class Stage:
         return stage if isinstance(stage, Stage) else cls(*stage)
 
     def __len__(self) -> int:
-        return self.kernel.shape[0]
+        return self.kernel.shape[-1]
+
+    @property
+    def batched(self) -> bool:
+        """Whether the kernel has one row per image, ``(B, L)`` (the fast paths serve ``(L,)`` only)."""
+        return self.kernel.dim() == 2
 
     def cached(self, key: tuple, make, size: tuple = ()):
         """``make()``, computed once per ``key``; for values that depend on a map's ``size`` only
@@ -284,6 +289,16 @@ class Semiring:
         return cls.stage(x, Stage(1, w))
 
     @staticmethod
+    def reduce(x: Tensor) -> Tensor:
+        """The semiring sum over the last dim (the plain reference of every operation)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def select(scores: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """``n`` states per row of log-scores ``(N, S)`` as the semiring picks them: long ``(N, n)``."""
+        raise NotImplementedError
+
+    @staticmethod
     def stage(x: Tensor, stage: Stage) -> Tensor:
         """One stage, a circulant or a correlation, exact."""
         raise NotImplementedError
@@ -296,8 +311,24 @@ class Semiring:
 
 def _staged(semiring: type[Semiring], x: Tensor, stages: Sequence[Stage]) -> Tensor:
     for stage in stages:
-        x = semiring.stage(x, stage)
+        x = reference_stage(semiring, x, stage) if stage.batched else semiring.stage(x, stage)
     return x
+
+
+def reference_stage(semiring: type[Semiring], x: Tensor, stage: Stage) -> Tensor:
+    """One stage by its definition (see the module docstring): every window gathered, its terms
+    added and reduced by ``semiring.reduce``. Slow and memory-hungry (a ``(B, T, H, W, L)``
+    tensor), exact, and the only path for kernels with a batch dimension ``(B, L)``."""
+    if stage.dim == 1:
+        num_t = x.shape[1]
+        windows = torch.cat([x, x[:, : num_t - 1]], 1).unfold(1, num_t, 1)  # [b, j, .., d] = x[b, (j + d) mod T]
+    else:
+        n, length = x.shape[stage.dim], len(stage)
+        windows = _aligned(x, stage, n + length - 1).unfold(stage.dim, length, 1)
+    kernel = stage.kernel.to(x.dtype)
+    if stage.batched:
+        kernel = kernel.view(kernel.shape[0], 1, 1, 1, -1)
+    return semiring.reduce(windows + kernel)
 
 
 class LogSemiring(Semiring):
@@ -318,6 +349,26 @@ class LogSemiring(Semiring):
         return safe_logsumexp(x, dims)
 
     @staticmethod
+    def reduce(x: Tensor) -> Tensor:
+        """``logsumexp`` over the last dim (``-inf``, with zero gradient, for an all ``-inf`` row)."""
+        return _logsumexp_rows(x)
+
+    @staticmethod
+    def select(scores: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """``n`` states per row drawn with probability ``exp(scores)`` (normalised), by inverting
+        the cumulative sum: long ``(N, n)``.
+
+        (``torch.multinomial`` draws one exponential per state and row, far slower for wide rows.)
+        States of zero weight are never drawn: the first state whose cumulative weight exceeds
+        ``u`` has positive weight.
+        """
+        weights = torch.exp(scores - scores.amax(1, keepdim=True)).to(torch.float64)
+        cdf = weights.cumsum(1)
+        u = torch.rand(scores.shape[0], n, generator=generator, dtype=torch.float64, device=scores.device)
+        index = torch.searchsorted(cdf, u * cdf[:, -1:], right=True)
+        return index.clamp_max(scores.shape[1] - 1)
+
+    @staticmethod
     def stage(x: Tensor, stage: Stage) -> Tensor:
         """One stage, a circulant or a correlation, exact."""
         return _log_circulant(x, stage) if stage.dim == 1 else _log_correlate(x, stage)
@@ -335,6 +386,8 @@ class LogSemiring(Semiring):
         Inside :class:`DeferredChecks` the fused result is returned as it is and whether it is
         accurate is recorded on the device instead (no value is read back)."""
         stages = [Stage.of(stage) for stage in stages]
+        if any(stage.batched for stage in stages):
+            return _staged(cls, x, stages)
         checks = _DEFERRED.get()
         if checks is not None:
             total, offset, threshold = _fused_total(x, stages)
@@ -590,6 +643,16 @@ class MaxSemiring(Semiring):
     def sum(x: Tensor, dims: tuple[int, ...]) -> Tensor:
         """The semiring sum of ``x`` over ``dims``."""
         return x.amax(dim=dims)
+
+    @staticmethod
+    def reduce(x: Tensor) -> Tensor:
+        """The maximum over the last dim."""
+        return x.amax(-1)
+
+    @staticmethod
+    def select(scores: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """The best state of every row (the first of ties), ``n`` times: long ``(N, n)``."""
+        return scores.argmax(1, keepdim=True).expand(-1, n)
 
     @staticmethod
     def stage(x: Tensor, stage: Stage) -> Tensor:

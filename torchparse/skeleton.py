@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-__all__ = ["HUMAN10_NAMES", "Skeleton"]
+__all__ = ["HUMAN10_NAMES", "PARSE_JOINTS", "PARSE_MIRROR", "Skeleton"]
 
 HUMAN10_NAMES = (
     "torso",
@@ -18,6 +18,15 @@ HUMAN10_NAMES = (
     "right_upper_leg",
     "right_lower_leg",
 )
+
+# Joint order of PARSE and LSP (0-based); "right" is the person's right.
+PARSE_JOINTS = (
+    "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",
+    "right_wrist", "right_elbow", "right_shoulder", "left_shoulder", "left_elbow", "left_wrist",
+    "neck", "head_top",
+)  # fmt: skip
+# Joint permutation of a horizontal flip.
+PARSE_MIRROR = (5, 4, 3, 2, 1, 0, 11, 10, 9, 8, 7, 6, 12, 13)
 
 
 class Skeleton:

@@ -16,8 +16,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .batching import Prepared, concat_prepared, subset
 from .data.transforms import MIRROR_SUFFIX
-from .learn import Prepared, concat_prepared, subset
 from .model import PoseModel, RegionModel
 from .parser import IterativeParser, region_data
 

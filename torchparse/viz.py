@@ -47,7 +47,7 @@ def filter_image(crf: TreeCRF, scale: int = 4, channels: str = "all", normalize:
     by nearest neighbour. The background is a dull blue, never a grey.
 
     Args:
-        crf: the model; reads ``crf.parts[i].filter`` ``(C_i, h_i, w_i)`` and
+        crf: the model; reads ``crf.filter_bank.filters[i]`` ``(C_i, h_i, w_i)`` and
             ``crf.skeleton.names``.
         scale: enlargement factor, a positive integer.
         channels: ``"all"`` (row ``r`` of tiles shows channel ``r`` of each part's filter, i.e.
@@ -69,7 +69,7 @@ def filter_image(crf: TreeCRF, scale: int = 4, channels: str = "all", normalize:
         raise ValueError(f"normalize must be 'tile', 'part' or 'global', got {normalize!r}")
     scale = int(scale)
     names = list(crf.skeleton.names)
-    filters = [part.filter.detach().cpu().double().numpy() for part in crf.parts]  # (C, h, w) each
+    filters = [f.detach().cpu().double().numpy() for f in crf.filter_bank.filters]  # (C, h, w) each
     if channels == "mean":
         filters = [f.mean(0, keepdims=True) for f in filters]
     elif channels == "first":

@@ -7,16 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["PARSE_JOINTS", "PARSE_MIRROR", "Example", "JointDataset"]
+# The joints of PARSE and LSP are the human model's keypoints too: defined with its parts.
+from ..skeleton import PARSE_JOINTS, PARSE_MIRROR
 
-# Joint order of PARSE and LSP (0-based); "right" is the person's right.
-PARSE_JOINTS = (
-    "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",
-    "right_wrist", "right_elbow", "right_shoulder", "left_shoulder", "left_elbow", "left_wrist",
-    "neck", "head_top",
-)  # fmt: skip
-# Joint permutation of a horizontal flip.
-PARSE_MIRROR = (5, 4, 3, 2, 1, 0, 11, 10, 9, 8, 7, 6, 12, 13)
+__all__ = ["PARSE_JOINTS", "PARSE_MIRROR", "Example", "JointDataset"]
 
 
 @dataclass

@@ -1,0 +1,79 @@
+"""What the compiled kernels (torchparse/native.py) buy in a full parse, timed interleaved.
+
+Each round parses the same batch with both kernels, with either one switched off (its torch
+operations run instead) and with both off, in alternating order; the median time of each arm is
+printed with the median of its paired ratios to the run with both on.
+
+    python bench/native_share.py --parse-root ../shared/data/PARSE --rounds 15 --batch 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from torchparse import region, semiring
+from torchparse.allocator import keep_freed_memory
+from torchparse.bench import bench_images, final_parse, human_parser
+
+
+def _timed(run) -> float:
+    start = time.perf_counter()
+    run()
+    return time.perf_counter() - start
+
+
+_REAL = {"maxplus": semiring._compiled_fits, "paintsum": region._compiled_half}
+_OFF = {"maxplus": lambda *args: False, "paintsum": lambda *args: None}
+
+
+def _switch(off: tuple[str, ...]) -> None:
+    """The named kernels switched off (their torch operations run instead), the others on."""
+    semiring._compiled_fits = _OFF["maxplus"] if "maxplus" in off else _REAL["maxplus"]
+    region._compiled_half = _OFF["paintsum"] if "paintsum" in off else _REAL["paintsum"]
+
+
+def main() -> None:
+    args = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    args.add_argument("--parse-root", default="../shared/data/PARSE")
+    args.add_argument("--rounds", type=int, default=15)
+    args.add_argument("--batch", type=int, default=4)
+    args.add_argument("--orientations", type=int, default=12)
+    opts = args.parse_args()
+    keep_freed_memory()
+    parser = human_parser(opts.orientations)
+    images, what = bench_images(opts.parse_root, opts.batch)
+    feats, rgb, sizes = parser.prepare(images)
+    work = {
+        "full parse": lambda: final_parse(parser.parse_features(feats, rgb, sizes)),
+        "MAP of the edge model": lambda: parser.edge_model.posterior(feats, sizes).argmax,
+    }
+    print(f"{what}; batch {opts.batch}, T = {opts.orientations}, {torch.get_num_threads()} threads")
+    arms = {
+        "both on": (),
+        "max-plus off": ("maxplus",),
+        "paint sum off": ("paintsum",),
+        "both off": ("maxplus", "paintsum"),
+    }
+    for name, run in work.items():
+        times: dict[str, list[float]] = {arm: [] for arm in arms}
+        with torch.inference_mode():
+            for off in arms.values():  # warm every arm
+                _switch(off)
+                run()
+            for r in range(opts.rounds):
+                order = list(arms) if r % 2 == 0 else list(reversed(arms))
+                for arm in order:
+                    _switch(arms[arm])
+                    times[arm].append(_timed(run))
+        _switch(())
+        for arm in arms:
+            ratio = statistics.median(a / b for a, b in zip(times[arm], times["both on"], strict=True))
+            print(f"{name:22s} {arm:14s} {statistics.median(times[arm]) * 1e3:8.1f} ms   / both on {ratio:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""What every command does: start-up (logging, the allocator), progress bars, checks of options,
+reading models, and :class:`UsageError`, which a command turns into its exit message."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+
+from ..allocator import keep_freed_memory
+from ..checkpoint import load_checkpoint
+from ..model import PoseModel, RegionModel
+from ..parser import IterativeParser
+from ..pretrained import pretrained, pretrained_checkpoint
+
+__all__ = ["UsageError", "load_any", "load_model", "progress_bar", "require_non_negative", "start"]
+
+
+class UsageError(Exception):
+    """A command cannot run as asked (a bad option, a missing or unreadable file); the message
+    says why. Each command's ``*_main`` ends with it as its exit message (status 1).
+
+    Not a ``ValueError``: the commands go on without what a library ``ValueError`` refuses
+    (e.g. a test split this copy of a data set lacks), and a usage error must end the run."""
+
+
+def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False) -> Iterable:
+    """``iterable`` with a tqdm bar on stderr: only when stderr is a terminal, unless ``always``."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is a dependency, but a bare progress bar is not worth a crash
+        return iterable
+    return tqdm(
+        iterable, total=total, desc=desc, leave=always, dynamic_ncols=True, disable=not (always or sys.stderr.isatty())
+    )
+
+
+def start(verbose: bool) -> None:
+    """What every command does first: logging, and the allocator kept from page-faulting on
+    every new map (see :mod:`torchparse.allocator`)."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
+    )
+    keep_freed_memory()
+
+
+def require_non_negative(args: argparse.Namespace, *names: str) -> None:
+    """Refuse (:class:`UsageError`, naming each) any of these options that is negative (``None``: not given)."""
+    bad = [f"--{n} must be >= 0, got {getattr(args, n)}" for n in names if (getattr(args, n) or 0) < 0]
+    if bad:
+        raise UsageError("; ".join(bad))
+
+
+def load_model(path: str | Path, device: str) -> tuple[PoseModel, dict]:
+    """:func:`~torchparse.checkpoint.load_checkpoint` for a command: a bad file is a
+    :class:`UsageError` with its reason, not a traceback."""
+    try:
+        return load_checkpoint(path, device)
+    except (FileNotFoundError, ValueError) as err:
+        raise UsageError(f"error: {err}") from None
+
+
+def load_any(
+    checkpoint: str | None, pretrained_name: str | None, device: str
+) -> tuple[PoseModel | IterativeParser, dict]:
+    """A parser (pipeline checkpoint or a shipped model) or an edge model, with its checkpoint dict."""
+    if pretrained_name is not None:
+        return pretrained(pretrained_name, device), pretrained_checkpoint(pretrained_name)
+    model, saved = load_model(checkpoint, device)
+    if isinstance(model, RegionModel):
+        return IterativeParser.from_checkpoint(saved).to(device), saved
+    return model, saved

@@ -1,0 +1,99 @@
+"""A run's settings (:class:`RunConfig`, saved in every checkpoint so that ``eval.py`` can rebuild
+the data) and what follows from them alone: the part tree and the edge features."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from ..features import EdgeFeatures
+from ..pose import PartTree
+from .common import UsageError
+
+__all__ = ["DATASETS", "RunConfig", "config_from", "featurizer", "part_tree_for", "plain_config"]
+
+DATASETS = ("synthetic", "parse", "lsp", "coco")
+
+
+@dataclass
+class RunConfig:
+    """Everything ``train.py`` needs; saved in the checkpoint so that ``eval.py`` can rebuild the data."""
+
+    dataset: str = "synthetic"
+    root: str | None = None
+    out: str = "runs/synthetic"
+    epochs: int = 9
+    batch_size: int = 8
+    lr: float = 0.02
+    weight_decay: float = 1e-3
+    optimizer: str = "adam"
+    seed: int = 0
+    orientations: int = 12
+    stride: int = 2
+    bin_size: int = 1
+    margin_bins: int = 1
+    bin_coverage: float = 1.0
+    longest_side: int | None = None
+    features: str = "edges"
+    edge_blur: float = 1.0
+    region_epochs: int = 6
+    iterations: int = 2
+    colour_bins: int = 8
+    colour_prior: float = 20.0
+    labels: str = "soft"
+    mirror: bool = True
+    train_images: int = 160
+    test_images: int = 100
+    image_size: tuple[int, int] = (112, 96)
+    clutter: int = 12
+    figure_size: tuple[float, float] = (0.7, 0.85)
+    train_json: str = "train.json"
+    test_json: str = "test.json"
+    part_tree: str | None = None
+    extra: tuple[str, ...] = ()
+    extra_images: int | None = None
+    orientation_prior: bool = False
+    region_weight_decay: float | None = None
+    folds: int = 0
+    stacked_iterations: int | None = None
+    validation: int = 0
+
+
+def config_from(saved: dict, **overrides) -> RunConfig:
+    """The :class:`RunConfig` of plain data ``saved`` (e.g. a checkpoint's ``run_config``) with
+    ``overrides``; names that are not settings are ignored."""
+    names = {f.name for f in fields(RunConfig)}
+    config = RunConfig(**{k: v for k, v in {**saved, **overrides}.items() if k in names})
+    config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
+    config.extra = tuple(config.extra)
+    return config
+
+
+def plain_config(config: RunConfig) -> dict:
+    """``config`` as plain data (lists for its tuples), as checkpoints store it."""
+    data = asdict(config)
+    data["image_size"] = list(config.image_size)
+    data["figure_size"] = list(config.figure_size)
+    data["extra"] = list(config.extra)
+    return data
+
+
+def part_tree_for(config: RunConfig) -> PartTree:
+    """The part tree of a run: ``--part-tree FILE.json`` or the 10-part human."""
+    if config.part_tree:
+        try:
+            return PartTree.from_dict(json.loads(Path(config.part_tree).read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise UsageError(f"--part-tree {config.part_tree}: {err}") from None
+    if config.dataset == "coco":
+        raise UsageError("--dataset coco needs --part-tree FILE.json (parts over the data set's keypoint names)")
+    return PartTree.human10()
+
+
+def featurizer(config: RunConfig) -> EdgeFeatures:
+    """The edge features of a run (``--features``, ``--edge-blur``)."""
+    try:
+        return EdgeFeatures(config.features, config.edge_blur)
+    except ValueError as err:
+        raise UsageError(f"--features / --edge-blur: {err}") from None

@@ -1,0 +1,84 @@
+"""``eval.py`` / ``python -m torchparse eval``: the paper's score, strict PCP and PCK of every
+iteration of a trained or shipped model on a data set split."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..features import EdgeFeatures
+from ..parser import IterativeParser
+from ..pretrained import PRETRAINED
+from .common import UsageError, load_any, require_non_negative, start
+from .config import DATASETS, config_from
+from .datasets import load_split
+from .reporting import evaluation_batch, metrics_json, print_report, report
+
+__all__ = ["eval_main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="eval.py", description="Evaluate a trained model on a data set split.")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="a model.pt (pipeline) or edge.pt written by train.py")
+    source.add_argument("--pretrained", choices=PRETRAINED, help="a model shipped with torchparse")
+    p.add_argument("--dataset", choices=DATASETS, help="default: the one the model was trained on")
+    p.add_argument("--root", help="data set folder (default: the training root)")
+    p.add_argument("--split", default="test", choices=("train", "test", "all"))
+    p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
+    p.add_argument("--predictions", help="write the final iteration's MAP joints of every image to this JSON file")
+    p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file")
+    p.add_argument(
+        "--batch-size", type=int, help="images per batch (default: 1 on the CPU, where batching does not pay; 8 on GPU)"
+    )
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--verbose", action="store_true")
+    return p
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split."""
+    args = _parser().parse_args(argv)
+    start(args.verbose)
+    try:
+        return _eval_run(args)
+    except UsageError as err:
+        raise SystemExit(str(err)) from None
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    """The run of :func:`eval_main`; 1 when images of the split could not be read."""
+    require_non_negative(args, "iterations")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise UsageError(f"error: --batch-size must be at least 1, got {args.batch_size}")
+    model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
+    saved = dict(checkpoint.get("run_config", {}))
+    if args.dataset and args.dataset != saved.get("dataset"):
+        saved = {**saved, "dataset": args.dataset, "root": None}
+    config = config_from(saved)
+    if isinstance(model, IterativeParser):
+        if args.iterations is not None:
+            model.iterations = args.iterations
+        features = model.features
+    else:
+        features = EdgeFeatures(
+            **checkpoint.get("parser", {}).get("features", {"kind": config.features, "blur": config.edge_blur})
+        )
+    data = load_split(config, args.split, root=args.root, features=features)
+    metrics = report(model, data, evaluation_batch(args.device, args.batch_size))
+    print_report(metrics, f"{config.dataset} {args.split} ({len(data)} images)")
+    if args.metrics:
+        Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
+    if args.predictions:
+        entries = [
+            {"image": name, "joints": [[float(x), float(y)] for x, y in joints]}
+            for name, joints in zip(data.names, metrics[-1]["predictions"], strict=True)
+        ]
+        Path(args.predictions).write_text(json.dumps(entries, indent=1))
+        print(f"MAP joints of {len(entries)} images (iteration {len(metrics) - 1}) written to {args.predictions}")
+    if data.skipped:
+        print(f"skipped {len(data.skipped)} images that could not be read (see the log above)")
+        return 1
+    return 0

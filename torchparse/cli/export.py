@@ -1,0 +1,55 @@
+"""``python -m torchparse export``: a pipeline checkpoint's weights and settings alone, without the
+optimiser state: the file :func:`torchparse.pretrained` ships."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..checkpoint import save_checkpoint
+from ..model import RegionModel
+from ..parser import IterativeParser
+from .common import UsageError, load_model, require_non_negative
+
+__all__ = ["export_main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m torchparse export",
+        description="Write a pipeline checkpoint's weights and settings alone (no optimiser state): "
+        "the file torchparse.pretrained() ships.",
+    )
+    p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
+    p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
+    p.add_argument(
+        "--iterations",
+        type=int,
+        help="the exported parser's default number of region re-parses (default: the one it was trained with)",
+    )
+    return p
+
+
+def export_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m torchparse export``: a pipeline checkpoint's weights and settings alone."""
+    args = _parser().parse_args(argv)
+    try:
+        return _export_run(args)
+    except UsageError as err:
+        raise SystemExit(str(err)) from None
+
+
+def _export_run(args: argparse.Namespace) -> int:
+    """The run of :func:`export_main`."""
+    require_non_negative(args, "iterations")
+    model, saved = load_model(args.checkpoint, "cpu")
+    if not isinstance(model, RegionModel):
+        raise UsageError(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
+    parser = IterativeParser.from_checkpoint(saved)
+    if args.iterations is not None:
+        parser.iterations = args.iterations
+    payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}
+    save_checkpoint(args.out, payload)
+    print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1024:.0f} KiB)")
+    return 0

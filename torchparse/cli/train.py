@@ -1,0 +1,429 @@
+"""``train.py`` / ``python -m torchparse train``: the edge model, then the region model on label
+images from the edge model's parses of the training images (in-sample, or out of fold with
+``--folds K``), then the metrics on the test (or validation) split."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..batching import Prepared, concat_prepared, subset
+from ..features import EdgeFeatures
+from ..learn import TrainConfig, TrainingInterruptedError, evaluate, train, unreachable_poses
+from ..model import PoseModel, RegionModel
+from ..parser import IterativeParser, evaluate_parser, region_data
+from ..pose import PartGeometry, PartTree, fit_geometry
+from ..region import ColourSettings
+from ..stacking import assign_folds, out_of_fold_region_data
+from ..viz import save_filter_image
+from .common import UsageError, load_model, progress_bar, start
+from .config import DATASETS, RunConfig, config_from, featurizer, part_tree_for, plain_config
+from .datasets import load_split
+from .reporting import evaluation_batch, metrics_json, metrics_of, print_report, report
+
+__all__ = ["edge_model_of", "new_edge_model", "train_config", "train_main"]
+
+logger = logging.getLogger(__name__)
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults = RunConfig()
+    p = argparse.ArgumentParser(
+        prog="train.py",
+        description="Train the iterative parser: the edge model Theta^e, then the region model Theta^r on "
+        "label images from the edge model's parses of the training images.",
+    )
+    p.add_argument("--dataset", choices=DATASETS, default=defaults.dataset)
+    p.add_argument("--root", help="data set folder (PARSE, lsp-train or a COCO folder with images/ and *.json)")
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="DATASET=ROOT",
+        help="more training data, e.g. lsp=../shared/data/lsp-train (repeatable; test stays the main data set)",
+    )
+    p.add_argument("--longest-side", type=int, help="scale every image to this longer side (pixels)")
+    p.add_argument("--extra-images", type=int, help="use only the first N images of each --extra data set")
+    p.add_argument("--out", default=defaults.out, help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/edge.pt and OUT/model.pt")
+    for name in (
+        "epochs",
+        "region_epochs",
+        "iterations",
+        "batch_size",
+        "seed",
+        "orientations",
+        "stride",
+        "bin_size",
+        "margin_bins",
+        "train_images",
+        "test_images",
+        "clutter",
+        "colour_bins",
+    ):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
+    for name in ("lr", "weight_decay", "edge_blur", "colour_prior", "bin_coverage"):
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
+    p.add_argument(
+        "--folds",
+        type=int,
+        default=defaults.folds,
+        help="train the region model on out-of-fold parses: K edge (and region) models, each parsing the images it "
+        "did not train on, for every re-parse the parser runs; 0 parses the training images with the final edge "
+        "model itself (default: %(default)s)",
+    )
+    p.add_argument(
+        "--region-weight-decay",
+        type=float,
+        help="weight decay of the region model's parameters (its pixel-level filters over the label images; "
+        "default: --weight-decay)",
+    )
+    p.add_argument(
+        "--orientation-prior",
+        action="store_true",
+        help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
+    )
+    p.add_argument(
+        "--stacked-iterations",
+        type=int,
+        help="with --folds: the re-parses whose out-of-fold inputs the region model trains on (default: "
+        "--iterations, every re-parse it will run)",
+    )
+    p.add_argument(
+        "--validation",
+        type=int,
+        default=defaults.validation,
+        help="hold out the last N images of the training split (and their mirrors) and report on them instead of "
+        "the test split, to choose settings (default: %(default)s)",
+    )
+    p.add_argument(
+        "--labels",
+        choices=("soft", "binary"),
+        default=defaults.labels,
+        help="label images: the clipped colour log-ratio (soft) or the paper's test P(fg) > P(bg) (binary)",
+    )
+    p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
+    p.add_argument("--features", default=defaults.features, help="'edges' (paper) or 'orientedN' (N edge channels)")
+    p.add_argument("--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images")
+    p.add_argument("--image-size", type=int, nargs=2, default=defaults.image_size, metavar=("H", "W"))
+    p.add_argument(
+        "--figure-size",
+        type=float,
+        nargs=2,
+        default=defaults.figure_size,
+        metavar=("MIN", "MAX"),
+        help="synthetic figures' height as a fraction of the image",
+    )
+    p.add_argument("--train-json", default=defaults.train_json)
+    p.add_argument("--test-json", default=defaults.test_json)
+    p.add_argument("--part-tree", help="JSON part tree (needed for --dataset coco)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--verbose", action="store_true")
+    return p
+
+
+def _check_settings(config: RunConfig) -> None:
+    """Nonsensical options end the run before any work, each named."""
+    problems = [
+        f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}"
+        for name, low in (("orientations", 1), ("stride", 1), ("region_epochs", 0), ("iterations", 0), ("bin_size", 1))
+        if getattr(config, name) < low
+    ]
+    if config.folds < 0 or config.folds == 1:
+        problems.append(f"--folds must be 0 (in-sample parses) or at least 2, got {config.folds}")
+    if config.region_weight_decay is not None and config.region_weight_decay < 0:
+        problems.append(f"--region-weight-decay must be >= 0, got {config.region_weight_decay}")
+    if config.stacked_iterations is not None and config.stacked_iterations < 1:
+        problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
+    if config.validation < 0:
+        problems.append(f"--validation must be >= 0, got {config.validation}")
+    if not 0 < config.bin_coverage <= 1:
+        problems.append(f"--bin-coverage must be in (0, 1], got {config.bin_coverage}")
+    try:
+        TrainConfig(config.epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+    except ValueError as err:
+        problems.append(str(err))
+    if problems:
+        raise UsageError("error: " + "; ".join(problems))
+
+
+def _mirrors(config: RunConfig) -> bool:
+    """Whether the training (and validation) images get their mirror images."""
+    return config.mirror and config.dataset != "synthetic"
+
+
+def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
+    """The training images of the main data set and every ``--extra`` one (mirrored if asked),
+    those that label no part left out."""
+    mirror = _mirrors(config)
+    parts = [load_split(config, "train", mirror=mirror, features=features)]
+    for item in config.extra:
+        name, _, root = item.partition("=")
+        if name not in DATASETS or not root:
+            raise UsageError(f"--extra must be DATASET=ROOT with DATASET in {DATASETS}, got {item!r}")
+        extra_config = config_from(plain_config(config), dataset=name, validation=0)
+        parts.append(load_split(extra_config, "train", root, mirror, features, config.extra_images))
+    data = parts[0] if len(parts) == 1 else concat_prepared(parts)
+    data = labelled_poses(data, part_tree_for(config))
+    logger.info("%d training images%s", len(data), " (with mirrors)" if mirror else "")
+    return data
+
+
+def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
+    """Keep the examples with at least one labelled part; unlabelled parts are latent (marginalised)."""
+    _, known = tree.part_ends(data.joints, data.labelled)
+    keep = np.flatnonzero(known.any(1))
+    latent = int((~known[keep]).any(1).sum())
+    if latent:
+        logger.info("%d training images have unlabelled parts, marginalised as latent", latent)
+    if len(keep) < len(data):
+        logger.warning("%d of %d training images label no part and are left out", len(data) - len(keep), len(data))
+    return subset(data, keep)
+
+
+def reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
+    """Leave out (with a warning) the training images whose labelled parts the model cannot join
+    through their latent ones."""
+    bad = set(unreachable_poses(model, data))
+    if bad:
+        logger.warning(
+            "%d training images are left out: their labelled poses lie outside the model's support (%s)",
+            len(bad),
+            ", ".join(data.names[i] for i in sorted(bad)),
+        )
+    return subset(data, [i for i in range(len(data)) if i not in bad])
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """``train.py``; under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains on its share of
+    each batch with DistributedDataParallel (gloo on CPU, nccl on GPU), rank 0 writes the files."""
+    args = _parser().parse_args(argv)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        cuda = args.device.startswith("cuda")
+        if cuda:
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+            torch.cuda.set_device(args.device)
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    rank = torch.distributed.get_rank() if distributed else 0
+    start(args.verbose)
+    if rank != 0:  # one process speaks for the run
+        logging.getLogger().setLevel(logging.WARNING)
+    try:
+        return _train_run(args, rank)
+    except UsageError as err:
+        raise SystemExit(str(err)) from None
+    except TrainingInterruptedError as stopped:
+        print(f"{stopped}; run the same command with --resume to continue")
+        return 130
+    finally:
+        if distributed:
+            torch.distributed.destroy_process_group()
+
+
+def _train_run(args: argparse.Namespace, rank: int) -> int:
+    """The run of :func:`train_main` in process ``rank`` (0 writes the files and reports)."""
+    config = config_from(vars(args))
+    progress = progress_bar if rank == 0 else None
+    torch.manual_seed(config.seed)
+    out = Path(config.out)
+    edge_path, pipeline_path = out / "edge.pt", out / "model.pt"
+    edge_resume = region_resume = None
+    if args.resume:
+        if not edge_path.exists():
+            raise UsageError(f"--resume: no checkpoint at {edge_path}")
+        edge_model, edge_resume = load_model(edge_path, args.device)
+        keep = {"epochs": config.epochs, "region_epochs": config.region_epochs, "out": config.out}
+        config = config_from(edge_resume.get("run_config", {}), **keep)
+        logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
+        if pipeline_path.exists():
+            region_model, region_resume = load_model(pipeline_path, args.device)
+    _check_settings(config)
+    features = featurizer(config)
+    train_data = _training_data(config, features)
+    smallest = min(min(size) for size in train_data.sizes)
+    if config.stride > smallest:
+        raise UsageError(f"--stride {config.stride} is larger than the smallest training image side ({smallest} px)")
+    if edge_resume is None:
+        edge_model = new_edge_model(config, train_data, features.channels)
+    edge_model.to(args.device)
+    train_data = reachable_poses(edge_model, train_data)
+    payload = {
+        "run_config": plain_config(config),
+        "parser": {"iterations": config.iterations, "features": features.to_dict()},
+    }
+
+    history = train(
+        edge_model, train_data, train_config(config, config.epochs), edge_path, edge_resume, progress, payload
+    )
+    logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in history))
+    if rank == 0:
+        save_filter_image(edge_model.crf, out / "filters-edge.png")
+    model: PoseModel | IterativeParser = edge_model
+    if config.region_epochs > 0:
+        colour = ColourSettings(config.colour_bins, config.colour_prior, config.labels == "soft")
+        if region_resume is None:
+            region_model = RegionModel(edge_model, colour)
+        region_model.to(args.device)
+        parser = IterativeParser(edge_model, region_model, config.iterations, features)
+        if config.folds >= 2:
+            region_train = _stacked_region_data(
+                config, edge_model.geometry, train_data, features, colour, args, progress, payload
+            )
+        else:
+            logger.info("label images of the training images from the edge model's parses")
+            region_train = region_data(parser, train_data, evaluation_batch(args.device))
+        history = train(
+            region_model,
+            region_train,
+            train_config(config, config.region_epochs, region=True),
+            pipeline_path,
+            region_resume,
+            progress,
+            payload,
+        )
+        logger.info("region model: %s (losses per epoch: %s)", pipeline_path, ", ".join(f"{h:.3f}" for h in history))
+        logger.info(
+            "learned edge-feature weights per part: %s", [round(float(w), 3) for w in region_model.edge_weight.detach()]
+        )
+        if rank == 0:
+            save_filter_image(region_model.crf, out / "filters-region.png")
+        model = parser
+    if rank != 0:
+        return 0
+    if config.folds >= 2 and config.region_epochs > 0:
+        metrics = _cross_validation(config, train_data, features, args.device)
+        print_report(
+            metrics, f"{config.dataset} cross-validation ({len(train_data)} training images, {config.folds} folds)"
+        )
+        (out / "cross_validation_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
+    split = "validation" if config.validation else "test"
+    try:
+        test_data = load_split(config, split, mirror=_mirrors(config) and split == "validation", features=features)
+    except ValueError as err:  # e.g. LSP's test half is not in this copy
+        print(f"no test metrics: {err}")
+        return 0
+    metrics = report(model, test_data, evaluation_batch(args.device))
+    print_report(metrics, f"{config.dataset} {split} ({len(test_data)} images)")
+    (out / f"{split}_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
+    return 0
+
+
+def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainConfig:
+    """The optimiser settings of a run, for ``epochs`` epochs (of the region model: ``region``)."""
+    decay = config.region_weight_decay if region and config.region_weight_decay is not None else config.weight_decay
+    return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed)
+
+
+def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
+    """An untrained edge model whose part geometry is fitted on the poses of ``data``."""
+    tree = part_tree_for(config)
+    geometry = fit_geometry(
+        tree,
+        data.joints,
+        data.labelled,
+        config.orientations,
+        config.stride,
+        config.bin_size,
+        config.margin_bins,
+        config.bin_coverage,
+    )
+    return edge_model_of(config, geometry, channels)
+
+
+def edge_model_of(config: RunConfig, geometry: PartGeometry, channels: int) -> PoseModel:
+    """An untrained edge model of a run with the given part geometry."""
+    return PoseModel(
+        part_tree_for(config),
+        geometry,
+        config.orientations,
+        config.stride,
+        channels,
+        orientation_prior=config.orientation_prior,
+    )
+
+
+def _cross_validation(config: RunConfig, data: Prepared, features: EdgeFeatures, device: str) -> list[dict]:
+    """Metrics of every iteration of the fold pipelines (``OUT/folds/``) on the training images
+    each held out: a K-fold cross-validation that costs one more parse of the training set. The
+    fold region models are trained on first re-parses only, the final one on every re-parse."""
+    fold_of = assign_folds(data.names, config.folds, config.seed)
+    folds_dir = Path(config.out) / "folds"
+    order, per_fold = [], []
+    for fold in range(config.folds):
+        held = np.flatnonzero(fold_of == fold)
+        region_path = folds_dir / f"region-{fold}.pt"
+        model, _ = load_model(region_path if region_path.exists() else folds_dir / f"edge-{fold}.pt", device)
+        part = subset(data, held)
+        if isinstance(model, RegionModel):
+            parser = IterativeParser(model.edge_model, model, config.iterations, features)
+            per_fold.append(evaluate_parser(parser, part, evaluation_batch(device)))
+        else:
+            per_fold.append([evaluate(model, part, evaluation_batch(device))])
+        order.extend(held.tolist())
+    ordered = subset(data, order)
+    return [
+        metrics_of(
+            part_tree_for(config),
+            ordered,
+            np.concatenate([f[i]["joints"] for f in per_fold]),
+            np.concatenate([f[i]["log_prob"] for f in per_fold]),
+        )
+        for i in range(len(per_fold[0]))
+    ]
+
+
+def _stacked_region_data(
+    config: RunConfig,
+    geometry: PartGeometry,
+    data: Prepared,
+    features: EdgeFeatures,
+    colour: ColourSettings,
+    args: argparse.Namespace,
+    progress,
+    payload: dict,
+) -> Prepared:
+    """The region model's training inputs out of fold (``--folds K``): every re-parse the parser
+    will run, each from fold models that never saw the image; fold models are checkpointed in
+    ``OUT/folds/`` and picked up again by ``--resume``.
+
+    The fold models are made to parse as the final models will: they share the final edge model's
+    part geometry (fitted on all training poses: a few numbers per part), and each trains for
+    ``K / (K - 1)`` times the epochs on its ``(K - 1) / K`` of the images, as many optimiser steps
+    as the final model takes (with fewer steps their pairwise terms stay flatter, their parses
+    blurrier, and a region model trained on those parses misreads the final edge model's)."""
+    folds_dir = Path(config.out) / "folds"
+    scale = config.folds / (config.folds - 1)
+
+    def fitted(path: Path, model: PoseModel, part: Prepared, epochs: int, region: bool = False) -> None:
+        resume = None
+        if args.resume and path.exists():
+            saved, resume = load_model(path, args.device)
+            model.load_state_dict(saved.state_dict())
+        train(model, part, train_config(config, epochs, region), path, resume, progress, payload)
+
+    def train_edge(fold: int, part: Prepared) -> PoseModel:
+        model = edge_model_of(config, geometry, features.channels).to(args.device)
+        fitted(folds_dir / f"edge-{fold}.pt", model, part, math.ceil(config.epochs * scale))
+        return model
+
+    def train_region(fold: int, model: RegionModel, part: Prepared) -> None:
+        fitted(folds_dir / f"region-{fold}.pt", model, part, math.ceil(config.region_epochs * scale), region=True)
+
+    def make_parser(edge: PoseModel) -> IterativeParser:
+        return IterativeParser(edge, RegionModel(edge, colour).to(args.device), config.iterations, features)
+
+    fold_of = assign_folds(data.names, config.folds, config.seed)
+    count = config.iterations if config.stacked_iterations is None else config.stacked_iterations
+    logger.info("region model inputs out of %d folds, for %d re-parses", config.folds, count)
+    return out_of_fold_region_data(
+        data, fold_of, train_edge, train_region, make_parser, max(count, 1), evaluation_batch(args.device)
+    )

@@ -1,0 +1,372 @@
+"""The unary term as a layer: a bank of oriented part filters correlated with a feature map.
+
+:class:`OrientedFilterBank` holds one filter ``beta_i`` ``(C_i, h_i, w_i)`` per part and maps
+features ``(B, C, H, W)`` to the unary potentials ``(B, K, T, H', W')`` of the paper's eq. 3:
+each filter rotated to every orientation (:class:`~torchparse.rotation.FilterRotator`) and
+correlated with the features at every state of the grid. :func:`oriented_filter_responses` is
+the same without a module, for filters that come from elsewhere (another network, say).
+
+Two methods compute the same numbers (to rounding): ``"direct"`` (``conv2d``; parts sharing a
+canvas, an anchor and their channels in one call) and ``"fft"`` (a polyphase FFT on the state
+grid); ``"auto"`` picks the FFT for large canvases and whenever a gradient will be taken.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .rotation import FilterRotator
+
+__all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses"]
+
+# Under method="auto", canvases of at least this many pixels per unit of stride are correlated
+# through the (polyphase) FFT, its filter spectra computed afresh; on a 200 x 170 image at T = 24
+# the FFT is as fast as conv2d near 31 x 31 canvases at stride 1 and 35 x 35 at stride 2, faster
+# beyond (at stride 4 conv2d stays faster up to 51 x 51 at least).
+_FFT_MIN_CANVAS = 600
+_METHODS = ("auto", "direct", "fft")
+
+
+class OrientedFilterBank(nn.Module):
+    """``K`` part filters, each rotated to ``T`` orientations: features -> unaries.
+
+    ``phi_i(t, y, x) = <rotate(beta_i, theta_t), features at the patch anchored at (stride*y,
+    stride*x)>``, the features read as zero outside the map.
+
+    Args:
+        sizes: ``(h_i, w_i)`` of each filter, in feature pixels.
+        in_channels: ``C`` of the feature maps.
+        num_orientations: ``T``.
+        stride: state-grid step; the grid is ``H' = ceil(H / stride)`` by ``W' = ceil(W / stride)``.
+        part_channels: optionally, for each filter the feature channels it reads (filter ``i``
+            then has ``len(part_channels[i])`` channels); by default every filter reads all ``C``.
+        method: ``"direct"``, ``"fft"`` or ``"auto"`` (see the module docstring).
+
+    Attributes:
+        filters: ``K`` parameters ``(C_i, h_i, w_i)``, initialised to zero.
+        rotators: one :class:`~torchparse.rotation.FilterRotator` per filter.
+
+    Convention:
+        Angles, anchors and canvases as in :class:`~torchparse.rotation.FilterRotator`
+        (``theta_t = 2 pi t / T``, 0 = pointing down the image, counter-clockwise as displayed;
+        filter row 0 at the anchor). State ``(t, y, x)`` puts the anchor on pixel
+        ``(stride*y, stride*x)``.
+
+    Examples:
+        >>> bank = OrientedFilterBank([(5, 3), (4, 2)], in_channels=2, num_orientations=6, stride=2)
+        >>> bank(torch.randn(1, 2, 16, 12)).shape
+        torch.Size([1, 2, 6, 8, 6])
+    """
+
+    def __init__(
+        self,
+        sizes: Sequence[tuple[int, int]],
+        in_channels: int,
+        num_orientations: int,
+        stride: int = 1,
+        part_channels: Sequence[Sequence[int]] | None = None,
+        method: str = "auto",
+    ) -> None:
+        super().__init__()
+        if method not in _METHODS:
+            raise ValueError(f"method must be 'auto', 'direct' or 'fft', got {method!r}")
+        if num_orientations < 1:
+            raise ValueError(f"num_orientations must be at least 1, got {num_orientations}")
+        if int(in_channels) < 1 or int(stride) < 1:
+            raise ValueError(f"in_channels and stride must be positive, got {in_channels} and {stride}")
+        if len(sizes) == 0:
+            raise ValueError("an OrientedFilterBank needs at least one filter size")
+        self.in_channels = int(in_channels)
+        self.num_orientations = int(num_orientations)
+        self.stride = int(stride)
+        self.method = method
+        self.part_channels = _check_channels(part_channels, len(sizes), self.in_channels)
+        self.rotators = nn.ModuleList(FilterRotator(tuple(size), num_orientations) for size in sizes)
+        self.filters = nn.ParameterList(
+            nn.Parameter(torch.zeros(len(ch), *rot.size))
+            for ch, rot in zip(self.part_channels, self.rotators, strict=True)
+        )
+        for i, ch in enumerate(self.part_channels):
+            self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
+        self._kept: dict = {}  # rotated banks and filter spectra, one of each per filter
+
+    def __len__(self) -> int:
+        return len(self.filters)
+
+    def grid_size(self, height: int, width: int) -> tuple[int, int]:
+        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels."""
+        return -(-height // self.stride), -(-width // self.stride)
+
+    def reach(self, i: int) -> int:
+        """How far (in pixels) filter ``i``'s rotated canvas extends from its anchor in any direction."""
+        (hc, wc), (ay, ax) = self.rotators[i].canvas_size, self.rotators[i].anchor
+        return max(ay, hc - 1 - ay, ax, wc - 1 - ax)
+
+    def bank(self, i: int) -> Tensor:
+        """Filter ``i`` rotated to every orientation, ``(T, C_i, Hc, Wc)`` (anchor at ``rotators[i].anchor``).
+
+        Under ``torch.no_grad`` or ``torch.inference_mode`` it is kept until the filter changes
+        (rotating ten filters cost a quarter of the direct unaries of small parts)."""
+        return kept_while_unchanged(
+            self._kept, ("bank", i), (self.filters[i],), lambda: self.rotators[i](self.filters[i])
+        )
+
+    def uses_fft(self, i: int, backward: bool = False) -> bool:
+        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken)."""
+        if self.method != "auto":
+            return self.method == "fft"
+        if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
+            return True
+        hc, wc = self.rotators[i].canvas_size
+        return hc * wc >= _FFT_MIN_CANVAS * self.stride
+
+    def forward(self, features: Tensor, check_values: bool = True) -> Tensor:
+        """Unaries ``(B, K, T, H', W')`` of features ``(B, C, H, W)``.
+
+        ``check_values=False`` leaves out the scan for NaN and infinite values (shapes, dtypes and
+        devices are still checked): it reads a value back from the device, which callers whose
+        inputs are computed, not given, need not pay on a GPU.
+        """
+        self._check_features(features, check_values)
+        backward = torch.is_grad_enabled() and (features.requires_grad or any(f.requires_grad for f in self.filters))
+        fft = [i for i in range(len(self)) if self.uses_fft(i, backward)]
+        phi = _PlacedMaps(len(self), enabled=not backward)
+        spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}  # shared by filters of one reach and channels
+        for i in fft:
+            key = (self.reach(i), self.part_channels[i])
+            if key not in spectra:
+                spectra[key] = _feature_spectrum(self._own_channels(i, features), self.reach(i), self.stride)
+            own, size = spectra[key]
+            phi.put(i, _fft_response(own, self._filter_spectrum(i, size), self.grid_size(*features.shape[2:])))
+        direct: dict[tuple, list[int]] = {}  # filters correlated together, by canvas, anchor and channels
+        for i in range(len(self)):
+            if i not in fft:
+                rot = self.rotators[i]
+                direct.setdefault((rot.canvas_size, rot.anchor, self.part_channels[i]), []).append(i)
+        for members in direct.values():
+            for i, response in zip(members, self._direct(members, features), strict=True):
+                phi.put(i, response)
+        return phi.stacked()
+
+    def _check_features(self, features: Tensor, check_values: bool) -> None:
+        if not isinstance(features, Tensor) or features.dim() != 4:
+            shape = tuple(features.shape) if isinstance(features, Tensor) else type(features).__name__
+            raise ValueError(f"features must be a (B, C, H, W) tensor, got {shape}")
+        if features.shape[1] != self.in_channels:
+            raise ValueError(f"features have {features.shape[1]} channels, the model expects {self.in_channels}")
+        if features.shape[0] == 0 or features.shape[2] == 0 or features.shape[3] == 0:
+            raise ValueError(f"features must be non-empty, got shape {tuple(features.shape)}")
+        like = self.filters[0]
+        if features.dtype != like.dtype:
+            raise ValueError(f"features are {features.dtype} but the model is {like.dtype}: convert one of them")
+        if features.device != like.device:
+            raise ValueError(f"features are on {features.device} but the model is on {like.device}")
+        if check_values and not bool(torch.isfinite(features).all()):
+            raise ValueError("features contain NaN or infinite values")
+
+    def _own_channels(self, i: int, x: Tensor) -> Tensor:
+        if self.part_channels[i] == tuple(range(self.in_channels)):
+            return x
+        return x.index_select(1, getattr(self, f"_channels_{i}"))
+
+    def _direct(self, members: list[int], features: Tensor) -> list[Tensor]:
+        """Responses of filters sharing a canvas, an anchor and their channels by one conv2d with
+        their rotated banks stacked (ten small parts: 1.1-1.2x over a conv2d per part; filters
+        reading different channels as one grouped conv2d gained nothing, so they are not merged)."""
+        first = members[0]
+        rot = self.rotators[first]
+        bank = torch.cat([self.bank(i) for i in members])
+        responses = _direct_response(
+            self._own_channels(first, features), bank, rot.canvas_size, rot.anchor, self.stride
+        )
+        return list(responses.split(self.num_orientations, 1))
+
+    def _filter_spectrum(self, i: int, size: tuple[int, int]) -> Tensor:
+        """Conjugate polyphase spectra of filter ``i``'s rotated bank on the circular grid ``size``,
+        ``(T, C, s, s, P, Q//2 + 1)``; without gradients kept for the next call at the same size
+        (the region passes of a parse, images of one size) until the filter changes."""
+        rot = self.rotators[i]
+        return kept_while_unchanged(
+            self._kept,
+            ("spectrum", i),
+            (self.filters[i],),
+            lambda: _filter_spectrum(self.bank(i), rot.anchor, self.stride, size),
+            extra=size,
+        )
+
+
+def oriented_filter_responses(
+    features: Tensor,
+    filters: Sequence[Tensor],
+    num_orientations: int,
+    stride: int = 1,
+    part_channels: Sequence[Sequence[int]] | None = None,
+    method: str = "auto",
+) -> Tensor:
+    """The unaries of :class:`OrientedFilterBank` for given filters, without a module.
+
+    Args:
+        features: ``(B, C, H, W)``.
+        filters: ``K`` tensors ``(C_i, h_i, w_i)`` (differentiable).
+        num_orientations, stride, part_channels, method: as for :class:`OrientedFilterBank`.
+
+    Returns:
+        ``(B, K, T, H', W')``.
+
+    Examples:
+        >>> filters = [torch.ones(1, 3, 1)]
+        >>> oriented_filter_responses(torch.ones(1, 1, 4, 4), filters, num_orientations=4).shape
+        torch.Size([1, 1, 4, 4, 4])
+    """
+    if isinstance(filters, Tensor) or len(filters) == 0:
+        raise ValueError("filters must be a non-empty sequence of (C_i, h_i, w_i) tensors")
+    for i, f in enumerate(filters):
+        if not isinstance(f, Tensor) or f.dim() != 3:
+            shape = tuple(f.shape) if isinstance(f, Tensor) else type(f).__name__
+            raise ValueError(f"filter {i} must be a (C_i, h_i, w_i) tensor, got {shape}")
+    if not isinstance(features, Tensor) or features.dim() != 4:
+        raise ValueError("features must be a (B, C, H, W) tensor")
+    sizes = [tuple(f.shape[1:]) for f in filters]
+    bank = OrientedFilterBank(sizes, features.shape[1], num_orientations, stride, part_channels, method)
+    bank = bank.to(features.device, features.dtype)
+    for i, (mine, given) in enumerate(zip(bank.filters, filters, strict=True)):
+        if mine.shape != given.shape:
+            raise ValueError(f"filter {i} has {given.shape[0]} channels, its part reads {mine.shape[0]}")
+    # the given tensors stand in for the module's parameters (gradients flow to them)
+    return torch.func.functional_call(bank, {f"filters.{i}": f for i, f in enumerate(filters)}, (features,))
+
+
+def _check_channels(part_channels: Sequence[Sequence[int]] | None, k: int, in_channels: int) -> list[tuple[int, ...]]:
+    if part_channels is None:
+        return [tuple(range(in_channels))] * k
+    if len(part_channels) != k:
+        raise ValueError(f"part_channels needs one channel list per part ({k}), got {len(part_channels)}")
+    out = []
+    for i, ch in enumerate(part_channels):
+        ch = tuple(int(c) for c in ch)
+        if not ch or any(not 0 <= c < in_channels for c in ch):
+            raise ValueError(f"part {i} reads channels {ch}: they must be a non-empty subset of 0..{in_channels - 1}")
+        out.append(ch)
+    return out
+
+
+def _direct_response(
+    features: Tensor, bank: Tensor, canvas: tuple[int, int], anchor: tuple[int, int], stride: int
+) -> Tensor:
+    """Correlation of features ``(B, C, H, W)`` with a bank ``(N, C, Hc, Wc)`` anchored at
+    ``anchor``: ``(B, N, H', W')``."""
+    (hc, wc), (ay, ax) = canvas, anchor
+    padded = F.pad(features, (ax, wc - 1 - ax, ay, hc - 1 - ay))
+    return F.conv2d(padded, bank, stride=stride)
+
+
+def _fft_size(image_size: Sequence[int], reach: int, stride: int) -> tuple[int, int]:
+    """The circular grid ``(P, Q)`` of the strided correlation of filters reaching ``reach`` pixels:
+    at least the state grid plus ``reach // stride + 1`` cells (so no wrapped value reaches a
+    state) and ``2 * reach + 1`` pixels (so a filter canvas does not overlap itself)."""
+    grid = (-(-image_size[0] // stride), -(-image_size[1] // stride))
+    least = -(-(2 * reach + 1) // stride)
+    return tuple(fast_length(max(n + reach // stride + 1, least)) for n in grid)  # type: ignore[return-value]
+
+
+def _feature_spectrum(features: Tensor, reach: int, stride: int) -> tuple[Tensor, tuple[int, int]]:
+    """Real spectra of the features' ``s x s`` polyphase components, zero-padded to the circular
+    grid: ``(B, C, s, s, P, Q//2 + 1)`` and ``(P, Q)``."""
+    height, width = features.shape[2:]
+    size = _fft_size((height, width), reach, stride)
+    padded = F.pad(features, (0, stride * size[1] - width, 0, stride * size[0] - height))
+    return torch.fft.rfft2(_phases(padded, stride)), size
+
+
+def _filter_spectrum(bank: Tensor, anchor: tuple[int, int], stride: int, size: tuple[int, int]) -> Tensor:
+    """Conjugate spectra of a rotated bank ``(T, C, Hc, Wc)``, polyphase as the features, each
+    canvas rolled so that its anchor sits at the origin: ``(T, C, s, s, P, Q//2 + 1)``."""
+    (hc, wc), (ay, ax) = bank.shape[-2:], anchor
+    canvas = F.pad(bank, (0, stride * size[1] - wc, 0, stride * size[0] - hc))
+    canvas = torch.roll(canvas, (-ay, -ax), (2, 3))
+    return torch.fft.rfft2(_phases(canvas, stride)).conj().resolve_conj()  # once, not per product
+
+
+def _fft_response(own: Tensor, kernel: Tensor, grid: tuple[int, int]) -> Tensor:
+    """Strided correlation by real FFTs on the state grid (polyphase): with both the features and
+    the anchored filter split into their ``s x s`` phases, the response on the grid is the sum
+    over phases of circular correlations ``s^2`` times smaller than at full resolution, read at
+    ``[:H', :W']`` (the circular grid leaves no wrapped value there).
+
+    ``own``: the spectrum of the filter's feature channels ``(B, C, s, s, P, Q//2 + 1)``;
+    ``kernel``: the filter's, ``(T, C, s, s, P, Q//2 + 1)``. Returns ``(B, T, H', W')``."""
+    height, width = grid
+    width_full = 2 * (own.shape[-1] - 1)
+    own, kernel = own.flatten(1, 3)[:, None], kernel.flatten(1, 3)[None]
+    # summed over channels and phases in place (a broadcast product then a sum is 7x slower)
+    product = own[:, :, 0] * kernel[:, :, 0]  # (B, T, P, Q//2 + 1)
+    for c in range(1, own.shape[2]):
+        product.addcmul_(own[:, :, c], kernel[:, :, c])
+    # rows past the grid are not needed: inverse along y, keep the grid's rows, then along x
+    return torch.fft.irfft(torch.fft.ifft(product, dim=-2)[:, :, :height], n=width_full, dim=-1)[..., :width]
+
+
+class _PlacedMaps:
+    """Per-part maps ``(B, T, H', W')`` stacked along dim 1: copied into one buffer as they come
+    when ``enabled`` (no gradients: each response goes in place while it is still in the cache),
+    else kept and stacked at the end."""
+
+    def __init__(self, parts: int, enabled: bool) -> None:
+        self.maps: list[Tensor | None] = [None] * parts
+        self.enabled = enabled
+        self.buffer: Tensor | None = None
+
+    def put(self, i: int, response: Tensor) -> None:
+        if not self.enabled:
+            self.maps[i] = response
+            return
+        if self.buffer is None:
+            self.buffer = response.new_empty(response.shape[0], len(self.maps), *response.shape[1:])
+        self.buffer[:, i] = response
+
+    def stacked(self) -> Tensor:
+        return self.buffer if self.buffer is not None else torch.stack(self.maps, 1)  # type: ignore[arg-type]
+
+
+def _phases(x: Tensor, step: int) -> Tensor:
+    """``(..., s*P, s*Q) -> (..., s, s, P, Q)``: ``out[..., i, j, p, q] = x[..., s*p + i, s*q + j]``."""
+    *lead, height, width = x.shape
+    split = x.reshape(*lead, height // step, step, width // step, step)
+    n = len(lead)
+    return split.permute(*range(n), n + 1, n + 3, n, n + 2)
+
+
+def fast_length(n: int) -> int:
+    """Smallest even length >= n whose only prime factors are 2, 3 and 5 (quick for the FFT; real
+    FFTs of odd length, 125 say, ran 1.5-2x slower here than of the next even one, 128)."""
+    n += n % 2
+    while True:
+        m = n
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1:
+            return n
+        n += 2
+
+
+def kept_while_unchanged(store: dict, slot, tensors: Sequence[Tensor], make, extra: tuple = ()):
+    """``make()``, kept in ``store[slot]`` under ``torch.no_grad`` or ``torch.inference_mode`` and
+    reused while ``tensors`` are unchanged (version counter, storage, dtype, device) and ``extra``
+    is the same; one value per slot. With gradients enabled it is made afresh (a kept value may
+    be an inference tensor, which autograd cannot save), and so it is for tensors that keep no
+    version counter (made under inference_mode)."""
+    if torch.is_grad_enabled():
+        return make()
+    try:
+        key = (extra, tuple((t._version, t.data_ptr(), t.dtype, t.device) for t in tensors))
+    except RuntimeError:
+        return make()
+    kept = store.get(slot)
+    if kept is None or kept[0] != key:
+        kept = store[slot] = (key, make())
+    return kept[1]

@@ -1,0 +1,90 @@
+"""Message passing on a part tree, written once over the semirings.
+
+Three sweeps serve every query of :class:`~torchparse.PoseDistribution`:
+
+- :func:`upward` (leaves first): each part's belief ``a_i = phi_i + sum of its children's
+  messages`` (eq. 5) and its message to the parent (eq. 4). In the log semiring the root's
+  belief sums to log Z; in the max semiring its maximum is the best score.
+- :func:`downward` (root first): what the rest of the tree says about each part (eq. 6); with
+  the upward beliefs it gives the marginals (log) or the max-marginals (max).
+- :func:`descend` (root first): each part's state chosen given its parent's, by the semiring's
+  ``select`` on ``psi + a_i``: the most likely pose (max) or exact samples (log).
+
+The unaries are ``(B, K, T, H', W')``; beliefs, messages and outside terms are per part
+``(B, T, H', W')``; the pairwise terms come from a :class:`~torchparse.pairwise.BinnedPairwise`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .pairwise import BinnedPairwise
+from .semiring import Semiring
+
+__all__ = ["descend", "downward", "upward"]
+
+
+def upward(phi: Tensor, pairwise: BinnedPairwise, semiring: type[Semiring]) -> tuple[list[Tensor], list[Tensor | None]]:
+    """Beliefs ``a_i`` (eq. 5) and messages ``m_i`` to the parent (eq. 4, ``None`` for the root)."""
+    k = pairwise.num_parts
+    beliefs: list[Tensor] = [phi[:, 0]] * k
+    messages: list[Tensor | None] = [None] * k
+    for i in reversed(pairwise.order):
+        belief = phi[:, i]
+        for n, child in enumerate(pairwise.children[i]):
+            # the first sum is a new tensor: the later ones may go into it in place
+            belief = belief + messages[child] if n == 0 else belief.add_(messages[child])
+        beliefs[i] = belief
+        if pairwise.parents[i] != -1:
+            messages[i] = pairwise.message(i, semiring, belief, "up")
+    return beliefs, messages
+
+
+def downward(
+    phi: Tensor, messages: list[Tensor | None], pairwise: BinnedPairwise, semiring: type[Semiring]
+) -> list[Tensor]:
+    """The outside term of every part (eq. 6): the semiring sum over the states of all other parts
+    of their potentials, given the part's state (the root's: zeros)."""
+    outside: list[Tensor] = [torch.zeros_like(phi[:, 0])] * pairwise.num_parts
+    for i in pairwise.order[1:]:
+        j = pairwise.parents[i]
+        # Built from the parent's other inputs, not as belief minus message: no cancellation.
+        rest = phi[:, j] + outside[j]
+        for sibling in pairwise.children[j]:
+            if sibling != i:
+                rest.add_(messages[sibling])
+        outside[i] = pairwise.message(i, semiring, rest, "down")
+    return outside
+
+
+@torch.no_grad()  # not inference_mode: the poses may index tensors that autograd tracks
+def descend(
+    beliefs: list[Tensor],
+    pairwise: BinnedPairwise,
+    semiring: type[Semiring],
+    n: int = 1,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Poses chosen root first from the upward ``beliefs``: long ``(n, B, K, 3)`` as ``(t, y, x)``.
+
+    The root's state by ``semiring.select`` on its belief, every other part's by ``select`` on
+    ``psi + a_i`` given its parent's state (max: backtracking of the most likely pose; log:
+    ancestral sampling, ``n`` independent draws).
+    """
+    root = beliefs[pairwise.root]
+    batch_size = root.shape[0]
+    flat = semiring.select(root.flatten(1), n, generator).t().reshape(-1)  # (n*B,), sample-major
+    batch = torch.arange(batch_size, device=root.device).repeat(n)
+    states: list[Tensor] = [_unravel(flat, root.shape[1:])] * pairwise.num_parts
+    for i in pairwise.order[1:]:
+        scores, origin = pairwise.conditional(i, beliefs[i], batch, states[pairwise.parents[i]])
+        local = _unravel(semiring.select(scores.flatten(1), 1, generator).squeeze(1), scores.shape[1:])
+        states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
+    return torch.stack(states, 1).reshape(n, batch_size, pairwise.num_parts, 3)
+
+
+def _unravel(flat: Tensor, shape) -> Tensor:
+    """Flat indices ``(N,)`` into a ``(T, H, W)`` grid -> long ``(N, 3)``."""
+    _, height, width = shape
+    return torch.stack([flat // (height * width), (flat // width) % height, flat % width], -1)
