@@ -1,8 +1,8 @@
-"""What the compiled kernels (torchparse/native.py) buy in a full parse, timed interleaved.
+"""What the compiled max-plus operator (torchparse/native.py) buys in a full parse, timed interleaved.
 
-Each round parses the same batch with both kernels, with either one switched off (its torch
-operations run instead) and with both off, in alternating order; the median time of each arm is
-printed with the median of its paired ratios to the run with both on.
+Each round parses the same batch with the operator and with it switched off (the torch loop
+runs instead), in alternating order; the median time of each arm is printed with the median of
+its paired ratios to the run with the operator.
 
     python bench/native_share.py --parse-root ../shared/data/PARSE --rounds 15 --batch 4
 """
@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from torchparse import region, semiring
+from torchparse import semiring
 from torchparse.allocator import keep_freed_memory
 from torchparse.bench import bench_images, final_parse, human_parser
 
@@ -26,14 +26,12 @@ def _timed(run) -> float:
     return time.perf_counter() - start
 
 
-_REAL = {"maxplus": semiring._compiled_fits, "paintsum": region._compiled_half}
-_OFF = {"maxplus": lambda *args: False, "paintsum": lambda *args: None}
+_FITS = semiring._compiled_fits
 
 
-def _switch(off: tuple[str, ...]) -> None:
-    """The named kernels switched off (their torch operations run instead), the others on."""
-    semiring._compiled_fits = _OFF["maxplus"] if "maxplus" in off else _REAL["maxplus"]
-    region._compiled_half = _OFF["paintsum"] if "paintsum" in off else _REAL["paintsum"]
+def _switch(on: bool) -> None:
+    """The operator on, or off (the torch loop runs instead)."""
+    semiring._compiled_fits = _FITS if on else (lambda *args: False)
 
 
 def main() -> None:
@@ -52,27 +50,22 @@ def main() -> None:
         "MAP of the edge model": lambda: parser.edge_model.posterior(feats, sizes).argmax,
     }
     print(f"{what}; batch {opts.batch}, T = {opts.orientations}, {torch.get_num_threads()} threads")
-    arms = {
-        "both on": (),
-        "max-plus off": ("maxplus",),
-        "paint sum off": ("paintsum",),
-        "both off": ("maxplus", "paintsum"),
-    }
+    arms = {"operator": True, "torch loop": False}
     for name, run in work.items():
         times: dict[str, list[float]] = {arm: [] for arm in arms}
         with torch.inference_mode():
-            for off in arms.values():  # warm every arm
-                _switch(off)
+            for on in arms.values():  # warm every arm
+                _switch(on)
                 run()
             for r in range(opts.rounds):
                 order = list(arms) if r % 2 == 0 else list(reversed(arms))
                 for arm in order:
                     _switch(arms[arm])
                     times[arm].append(_timed(run))
-        _switch(())
+        _switch(True)
         for arm in arms:
-            ratio = statistics.median(a / b for a, b in zip(times[arm], times["both on"], strict=True))
-            print(f"{name:22s} {arm:14s} {statistics.median(times[arm]) * 1e3:8.1f} ms   / both on {ratio:.3f}")
+            ratio = statistics.median(a / b for a, b in zip(times[arm], times["operator"], strict=True))
+            print(f"{name:22s} {arm:14s} {statistics.median(times[arm]) * 1e3:8.1f} ms   / operator {ratio:.3f}")
 
 
 if __name__ == "__main__":

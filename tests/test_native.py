@@ -1,5 +1,5 @@
-"""The compiled kernels (torchparse.native): building them, and the max-plus kernel against the torch
-loop it replaces (the parse maps' orientation sum is tested with the parse maps, in test_region)."""
+"""The compiled max-plus operator (torchparse.native): building it, its checks, and its numbers
+against the torch loop it replaces."""
 
 from __future__ import annotations
 
@@ -12,18 +12,19 @@ from torchparse import native
 from torchparse import semiring as sr
 from torchparse.semiring import MaxSemiring, Stage
 
-HAS_COMPILER = shutil.which("cc") is not None or shutil.which("gcc") is not None
+HAS_COMPILER = shutil.which("c++") is not None or shutil.which("g++") is not None
 
 
-def test_the_kernel_is_built_wherever_there_is_a_c_compiler(monkeypatch):
+def test_the_operator_is_built_wherever_there_is_a_compiler(monkeypatch):
     if not HAS_COMPILER:
-        pytest.skip("no C compiler on this machine: the torch loop serves (tested below)")
+        pytest.skip("no C++ compiler on this machine: the torch loop serves (tested below)")
     monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)  # whatever the environment running the tests says
-    native._library.cache_clear()
+    native._loaded.cache_clear()
     try:
         assert native.available()
+        assert hasattr(torch.ops.torchparse, "window_max")
     finally:
-        native._library.cache_clear()
+        native._loaded.cache_clear()
 
 
 needs_kernel = pytest.mark.skipif(not native.available(), reason="the compiled max-plus kernel is not available")
@@ -67,36 +68,43 @@ def test_nan_and_plus_infinity_are_left_to_the_torch_loop():
 @needs_kernel
 def test_window_max_names_what_is_wrong():
     ext = torch.zeros(2, 1, 10, 3)
-    with pytest.raises(ValueError, match="reach outside a line of 10"):
+    with pytest.raises(RuntimeError, match="reach outside a line of 10"):
         native.window_max(ext, torch.zeros(4), 8, [0])
-    with pytest.raises(ValueError, match="contiguous 4-d"):
+    with pytest.raises(RuntimeError, match="must be contiguous"):
         native.window_max(ext.transpose(2, 3), torch.zeros(2), 2, [0])
-    with pytest.raises(ValueError, match="one offset per plane"):
+    with pytest.raises(RuntimeError, match="one offset per plane"):
         native.window_max(ext, torch.zeros(2), 2, [0, 1, 2])
+    with pytest.raises(RuntimeError, match="float32 or float64"):
+        native.window_max(ext.half(), torch.zeros(2), 2, [0])
+    with pytest.raises(RuntimeError, match="non-empty 1-d"):
+        native.window_max(ext, torch.zeros(0), 2, [0])
 
 
 @needs_kernel
-def test_paint_sum_names_what_is_wrong():
-    block = native.PAINT_BLOCK
-    spectrum = torch.zeros(1, 2, 4, 70, dtype=torch.complex64)
-    masks, ramps, flip = torch.zeros(2, 2, 2, 4, 2, block), torch.zeros(2, 2, 4, 2, block), torch.arange(4).repeat(2, 1)
-    assert native.paint_sum(spectrum, masks, ramps, flip).shape == (1, 2, 4, 70)
-    with pytest.raises(ValueError, match="4-d complex"):
-        native.paint_sum(spectrum.real, masks, ramps, flip)
-    with pytest.raises(ValueError, match=r"masks must be contiguous torch.float32 \(2, 2, 2, 4, 2, 64\)"):
-        native.paint_sum(spectrum, masks.double(), ramps, flip)
-    with pytest.raises(ValueError, match="ramps must be"):
-        native.paint_sum(spectrum, masks, ramps[:, :1], flip)
-    with pytest.raises(ValueError, match="an even T"):
-        native.paint_sum(spectrum[:, :, :3], masks, ramps, flip)
-    with pytest.raises(ValueError, match="a permutation of the 4 phases"):
-        native.paint_sum(spectrum, masks, ramps, flip + 4)
+def test_window_max_equals_its_definition_across_threads():
+    """Lines shared out over torch's threads give the numbers of a plain loop, whatever the count."""
+    g = torch.Generator().manual_seed(3)
+    ext = torch.randn(6, 5, 41, 7, generator=g, dtype=torch.float64)
+    taps = torch.randn(9, generator=g, dtype=torch.float64)
+    offsets = [0, 3]
+    want = torch.full((6, 5, 30, 7), float("-inf"), dtype=torch.float64)
+    for c in range(6):
+        for q in range(9):
+            start = offsets[c % 2] + q
+            want[c] = torch.maximum(want[c], ext[c, :, start : start + 30] + taps[q])
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2, 4):
+            torch.set_num_threads(n)
+            assert torch.equal(native.window_max(ext, taps, 30, offsets), want)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_without_the_kernel_the_torch_loop_gives_the_pose(monkeypatch):
     """TORCHPARSE_NATIVE=0 (or no compiler): message passing runs as before."""
     monkeypatch.setenv("TORCHPARSE_NATIVE", "0")
-    native._library.cache_clear()
+    native._loaded.cache_clear()
     try:
         assert not native.available()
         x = torch.randn(1, 4, 9, 7)
@@ -112,60 +120,7 @@ def test_without_the_kernel_the_torch_loop_gives_the_pose(monkeypatch):
                         want[0, t, p] = torch.maximum(want[0, t, p], x[0, t, p + start + q] + kernel[q])
         assert torch.equal(out, want)
     finally:
-        native._library.cache_clear()
-
-
-def test_a_failed_build_falls_back_with_a_warning(monkeypatch, tmp_path, caplog):
-    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
-    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path))
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    native._library.cache_clear()
-    try:
-        with caplog.at_level("WARNING", logger="torchparse.native"):
-            assert not native.available()
-        assert "could not be built" in caplog.text
-    finally:
-        native._library.cache_clear()
-
-
-@needs_kernel
-def test_the_library_is_built_once_per_cache(monkeypatch, tmp_path):
-    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path))
-    native._library.cache_clear()
-    try:
-        assert native.available()
-        built = list(tmp_path.glob("native-*.so"))
-        assert len(built) == 1
-        stamp = built[0].stat().st_mtime_ns
-        native._library.cache_clear()
-        assert native.available()
-        assert [p.stat().st_mtime_ns for p in tmp_path.glob("native-*.so")] == [stamp]
-        assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no scratch folder left
-    finally:
-        native._library.cache_clear()
-
-
-def test_a_compiler_refusing_march_native_gets_the_portable_flags(monkeypatch, tmp_path):
-    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
-    compiler = shutil.which("cc") or shutil.which("gcc")
-    if compiler is None:
-        pytest.skip("no C compiler on this machine")
-    fussy = tmp_path / "fussy-cc"
-    fussy.write_text(f'#!/bin/sh\nfor a in "$@"; do [ "$a" = -march=native ] && exit 1; done\nexec {compiler} "$@"\n')
-    fussy.chmod(0o755)
-    monkeypatch.setenv("CC", str(fussy))
-    monkeypatch.setenv("TORCHPARSE_CACHE", str(tmp_path / "cache"))
-    native._library.cache_clear()
-    try:
-        assert native.available()
-        x = torch.randn(1, 3, 8, 9)
-        stage = Stage(3, torch.randn(4), [0, -1, -2])
-        with torch.no_grad():
-            compiled = MaxSemiring.message(x, [stage])
-            monkeypatch.setattr(sr, "_compiled_fits", lambda x, stage: False)
-            assert torch.equal(compiled, MaxSemiring.message(x, [stage]))
-    finally:
-        native._library.cache_clear()
+        native._loaded.cache_clear()
 
 
 @needs_kernel
@@ -186,20 +141,18 @@ def test_under_no_grad_inputs_that_require_grad_take_the_kernel(monkeypatch):
     assert torch.equal(fast, recorded.detach())
 
 
-@pytest.mark.parametrize("step", [1, 2, 3])
-@pytest.mark.parametrize("centre2", [(6, 4), (0, 0), (5, 2)])
-def test_reflected_phases_give_the_spectra_of_the_turned_signal(step, centre2):
-    """Phase p of a signal turned by pi about centre2 / 2 is ramps[p] times the conjugate of
-    phase source[p]'s spectrum (on a circular grid, as the parse maps' rectangles use it)."""
-    size = (5, 6)
-    g = torch.Generator().manual_seed(step)
-    signal = torch.randn(step * size[0], step * size[1], generator=g, dtype=torch.float64)
-    rows, cols = torch.arange(signal.shape[0]), torch.arange(signal.shape[1])
-    turned = signal[(centre2[0] - rows) % signal.shape[0]][:, (centre2[1] - cols) % signal.shape[1]]
+def test_a_failed_build_falls_back_with_a_warning(monkeypatch, caplog):
+    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
+    monkeypatch.setattr(native, "_registered", lambda: False)
 
-    def spectra(x):
-        return torch.stack([torch.fft.rfft2(x[a::step, b::step]) for a in range(step) for b in range(step)])
+    def refuse(**kwargs):
+        raise RuntimeError("no compiler here")
 
-    source, ramps = native.reflected_phases(step, size, centre2)
-    assert sorted(source) == list(range(step * step))
-    torch.testing.assert_close(spectra(turned), ramps * spectra(signal)[source].conj())
+    monkeypatch.setattr("torch.utils.cpp_extension.load", refuse)
+    native._loaded.cache_clear()
+    try:
+        with caplog.at_level("WARNING", logger="torchparse.native"):
+            assert not native.available()
+        assert "could not be built (no compiler here)" in caplog.text
+    finally:
+        native._loaded.cache_clear()

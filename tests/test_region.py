@@ -10,7 +10,7 @@ import torch
 from helpers import brute_force, make_crf
 
 import torchparse as tp
-from torchparse import passing, region
+from torchparse import passing
 from torchparse.data import SyntheticFigures
 from torchparse.features import EdgeFeatures
 from torchparse.learn import prepare
@@ -53,61 +53,18 @@ def _rendered(marginals: torch.Tensor, crf: tp.TreeCRF, size: tuple[int, int]) -
     return out
 
 
-@pytest.mark.parametrize("path", ["compiled", "torch"])
 @pytest.mark.parametrize(
     "T, stride, size", [(4, 1, (7, 6)), (3, 2, (9, 8)), (4, 2, (9, 8)), (6, 3, (10, 11)), (2, 4, (13, 9))]
 )
-def test_parse_maps_equal_a_brute_force_sum_of_rendered_rectangles(T, stride, size, path, monkeypatch):
-    """Both orientation sums: the compiled one (half the rectangles' spectra, the others by
-    reflection; an even T on the CPU) and the torch loop over every orientation."""
+def test_parse_maps_equal_a_brute_force_sum_of_rendered_rectangles(T, stride, size):
     crf = _crf(T, stride)
     grid = crf.grid_size(*size)
     g = torch.Generator().manual_seed(T)
     logits = torch.randn(2, 3, T * grid[0] * grid[1], generator=g, dtype=torch.float64)
     marginals = logits.softmax(-1).view(2, 3, T, *grid)
-    served, half = [], region._compiled_half
-
-    def chosen(*args):
-        spectra = half(*args) if path == "compiled" else None
-        served.append(spectra is not None)
-        return spectra
-
-    monkeypatch.setattr(region, "_compiled_half", chosen)
     maps = parse_maps(marginals, crf, size)
     torch.testing.assert_close(maps, _rendered(marginals, crf, size))
     assert maps.min() >= 0 and maps.max() <= 1
-    assert served and all(served) == (path == "compiled" and T % 2 == 0 and tp.native.available())
-
-
-@pytest.mark.skipif(not tp.native.available(), reason="the compiled kernels are not available")
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_the_compiled_orientation_sum_equals_the_torch_loop_on_the_human(dtype, monkeypatch):
-    """The human's part sizes at T = 24 and stride 2, a batch of two."""
-    sizes = tuple((h, w) for h, w in [(51, 31), (23, 17), (25, 9), (26, 9), (36, 13), (38, 13)])
-    skeleton = tp.Skeleton([f"p{i}" for i in range(6)], [-1, 0, 0, 2, 0, 4], list(sizes))
-    crf = tp.TreeCRF(skeleton, 1, 24, 2).to(dtype)
-    grid = crf.grid_size(60, 50)
-    g = torch.Generator().manual_seed(1)
-    marginals = torch.randn(2, 6, 24 * grid[0] * grid[1], generator=g, dtype=dtype).mul(3).softmax(-1)
-    marginals = marginals.view(2, 6, 24, *grid)
-    assert region._compiled_half(marginals, sizes, 2, (64, 64)) is not None
-    with torch.inference_mode():
-        compiled = parse_maps(marginals, crf, (60, 50))
-        monkeypatch.setattr(region, "_compiled_half", lambda *a: None)
-        loop = parse_maps(marginals, crf, (60, 50))
-    tolerance = 1e-6 if dtype == torch.float32 else 1e-13
-    torch.testing.assert_close(compiled, loop, rtol=0, atol=tolerance)
-
-
-def test_rectangles_that_are_not_point_reflections_are_left_to_the_torch_loop(monkeypatch):
-    lopsided = region.rectangle_masks((5, 3), 4).clone()
-    lopsided[3, 0, 0] += 0.5
-    monkeypatch.setattr(region, "rectangle_masks", lambda *a, **k: lopsided)
-    region._half_mask_spectra.cache_clear()
-    try:
-        assert region._half_mask_spectra(((5, 3),), 4, 2, (8, 8), torch.float64) is None
-    finally:
-        region._half_mask_spectra.cache_clear()
 
 
 def test_part_masks_are_the_part_rectangles():

@@ -482,8 +482,8 @@ def _header(args: argparse.Namespace, source: str) -> dict:
         "images": source,
         "repeat": args.repeat,
         "malloc": args.malloc,
-        # the CPU's MAP stages: the compiled kernel or, without a C compiler, the torch loop
-        "max-plus": "compiled kernel" if native.available() else "torch loop (no C compiler, or TORCHPARSE_NATIVE=0)",
+        # the CPU MAP stages: the compiled operator or, without a C++ compiler, the torch loop
+        "max-plus": "compiled operator" if native.available() else "torch loop (no C++ compiler, or native off)",
     }
     return info
 

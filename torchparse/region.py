@@ -23,11 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import native
 from .crf import TreeCRF
 from .filters import fast_length
 from .rotation import FilterRotator
-from .semiring import _needs_grad
 from .skeleton import Skeleton
 
 __all__ = [
@@ -112,55 +110,14 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) 
     """
     batch, parts, num_t = marginals.shape[:3]
     spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
-    half = _compiled_half(marginals, sizes, step, size)
-    if half is not None:  # the compiled sum, reading half the masks' spectra
-        phases = native.paint_sum(spectrum.flatten(3), *half).view(batch, parts, step * step, *spectrum.shape[-2:])
-    else:
-        masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
-        # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
-        # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
-        phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
-        for t in range(1, num_t):
-            phases.addcmul_(spectrum[:, :, t, None], masks[t])
+    masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
+    # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
+    # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
+    phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
+    for t in range(1, num_t):
+        phases.addcmul_(spectrum[:, :, t, None], masks[t])
     painted = torch.fft.irfft2(phases, s=size).view(batch, parts, step, step, *size)
     return painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
-
-
-def _compiled_half(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) -> tuple | None:
-    """The half spectra that :func:`torchparse.native.paint_sum` reads, where it serves: on the
-    CPU without gradients, an even number of orientations, at most 16 phases, the kernels built
-    and the rectangles at ``t + T/2`` the point reflections of those at ``t`` (else ``None``)."""
-    num_t, dtype = marginals.shape[2], marginals.dtype
-    if _needs_grad(marginals) or marginals.device.type != "cpu" or dtype not in (torch.float32, torch.float64):
-        return None
-    if num_t % 2 or step * step > native.PAINT_MAX_PHASES or not native.available():
-        return None
-    return _half_mask_spectra(sizes, num_t, step, size, dtype)
-
-
-@functools.lru_cache(maxsize=8)  # 34 MB for the 3 grids of the human at PARSE size
-def _half_mask_spectra(parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype) -> tuple | None:
-    """Spectra of the polyphase rectangles at the first ``T/2`` orientations, with the phase
-    ramps and mirrored phases that give the others (:func:`torchparse.native.paint_sum`), or
-    ``None`` where some rectangle at ``t + T/2`` is not that at ``t`` turned by pi (up to the
-    rotation's rounding; see :func:`torchparse.native.reflected_phases`)."""
-    half = num_t // 2
-    masks, ramps, flips = [], [], []
-    with torch.inference_mode(False), torch.no_grad():
-        for part_size in parts:
-            mask = rectangle_masks(part_size, num_t, dtype)
-            mismatch = float((mask[half:] - mask[:half].flip(-2, -1)).abs().amax())
-            odd = all(n % 2 for n in mask.shape[-2:])  # a canvas centred on the anchor
-            if mismatch > native.REFLECTION_ROUNDING * torch.finfo(dtype).eps or not odd:
-                return None
-            phases = [mask[:half, a::step, b::step] for a in range(step) for b in range(step)]
-            masks.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1).flatten(2))  # (T/2, s*s, F)
-            # turned by pi about the anchor, the centre of a canvas of odd sides
-            source, ramp = native.reflected_phases(step, size, tuple(n - 1 for n in mask.shape[-2:]))
-            flips.append([source.index(q) for q in range(step * step)])  # mask phase q feeds output phase flip[q]
-            ramps.append(ramp.flatten(1).to(masks[-1].dtype))  # (s*s, F)
-        flip = torch.tensor(flips, dtype=torch.int64)
-        return native.blocked(torch.stack(masks)), native.blocked(torch.stack(ramps)), flip
 
 
 @functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
