@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from torchparse import semiring
+from torchparse import fastpaths
 from torchparse.allocator import keep_freed_memory
 from torchparse.bench import bench_images, final_parse, human_parser
 
@@ -26,12 +26,12 @@ def _timed(run) -> float:
     return time.perf_counter() - start
 
 
-_FITS = semiring._compiled_fits
+_FITS = fastpaths._compiled_fits
 
 
 def _switch(on: bool) -> None:
     """The operator on, or off (the torch loop runs instead)."""
-    semiring._compiled_fits = _FITS if on else (lambda *args: False)
+    fastpaths._compiled_fits = _FITS if on else (lambda *args: False)
 
 
 def main() -> None:

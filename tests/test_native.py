@@ -8,8 +8,8 @@ import shutil
 import pytest
 import torch
 
+from torchparse import fastpaths as sr
 from torchparse import native
-from torchparse import semiring as sr
 from torchparse.semiring import MaxSemiring, Stage
 
 HAS_COMPILER = shutil.which("c++") is not None or shutil.which("g++") is not None

@@ -10,7 +10,7 @@ import pytest
 import torch
 from helpers import make_crf
 
-from torchparse import semiring
+from torchparse import fastpaths
 from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring, Stage
 
 
@@ -31,8 +31,7 @@ def test_log_message_without_gradients_equals_the_differentiable_one(dtype, scal
     stages = _stages(g, 4, dtype)
     with torch.no_grad():
         plain = LogSemiring.message(x, stages)
-        with DeferredChecks():
-            deferred = LogSemiring.message(x, stages)
+        deferred = DeferredChecks().semiring.message(x, stages)
     differentiable = LogSemiring.message(x.clone().requires_grad_(), stages).detach()
     # the same steps, but without gradients each map's maximum sits near the top of the float
     # range (not at 1): equal up to rounding, and -inf in the same places
@@ -51,7 +50,7 @@ def test_max_stage_without_gradients_equals_the_differentiable_one(dim, compiled
     """The compiled kernel where it is available, else the torch loops (along x on the
     transposed map)."""
     if not compiled:
-        monkeypatch.setattr(semiring, "_compiled_fits", lambda x, stage: False)
+        monkeypatch.setattr(fastpaths, "_compiled_fits", lambda x, stage: False)
     g = torch.Generator().manual_seed(dim)
     x = torch.randn(2, 5, 17, 21, generator=g)
     x[0, :, :, 12:] = float("-inf")

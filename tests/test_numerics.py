@@ -10,7 +10,7 @@ from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
 import torchparse as tp
 from torchparse.passing import downward, upward
-from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring
+from torchparse.semiring import DeferredChecks, MaxSemiring
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -247,9 +247,9 @@ def test_a_cuda_parse_pass_reads_nothing_back_inside_its_loop():
         try:
             crf.unaries(feats, check_values=False)
             pairwise = crf.pairwise()
-            with DeferredChecks():
-                _, messages = upward(phi, pairwise, LogSemiring)
-                downward(phi, messages, pairwise, LogSemiring)
+            deferred = DeferredChecks().semiring
+            _, messages = upward(phi, pairwise, deferred)
+            downward(phi, messages, pairwise, deferred)
             upward(phi, pairwise, MaxSemiring)
         finally:
             torch.cuda.set_sync_debug_mode(0)

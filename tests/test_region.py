@@ -10,7 +10,7 @@ import torch
 from helpers import brute_force, make_crf
 
 import torchparse as tp
-from torchparse import passing
+from torchparse import passing, region
 from torchparse.data import SyntheticFigures
 from torchparse.features import EdgeFeatures
 from torchparse.learn import prepare
@@ -355,3 +355,12 @@ def test_models_train_after_parsing_under_inference_mode():
         _, region_input = parser.region_features(feats, rgb, sizes, edge.posterior(feats, sizes).marginals, edge)
     region.nll(region_input, poses, sizes, known=known).sum().backward()
     assert region.edge_weight.grad is not None
+
+
+def test_the_process_wide_caches_are_bounded_and_cleared():
+    crf = _crf(4, 2)
+    marginals = torch.rand(1, 3, 4, *crf.grid_size(9, 8), dtype=torch.float64)
+    parse_maps(marginals, crf, (9, 8))
+    assert region._mask_spectra.cache_info().currsize > 0 and region._mask_spectra.cache_info().maxsize == 8
+    tp.clear_caches()
+    assert region._mask_spectra.cache_info().currsize == 0 and region._group_index.cache_info().currsize == 0

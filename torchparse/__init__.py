@@ -16,7 +16,7 @@ from .parser import IterativeParser, ParseResult, load_parser
 from .part import Part
 from .pose import PartGeometry, PartSpec, PartTree, fit_geometry
 from .pretrained import pretrained
-from .region import ColourSettings, parse_maps
+from .region import ColourSettings, clear_caches, parse_maps
 from .rotation import FilterRotator, orientation_angles
 from .semiring import LogSemiring, MaxSemiring
 from .skeleton import HUMAN10_NAMES, Skeleton
@@ -42,6 +42,7 @@ __all__ = [
     "Skeleton",
     "TreeCRF",
     "UnsupportedPoseError",
+    "clear_caches",
     "fit_geometry",
     "keep_freed_memory",
     "load_parser",

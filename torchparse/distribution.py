@@ -103,7 +103,7 @@ class PoseDistribution:
     @cached_property
     def log_partition(self) -> Tensor:
         """``(B,)`` log Z (the upward pass alone, unless the marginals were computed first)."""
-        beliefs, _ = self._checked(lambda: upward(self.unaries, self.pairwise, LogSemiring))
+        beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
         return LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
 
     @property
@@ -118,9 +118,9 @@ class PoseDistribution:
 
     @cached_property
     def _marginals(self) -> tuple[Tensor, Tensor]:
-        def passes():
-            beliefs, messages = upward(self.unaries, self.pairwise, LogSemiring)
-            return beliefs, downward(self.unaries, messages, self.pairwise, LogSemiring)
+        def passes(log):
+            beliefs, messages = upward(self.unaries, self.pairwise, log)
+            return beliefs, downward(self.unaries, messages, self.pairwise, log)
 
         beliefs, outside = self._checked(passes)
         if "log_partition" not in self.__dict__:
@@ -128,17 +128,18 @@ class PoseDistribution:
         return _normalised(_summed_beliefs(beliefs, outside))
 
     def _checked(self, run):
-        """``run()``; with deferred checks (see the class) reading nothing back until it ends, and
-        run again exactly if some fused message proved inaccurate."""
+        """``run(semiring)`` in the log semiring; with deferred checks (see the class) reading
+        nothing back until it ends, and run again with every check if some fused message proved
+        inaccurate."""
         defer = self.defer_checks if self.defer_checks is not None else self.unaries.device.type != "cpu"
         if not defer:
-            return run()
-        with DeferredChecks() as checks:
-            result = run()
+            return run(LogSemiring)
+        checks = DeferredChecks()
+        result = run(checks.semiring)
         if not checks.inaccurate():
             return result
         logger.debug("a fused message was not accurate: the sum-product passes are run again exactly")
-        return run()
+        return run(LogSemiring)
 
     # -- poses -------------------------------------------------------------------------------------
 
@@ -160,7 +161,7 @@ class PoseDistribution:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
         with torch.no_grad():
-            beliefs, _ = self._checked(lambda: upward(self.unaries, self.pairwise, LogSemiring))
+            beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
             root = beliefs[self.pairwise.root]
             impossible = ~torch.isfinite(root.flatten(1).amax(1))
             if bool(impossible.any()):

@@ -31,6 +31,7 @@ from .skeleton import Skeleton
 __all__ = [
     "ColourModels",
     "ColourSettings",
+    "clear_caches",
     "colour_codes",
     "colour_models",
     "label_images",
@@ -136,6 +137,14 @@ def _mask_spectra(
             phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
             spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
         return torch.stack(spectra, 1).contiguous()
+
+
+def clear_caches() -> None:
+    """Empty the two process-wide caches of this module: the rectangles' spectra (at most 8
+    grids, about 22 MB each for the human at PARSE size in float32) and the parts' group indices
+    (at most 16 small tensors). They hold nothing learned; they are refilled when next needed."""
+    _mask_spectra.cache_clear()
+    _group_index.cache_clear()
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:

@@ -1,0 +1,437 @@
+"""The fast paths of the semiring operations, behind one dispatch point: :func:`message`.
+
+:mod:`torchparse.semiring` defines every operation plainly (:func:`~torchparse.semiring.reference_stage`:
+each window gathered, its terms added and reduced); what runs by default is chosen here:
+
+- the log semiring's message fused in the exponential domain, the stages as banded matrix
+  products (blocks of outputs, or one dense matrix per orientation for short lines), with
+  exactness checks that fall back to float64 and then to exact stage-by-stage sums;
+- without gradients the same steps in place (fewer passes over memory);
+- the max semiring's correlations as loops of whole-map operations, or, on the CPU, the compiled
+  ``torchparse::window_max`` operator (:mod:`torchparse.native`);
+- kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference.
+
+Each path is tested against the reference (``tests/test_semiring.py``,
+``tests/test_distribution.py``). What a path derives from a stage (its shift, exponentiated
+weights, band and line matrices, host taps) is kept on the stage (:meth:`Stage.cached`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import native
+from .semiring import (
+    DeferredChecks,
+    LogSemiring,
+    MaxSemiring,
+    Semiring,
+    Stage,
+    _aligned,
+    _exp_normal_,
+    _extend,
+    _finite_range,
+    _finite_shift,
+    _logsumexp_rows,
+    _needs_grad,
+    exp_normal,
+    reference_message,
+    reference_stage,
+    safe_log,
+)
+
+__all__ = ["message", "stage"]
+
+# Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
+# each block is shifted by the maximum of its own window (few outputs need the exact fallback).
+_BLOCK = 32
+# Outputs per banded product of a fused message stage (one shift for the whole map): long enough
+# that the product runs near the machine's matmul rate, short enough that the band's zeros
+# (``block * (block + L - 1)`` entries for ``block * L`` taps) stay a small overhead.
+_LINEAR_BLOCK = 128
+# Lines up to this long are multiplied by one dense ``(n, n)`` matrix per orientation instead
+# (``n`` multiply-adds per output against ``block + L - 1``, and no aligned copy of the line:
+# 3-4x faster on PARSE-size grids).
+_DENSE_LINE = 160
+# Values that the semirings' exponentials flush to 0 are below _FLUSH * tiny; each accuracy
+# threshold below counts what that loses (a term, a kernel weight or a stage's sum each lose
+# less than that), so it is _FLUSH times larger than for exact arithmetic.
+_FLUSH = 16
+
+
+def message(semiring: type[Semiring], x: Tensor, stages: list[Stage], checks: DeferredChecks | None = None) -> Tensor:
+    """The dispatch point: ``stages`` in order on ``x`` ``(B, T, H, W)`` in ``semiring``, by the
+    fastest path that serves them (see the module docstring); ``checks`` defers the log
+    semiring's accuracy tests (see :class:`~torchparse.semiring.DeferredChecks`)."""
+    if any(s.batched for s in stages) or semiring not in (LogSemiring, MaxSemiring):
+        return reference_message(semiring, x, stages)
+    if semiring is LogSemiring:
+        return _log_message(x, stages, checks)
+    return _exact_stages(semiring, x, stages)
+
+
+def stage(semiring: type[Semiring], x: Tensor, one: Stage) -> Tensor:
+    """One stage, exact, by the fastest path that serves it."""
+    if one.batched or semiring not in (LogSemiring, MaxSemiring):
+        return reference_stage(semiring, x, one)
+    if semiring is LogSemiring:
+        return _log_circulant(x, one) if one.dim == 1 else _log_correlate(x, one)
+    return _max_circulant(x, one) if one.dim == 1 else _max_correlate(x, one)
+
+
+def _exact_stages(semiring: type[Semiring], x: Tensor, stages: list[Stage]) -> Tensor:
+    for one in stages:
+        x = stage(semiring, x, one)
+    return x
+
+
+# -- what the fast paths derive from a stage ---------------------------------------------------------
+
+
+def _shift(stage: Stage) -> Tensor:
+    """The largest finite log-weight (0 if none): weights are exponentiated relative to it."""
+    return stage.cached(("shift",), lambda: _finite_shift(stage.kernel, 0))
+
+
+def _spread(stage: Stage) -> Tensor:
+    """``max - min`` of the finite log-weights."""
+    return stage.cached(("spread",), lambda: _finite_range(stage.kernel, (0,)))
+
+
+def _taps(stage: Stage) -> list[float]:
+    """The log-weights on the host (max-plus loops over them)."""
+    return stage.cached(("taps",), lambda: stage.kernel.detach().tolist())
+
+
+def _weights(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
+    """``"exp"``: ``exp(kernel - shift)``; ``"finite"``: 1 where the kernel is finite, else 0."""
+
+    def make() -> Tensor:
+        if kind == "exp":
+            return exp_normal((stage.kernel - _shift(stage)).to(dtype))
+        return torch.isfinite(stage.kernel).to(dtype)
+
+    return stage.cached(("weights", kind, dtype), make)
+
+
+def _stage_band(stage: Stage, kind: str, dtype: torch.dtype, rows: int, cols: int) -> Tensor:
+    """``band[p, r] = weights[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
+    return stage.cached(("band", kind, dtype), lambda: _band(_weights(stage, kind, dtype), rows, cols), (rows, cols))
+
+
+def _line_matrix(stage: Stage, kind: str, dtype: torch.dtype, n: int, num_t: int) -> Tensor:
+    """The correlation along a line of ``n`` cells as one matrix per orientation, ``(T, n, n)``:
+    ``[t, p, r] = weights[r - p - start_t]`` for dim 2 (left-multiplies the line), its
+    transpose for dim 3 (right-multiplies); 0 off the kernel."""
+
+    def make() -> Tensor:
+        weights = _weights(stage, kind, dtype)
+        starts = torch.tensor(stage.starts(num_t), device=weights.device)
+        cells = torch.arange(n, device=weights.device)
+        q = cells[None, None, :] - cells[None, :, None] - starts[:, None, None]  # (T, p, r)
+        inside = (q >= 0) & (q < len(stage))
+        matrix = torch.where(inside, weights[q.clamp(0, len(stage) - 1)], torch.zeros_like(weights[:1]))
+        return matrix if stage.dim == 2 else matrix.transpose(1, 2).contiguous()
+
+    return stage.cached(("line", kind, dtype), make, (n, num_t))
+
+
+def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
+    """``matrix[j, i] = weights[(i - j) mod T]``, ``(T, T)``."""
+    weights = _weights(stage, kind, dtype)
+    return stage.cached(("circulant", kind, dtype), lambda: weights[_circulant_index(len(stage), weights.device)])
+
+
+# -- the log semiring ---------------------------------------------------------------------------------
+
+
+def _log_message(x: Tensor, stages: list[Stage], checks: DeferredChecks | None) -> Tensor:
+    """All stages in the exponential domain at once, each map's maximum shifted to near the top
+    of the float range (:func:`_headroom`): one ``exp`` and one ``log`` for the message.
+    Where some output came out too small to be accurate (a window more than about 130 nats
+    below the map's maximum in float32), the message is computed again in float64 (about
+    1300 nats), and beyond that stage by stage, each stage
+    exact; outputs with no finite term at all are exactly ``-inf`` already (found by running
+    the stages on the indicator of finite values).
+
+    Inside :class:`DeferredChecks` the fused result is returned as it is and whether it is
+    accurate is recorded on the device instead (no value is read back)."""
+    if checks is not None:
+        total, offset, threshold = _fused_total(x, stages)
+        checks.record(_underflowed(x, stages, total, threshold))
+        return _logged(total, offset)
+    wider = x.dtype != torch.float64
+    out = _fused_message(x, stages, zeros_may_be_exact=not wider)
+    if out is None and wider:
+        wide = _fused_message(x.double(), stages, zeros_may_be_exact=True)
+        out = None if wide is None else wide.to(x.dtype)
+    return _exact_stages(LogSemiring, x, stages) if out is None else out
+
+
+def _differentiable(x: Tensor, stages: list[Stage]) -> bool:
+    return _needs_grad(x, *(stage.kernel for stage in stages))
+
+
+def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
+    """The fused message's sums in the exponential domain, their log-offset and their accuracy
+    threshold: the message is ``_logged(total, offset)``; a sum at or above the threshold is
+    accurate, one below it only if it has no finite term at all (then it is 0, the message
+    exactly ``-inf``)."""
+    peak = x.detach().amax((1, 2, 3), keepdim=True)
+    shift = torch.where(torch.isfinite(peak), peak - _headroom(x, stages), torch.zeros_like(peak))
+    info = torch.finfo(x.dtype)
+    threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    offset = shift
+    for stage in stages:
+        offset = offset + _shift(stage).to(x.dtype)
+    if not _differentiable(x, stages):  # the same steps in place: fewer passes over memory
+        total = _exp_normal_(x - shift)
+        for stage in stages:
+            total = F.threshold_(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
+        return total, offset, threshold
+    total = exp_normal(x - shift)
+    for stage in stages:
+        # subnormal sums are flushed too: each loses less than `tiny`, counted in the threshold
+        total = F.threshold(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
+    return total, offset, threshold
+
+
+def _headroom(x: Tensor, stages: list[Stage]) -> float:
+    """How far above 1 (in nats) the fused message puts each map's maximum: without gradients as
+    far as the largest float allows for a sum of all the terms of a window (each at most that
+    maximum), so that the sums of values far below it underflow as late as possible (about 130
+    nats below the maximum in float32 instead of 58). With gradients 0: the backward pass divides
+    by these sums, and scaled up they made its intermediate gradients subnormal (a training step
+    ran 4x slower)."""
+    if _differentiable(x, stages):
+        return 0.0
+    terms = math.prod(len(stage) for stage in stages)
+    return max(0.0, math.log(torch.finfo(x.dtype).max) - math.log(terms) - 2.0)
+
+
+def _logged(total: Tensor, offset: Tensor) -> Tensor:
+    """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
+    if _needs_grad(total):
+        return safe_log(total) + offset
+    return total.log_().add_(offset)
+
+
+def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float) -> Tensor:
+    """Whether some sum of the fused message is too small to be accurate although it has a
+    finite term (0-d bool; the terms are counted exactly by running the stages on the indicator
+    of finite values)."""
+    count = torch.isfinite(x).to(x.dtype)
+    for stage in stages:
+        count = _linear_stage(count, stage, "finite")
+    return ((total.detach() < threshold) & (count > 0)).any()
+
+
+def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
+    """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
+    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
+    total, offset, threshold = _fused_total(x, stages)
+    return _logged(total, offset) if _accurate(x, stages, total, threshold, zeros_may_be_exact) else None
+
+
+def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, zeros_may_be_exact: bool) -> bool:
+    """Whether every sum ``total`` of the fused message is accurate (see :func:`_fused_message`)."""
+    if bool(total.detach().amin() >= threshold):  # the usual case: every sum accurate
+        return True
+    # Every term is at least exp(headroom - spread): if that is above the threshold nothing
+    # underflowed, a zero sum has no finite term (exactly -inf) and every other sum is accurate.
+    spread = _finite_range(x, (1, 2, 3)).amax() + sum(_spread(stage) for stage in stages)
+    if bool(spread <= _headroom(x, stages) + math.log(1 / threshold)):
+        return True
+    return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
+
+
+def _log_correlate(x: Tensor, stage: Stage) -> Tensor:
+    dim, kernel = stage.dim, stage.kernel
+    n, length = x.shape[dim], len(stage)
+    ext, pieces = _block_windows(x, stage, float("-inf"))
+    block, window = min(n, _BLOCK), pieces.shape[-1]
+    # Each block of outputs is computed from its own window, shifted by that window's maximum.
+    peak = pieces.detach().amax(-1, keepdim=True)
+    supported = torch.isfinite(peak)
+    shift = torch.where(supported, peak, torch.zeros_like(peak))
+    band = _stage_band(stage, "exp", x.dtype, block, window)
+    total = exp_normal(pieces - shift) @ band.t()  # (..., block) per block
+    out = _join_blocks(safe_log(total) + shift + _shift(stage), dim).narrow(dim, 0, n)
+    info = torch.finfo(x.dtype)
+    threshold = _FLUSH * length * info.tiny / info.eps
+    if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+        return out
+    inaccurate = _join_blocks((total.detach() < threshold) & supported, dim).narrow(dim, 0, n)
+    # windows holding only -inf (off the grid, over a batch's padding) are exactly -inf already
+    inaccurate &= _supported_windows(ext, dim, n, length)
+    if bool(inaccurate.any()):
+        out = _exact_correlate(out, inaccurate, ext, kernel, dim)
+    return out
+
+
+def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
+    num_t, w = x.shape[1], stage.kernel
+    peak = x.detach().amax(1, keepdim=True)
+    supported = torch.isfinite(peak)  # a pixel with no finite orientation gives exactly -inf
+    shift = torch.where(supported, peak, torch.zeros_like(peak))
+    total = _linear_stage(exp_normal(x - shift), stage, "exp")
+    out = safe_log(total) + shift + _shift(stage)
+    info = torch.finfo(x.dtype)
+    threshold = _FLUSH * num_t * info.tiny / info.eps
+    if bool(total.detach().amin() >= threshold):  # the usual case: every output accurate
+        return out
+    inaccurate = (total.detach() < threshold) & supported
+    if bool(inaccurate.any()):
+        b, j, y, xx = inaccurate.nonzero().unbind(1)
+        windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
+        exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
+        out = out.index_put((b, j, y, xx), exact)
+    return out
+
+
+def _linear_stage(e: Tensor, stage: Stage, kind: str) -> Tensor:
+    """One stage on non-negative values ``e`` ``(B, T, H, W)`` (zero off the grid) with the
+    stage's ``kind`` of weights (see :meth:`Stage.weights`)."""
+    if stage.dim == 1:
+        return (_circulant_matrix(stage, kind, e.dtype) @ e.flatten(2)).view(e.shape)
+    dim, n, length = stage.dim, e.shape[stage.dim], len(stage)
+    if n <= _DENSE_LINE:  # one matrix per orientation, the shift inside it: no padding, no gather
+        matrix = _line_matrix(stage, kind, e.dtype, n, e.shape[1])
+        return matrix @ e if dim == 2 else e @ matrix
+    count = -(-n // _LINEAR_BLOCK)
+    block = -(-n // count)  # equal blocks, the last one possibly overhanging the line
+    window = block + length - 1
+    ext = _aligned(e, stage, (count - 1) * block + window, 0.0)
+    band = _stage_band(stage, kind, e.dtype, block, window)
+    # products on views of ext (each window's rows are contiguous): no copy of overlapping windows
+    pieces = [ext.narrow(dim, j * block, window) for j in range(count)]
+    out = [piece @ band.t() if dim == 3 else band @ piece for piece in pieces]
+    return (out[0] if count == 1 else torch.cat(out, dim)).narrow(dim, 0, n)
+
+
+def _block_windows(x: Tensor, stage: Stage, fill: float) -> tuple[Tensor, Tensor]:
+    """The line along the stage's dim aligned per orientation (``fill`` off the grid) and its
+    windows for blocks of ``_BLOCK`` outputs: ``(ext, pieces)``, ``pieces`` with the blocks at
+    the dim and each window (``block + L - 1`` long) along the last dim."""
+    dim, n = stage.dim, x.shape[stage.dim]
+    block = min(n, _BLOCK)
+    window = block + len(stage) - 1
+    ext = _aligned(x, stage, (-(-n // block) - 1) * block + window, fill)
+    return ext, ext.unfold(dim, window, block)
+
+
+def _circulant_index(num_t: int, device: torch.device) -> Tensor:
+    t = torch.arange(num_t, device=device)
+    return (t[None, :] - t[:, None]) % num_t
+
+
+def _band(kernel: Tensor, rows: int, cols: int) -> Tensor:
+    """``band[p, r] = kernel[r - p]`` (0 outside the kernel), ``(rows, cols)``."""
+    q = torch.arange(cols, device=kernel.device)[None, :] - torch.arange(rows, device=kernel.device)[:, None]
+    inside = (q >= 0) & (q < kernel.shape[0])
+    return torch.where(inside, kernel[q.clamp(0, kernel.shape[0] - 1)], torch.zeros_like(kernel[:1]))
+
+
+def _join_blocks(blocked: Tensor, dim: int) -> Tensor:
+    """Per-block outputs back into lines: ``(B, T, H, n_b, b)`` -> ``(B, T, H, n_b*b)`` for ``dim``
+    3, ``(B, T, n_b, W, b)`` -> ``(B, T, n_b*b, W)`` for ``dim`` 2."""
+    b, t = blocked.shape[:2]
+    if dim == 3:
+        return blocked.reshape(b, t, blocked.shape[2], -1)
+    return blocked.transpose(3, 4).reshape(b, t, -1, blocked.shape[3])
+
+
+def _supported_windows(ext: Tensor, dim: int, n: int, length: int) -> Tensor:
+    """Whether each output's window holds a finite value (integer window counts, exact)."""
+    finite = torch.isfinite(ext.narrow(dim, 0, n + length - 1)).to(torch.int32).cumsum(dim)
+    finite = F.pad(finite, [0, 0, 1, 0] if dim == 2 else [1, 0])
+    return (finite.narrow(dim, length, n) - finite.narrow(dim, 0, n)) > 0
+
+
+def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim: int) -> Tensor:
+    """Replace the masked outputs of a correlation by an exact log-sum-exp over their windows."""
+    b, t, y, x = mask.nonzero().unbind(1)
+    q = torch.arange(kernel.shape[0], device=ext.device)
+    if dim == 2:
+        windows = ext[b[:, None], t[:, None], y[:, None] + q, x[:, None]]
+    else:
+        windows = ext[b[:, None], t[:, None], y[:, None], x[:, None] + q]
+    return out.index_put((b, t, y, x), _logsumexp_rows(windows + kernel))
+
+
+# -- the max semiring ---------------------------------------------------------------------------------
+
+
+def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
+    dim, kernel = stage.dim, stage.kernel
+    n, length = x.shape[dim], len(stage)
+    if _needs_grad(x, kernel):
+        ext = _aligned(x, stage, n + length - 1)
+        out = ext.narrow(dim, 0, n) + kernel[0]
+        for q in range(1, length):
+            out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
+        return out
+    if _compiled_fits(x, stage):
+        return _compiled_correlate(x, stage)
+    if dim == 2:
+        return _window_max(_aligned(x, stage, n + length - 1), _taps(stage), 2, n)
+    # Along x each tap would be a row-by-row operation on short, misaligned rows (2x slower per
+    # tap than along y, where a shifted map is one contiguous run): the taps run on the
+    # transposed map, and the result is transposed back.
+    ext = _aligned(x.transpose(2, 3), stage, n + length - 1, dim=2)
+    return _window_max(ext, _taps(stage), 2, n).transpose(2, 3).contiguous()
+
+
+def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
+    num_t, w = x.shape[1], stage.kernel
+    # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
+    ext = torch.cat([x, x[:, : num_t - 1]], 1)
+    if _needs_grad(x, w):
+        windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
+        return (windows + w).amax(-1)
+    if _compiled_fits(x, stage):
+        batch, _, height, width = x.shape
+        lines = ext.view(batch, 1, 2 * num_t - 1, height * width)
+        return native.window_max(lines, stage.kernel, num_t, [0]).view(x.shape)
+    return _window_max(ext, _taps(stage), 1, num_t)
+
+
+def _compiled_fits(x: Tensor, stage: Stage) -> bool:
+    """Whether the compiled kernel (:mod:`torchparse.native`) serves this stage: a CPU map of
+    float32/float64 and neither it nor the taps holding NaN or ``+inf`` (which the torch loop
+    propagates as the kernel does not)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or not native.available():
+        return False
+    if not stage.cached(("taps ordinary",), lambda: all(v < math.inf for v in _taps(stage))):  # False for NaN
+        return False
+    return float(x.amax()) < math.inf
+
+
+def _compiled_correlate(x: Tensor, stage: Stage) -> Tensor:
+    """The max-plus correlation by the compiled kernel: ``x`` padded (not gathered) to hold every
+    orientation's window, each orientation read from its own offset."""
+    batch, num_t, height, width = x.shape
+    dim, n, length = stage.dim, x.shape[stage.dim], len(stage)
+    starts = stage.starts(num_t)
+    low = min(starts)
+    ext = _extend(x, dim, low, n + length - 1 + max(starts) - low).contiguous()
+    if dim == 2:
+        lines = ext.view(batch * num_t, 1, ext.shape[2], width)
+    else:
+        lines = ext.view(batch * num_t, height, ext.shape[3], 1)
+    return native.window_max(lines, stage.kernel, n, [s - low for s in starts]).view(x.shape)
+
+
+def _window_max(ext: Tensor, taps: list[float], dim: int, n: int) -> Tensor:
+    """``out[.., p, ..] = max_q taps[q] + ext[.., p + q, ..]`` along ``dim`` for ``p < n``: a loop
+    over the taps, each a whole-map operation in place (no gradient)."""
+    out = ext.narrow(dim, 0, n) + taps[0]
+    tap = torch.empty_like(out)
+    for q in range(1, len(taps)):
+        torch.add(ext.narrow(dim, q, n), taps[q], out=tap)
+        torch.maximum(out, tap, out=out)
+    return out
