@@ -31,14 +31,20 @@ def load(name: str, root: Path):
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
-    for sub in ("bench", "region"):
-        importlib.import_module(f"{name}.{sub}")
+    importlib.import_module(f"{name}.bench")
+    for sub in ("parsing.region", "region"):  # the layout of today's package, or a flat older one
+        try:
+            importlib.import_module(f"{name}.{sub}")
+            break
+        except ModuleNotFoundError:
+            continue
     return module
 
 
 def workloads(name: str, parse_root: str) -> dict:
     """What to time, built from one package: the shipped human on one PARSE test image."""
-    bench, region = sys.modules[f"{name}.bench"], sys.modules[f"{name}.region"]
+    bench = sys.modules[f"{name}.bench"]
+    region = sys.modules.get(f"{name}.parsing.region") or sys.modules[f"{name}.region"]
     parser = bench.human_parser()
     images, _ = bench.bench_images(parse_root, 1)
     feats, rgb, sizes = parser.prepare(images[:1])
@@ -72,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     sys.path.insert(0, str(HERE))
     new = importlib.import_module("torchparse")  # this checkout's (already imported, if it is)
-    for sub in ("bench", "region"):
+    for sub in ("bench", "parsing.region"):
         importlib.import_module(f"torchparse.{sub}")
     load("torchparse_base", args.base.resolve())
     new.keep_freed_memory()

@@ -15,9 +15,9 @@ import time
 
 import torch
 
-from torchparse import fastpaths
 from torchparse.allocator import keep_freed_memory
 from torchparse.bench import bench_images, final_parse, human_parser
+from torchparse.core import fastpaths
 
 
 def _timed(run) -> float:

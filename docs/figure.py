@@ -14,8 +14,8 @@ import torch
 
 import torchparse as tp
 from torchparse.data import ParseDataset
-from torchparse.pose import part_axes
-from torchparse.viz import parse_figure, save_rgb
+from torchparse.evaluation.viz import parse_figure, save_rgb
+from torchparse.parsing.pose import part_axes
 
 
 def main() -> None:

@@ -132,7 +132,7 @@ class _Payload:
 
 @pytest.fixture
 def saved_model(tmp_path):
-    from torchparse.learn import save_checkpoint
+    from torchparse.learning.learn import save_checkpoint
 
     parser = tp.pretrained("parse")
     path = tmp_path / "model.pt"
@@ -143,7 +143,7 @@ def saved_model(tmp_path):
 def test_a_saved_pipeline_loads_and_says_its_format(saved_model):
     import torch
 
-    from torchparse.learn import CHECKPOINT_FORMAT, load_checkpoint
+    from torchparse.learning.learn import CHECKPOINT_FORMAT, load_checkpoint
 
     model, saved = load_checkpoint(saved_model)
     assert isinstance(model, tp.RegionModel) and saved["format"] == CHECKPOINT_FORMAT
@@ -161,7 +161,7 @@ def test_a_saved_pipeline_loads_as_the_parser_it_was(saved_model):
 
 
 def test_an_edge_checkpoint_is_not_a_parser(tmp_path):
-    from torchparse.learn import save_checkpoint
+    from torchparse.learning.learn import save_checkpoint
 
     edge = tp.pretrained("parse").edge_model
     path = tmp_path / "edge.pt"
@@ -173,7 +173,7 @@ def test_an_edge_checkpoint_is_not_a_parser(tmp_path):
 def test_bad_checkpoints_are_refused_with_the_reason(saved_model, tmp_path):
     import torch
 
-    from torchparse.learn import load_checkpoint
+    from torchparse.learning.learn import load_checkpoint
 
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         load_checkpoint(tmp_path / "none.pt")
@@ -255,7 +255,7 @@ def test_negative_iterations_are_refused(tmp_path):
 
 
 def test_train_config_checks_its_values():
-    from torchparse.learn import TrainConfig
+    from torchparse.learning.learn import TrainConfig
 
     with pytest.raises(ValueError, match="learning rate"):
         TrainConfig(lr=float("nan"))
@@ -322,7 +322,7 @@ def test_a_joint_without_coordinates_is_unlabelled():
 
 def test_joints_outside_the_image_are_reported_and_joints_without_coordinates_unlabelled(caplog):
     from torchparse.data import Example
-    from torchparse.learn import prepare
+    from torchparse.learning.learn import prepare
 
     image = np.zeros((40, 30, 3), np.uint8)
     inside = np.array([[5.0, 5.0], [10.0, 20.0]])
@@ -366,7 +366,7 @@ def test_killing_training_at_any_moment_leaves_a_loadable_checkpoint(tmp_path):
     import sys
     import time
 
-    from torchparse.learn import load_checkpoint
+    from torchparse.learning.learn import load_checkpoint
 
     out = tmp_path / "run"
     args = ["--out", str(out), "--train-images", "24", "--test-images", "2", "--orientations", "6"]

@@ -10,7 +10,7 @@ import sys
 import pytest
 import torch
 
-from torchparse.learn import shard_batch
+from torchparse.learning.learn import shard_batch
 
 ARGS = ["--train-images", "16", "--test-images", "4", "--orientations", "6", "--batch-size", "6"]
 # SGD: Adam's first steps are lr * sign(gradient), which turns float noise in a near-zero gradient into

@@ -10,8 +10,8 @@ from helpers import DEVICES, brute_force, make_crf
 from torch.autograd import gradcheck
 
 import torchparse as tp
-from torchparse import passing
-from torchparse.semiring import LogSemiring, MaxSemiring, Stage, reference_stage
+from torchparse.core import passing
+from torchparse.core.semiring import LogSemiring, MaxSemiring, Stage, reference_stage
 
 F64 = torch.float64
 
@@ -90,7 +90,7 @@ def test_quantities_are_computed_once_and_only_what_is_asked(monkeypatch):
     for name in calls:
         real = getattr(passing, name)
         monkeypatch.setattr(
-            f"torchparse.distribution.{name}",
+            f"torchparse.core.distribution.{name}",
             lambda *a, _real=real, _name=name: calls.__setitem__(_name, calls[_name] + 1) or _real(*a),
         )
     d = crf(feats)

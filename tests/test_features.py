@@ -10,8 +10,8 @@ import pytest
 import torch
 
 import torchparse as tp
-from torchparse.features import edge_map, edge_maps, oriented_edge_map, oriented_edges
-from torchparse.viz import filter_image, save_filter_image
+from torchparse.evaluation.viz import filter_image, save_filter_image
+from torchparse.unary.features import edge_map, edge_maps, oriented_edge_map, oriented_edges
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "PARSE"
 
@@ -260,7 +260,7 @@ def test_save_filter_image_writes_a_png(tmp_path):
 
 
 def test_soften_keeps_a_line_peak_and_spreads_it():
-    from torchparse.features import soften
+    from torchparse.unary.features import soften
 
     edges = torch.zeros(1, 21, 21)
     edges[0, :, 10] = 1.0

@@ -7,7 +7,7 @@ import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
 from torchparse import LogSemiring
-from torchparse.passing import downward, upward
+from torchparse.core.passing import downward, upward
 
 # tree, T, stride, feature (H, W), num_bins, bin_size, angle_bin_size
 CASES = [

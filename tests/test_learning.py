@@ -11,12 +11,12 @@ import torch
 
 from torchparse.cli import eval_main, train_main
 from torchparse.data import SyntheticFigures
-from torchparse.features import edge_map
-from torchparse.learn import TrainConfig, evaluate, load_checkpoint, prepare, train
-from torchparse.learn import _batch_inputs as _inputs
-from torchparse.metrics import strict_pcp
-from torchparse.model import PoseModel, UnsupportedPoseError
-from torchparse.pose import PartTree, decode_poses, encode_poses, fit_geometry
+from torchparse.evaluation.metrics import strict_pcp
+from torchparse.learning.learn import TrainConfig, evaluate, load_checkpoint, prepare, train
+from torchparse.learning.learn import _batch_inputs as _inputs
+from torchparse.parsing.model import PoseModel, UnsupportedPoseError
+from torchparse.parsing.pose import PartTree, decode_poses, encode_poses, fit_geometry
+from torchparse.unary.features import edge_map
 
 FIGURES = {"image_size": (96, 80), "clutter": 10, "size": (0.75, 0.85), "textures": ("flat", "noise")}
 
@@ -36,7 +36,7 @@ def synthetic():
 @pytest.mark.parametrize("T, stride", [(12, 1), (24, 2), (8, 3)])
 def test_poses_to_joints_to_poses_is_exact(T, stride):
     """With no keypoint shared between part ends, decoding then encoding is the identity."""
-    from torchparse.pose import PartSpec
+    from torchparse.parsing.pose import PartSpec
 
     two = PartTree(
         ["a0", "a1", "b0", "b1"],
@@ -230,7 +230,7 @@ def test_a_non_finite_loss_stops_training_and_names_the_step(tree, synthetic, tm
 
 
 def test_training_marginalises_unlabelled_parts(tree, synthetic):
-    from torchparse.learn import Prepared, subset, unreachable_poses
+    from torchparse.learning.learn import Prepared, subset, unreachable_poses
 
     train_set, test_set = synthetic
     labelled = train_set.labelled.copy()
@@ -260,7 +260,7 @@ def test_bins_can_cover_a_central_fraction_of_the_deviations(tree, synthetic):
     assert most.num_bins != full.num_bins
     with pytest.raises(ValueError, match="coverage"):
         fit_geometry(tree, train_set.joints, None, 12, 2, coverage=0.0)
-    from torchparse.learn import unreachable_poses
+    from torchparse.learning.learn import unreachable_poses
 
     model = PoseModel(tree, most, 12, 2)
     outside = unreachable_poses(model, train_set)
@@ -273,7 +273,7 @@ def test_bins_can_cover_a_central_fraction_of_the_deviations(tree, synthetic):
 @pytest.mark.parametrize("stop_after", [1, 3])
 def test_ctrl_c_saves_inside_an_epoch_and_resume_gives_the_straight_result(tree, synthetic, tmp_path, stop_after):
     """Train 2 epochs straight, or stop (as Ctrl-C does) after a few steps and resume from the save."""
-    import torchparse.learn as learn
+    import torchparse.learning.learn as learn
 
     train_set, _ = synthetic
     geometry = fit_geometry(tree, train_set.joints, None, 6, 4)

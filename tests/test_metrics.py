@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from torchparse.core.skeleton import HUMAN10_NAMES
 from torchparse.data.base import PARSE_JOINTS
-from torchparse.metrics import (
+from torchparse.evaluation.metrics import (
     PARSE_STICKS,
     Stick,
     pck,
@@ -19,8 +20,7 @@ from torchparse.metrics import (
     summarize_pck,
     summarize_pcp,
 )
-from torchparse.pose import PartTree
-from torchparse.skeleton import HUMAN10_NAMES
+from torchparse.parsing.pose import PartTree
 
 J = {name: j for j, name in enumerate(PARSE_JOINTS)}
 S = {s.name: i for i, s in enumerate(PARSE_STICKS)}

@@ -131,3 +131,16 @@ def test_checkpoints_with_filters_in_the_parts_still_load():
     again.load_state_dict(old)
     for mine, theirs in zip(again.filter_bank.filters, crf.filter_bank.filters, strict=True):
         assert torch.equal(mine, theirs)
+
+
+def test_inference_does_not_import_training():
+    """Parsing an image needs the core, the unaries and the parsing pipeline, not the learning code."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torchparse, torchparse.parsing.parser, torchparse.parsing.pretrained; "
+        "print(sorted(m for m in sys.modules if m.startswith(('torchparse.learning', 'torchparse.cli'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -1,4 +1,4 @@
-"""The compiled max-plus operator (torchparse.native): building it, its checks, and its numbers
+"""The compiled max-plus operator (torchparse.core.native): building it, its checks, and its numbers
 against the torch loop it replaces."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import shutil
 import pytest
 import torch
 
-from torchparse import fastpaths as sr
-from torchparse import native
-from torchparse.semiring import MaxSemiring, Stage
+from torchparse.core import fastpaths as sr
+from torchparse.core import native
+from torchparse.core.semiring import MaxSemiring, Stage
 
 HAS_COMPILER = shutil.which("c++") is not None or shutil.which("g++") is not None
 
@@ -151,7 +151,7 @@ def test_a_failed_build_falls_back_with_a_warning(monkeypatch, caplog):
     monkeypatch.setattr("torch.utils.cpp_extension.load", refuse)
     native._loaded.cache_clear()
     try:
-        with caplog.at_level("WARNING", logger="torchparse.native"):
+        with caplog.at_level("WARNING", logger="torchparse.core.native"):
             assert not native.available()
         assert "could not be built (no compiler here)" in caplog.text
     finally:

@@ -10,8 +10,8 @@ import pytest
 import torch
 from helpers import make_crf
 
-from torchparse import fastpaths
-from torchparse.semiring import DeferredChecks, LogSemiring, MaxSemiring, Stage
+from torchparse.core import fastpaths
+from torchparse.core.semiring import DeferredChecks, LogSemiring, MaxSemiring, Stage
 
 
 def _stages(g: torch.Generator, num_t: int, dtype: torch.dtype) -> list[Stage]:

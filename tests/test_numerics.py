@@ -9,8 +9,8 @@ import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
 import torchparse as tp
-from torchparse.passing import downward, upward
-from torchparse.semiring import DeferredChecks, MaxSemiring
+from torchparse.core.passing import downward, upward
+from torchparse.core.semiring import DeferredChecks, MaxSemiring
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -256,7 +256,7 @@ def test_a_cuda_parse_pass_reads_nothing_back_inside_its_loop():
 
 
 def test_fft_lengths_are_the_smallest_even_5_smooth_ones():
-    from torchparse.filters import fast_length
+    from torchparse.unary.filters import fast_length
 
     def smooth_even(m: int) -> bool:
         if m % 2:

@@ -6,10 +6,10 @@ import numpy as np
 import torch
 
 from torchparse.data import SyntheticFigures
-from torchparse.features import EdgeFeatures
-from torchparse.learn import TrainConfig, prepare, train
-from torchparse.model import PoseModel, RegionModel, model_from_config
-from torchparse.pose import PartTree, fit_geometry
+from torchparse.learning.learn import TrainConfig, prepare, train
+from torchparse.parsing.model import PoseModel, RegionModel, model_from_config
+from torchparse.parsing.pose import PartTree, fit_geometry
+from torchparse.unary.features import EdgeFeatures
 
 
 def _model(prior: bool, T: int = 4, stride: int = 4, dtype=torch.float64) -> tuple[PoseModel, list, torch.Tensor]:

@@ -9,7 +9,7 @@ import torch
 from helpers import brute_force
 
 import torchparse as tp
-from torchparse.semiring import LogSemiring, MaxSemiring
+from torchparse.core.semiring import LogSemiring, MaxSemiring
 
 hypothesis = pytest.importorskip("hypothesis", reason="the property tests need hypothesis (pip install -e .[dev])")
 st = hypothesis.strategies

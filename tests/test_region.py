@@ -10,14 +10,15 @@ import torch
 from helpers import brute_force, make_crf
 
 import torchparse as tp
-from torchparse import passing, region
+from torchparse.core import passing
+from torchparse.core.semiring import MaxSemiring
 from torchparse.data import SyntheticFigures
-from torchparse.features import EdgeFeatures
-from torchparse.learn import prepare
-from torchparse.model import PoseModel, RegionModel, clamp_unary
-from torchparse.parser import IterativeParser
-from torchparse.pose import PartTree, fit_geometry
-from torchparse.region import (
+from torchparse.learning.learn import prepare
+from torchparse.parsing import region
+from torchparse.parsing.model import PoseModel, RegionModel, clamp_unary
+from torchparse.parsing.parser import IterativeParser
+from torchparse.parsing.pose import PartTree, fit_geometry
+from torchparse.parsing.region import (
     ColourSettings,
     colour_codes,
     colour_models,
@@ -26,7 +27,7 @@ from torchparse.region import (
     part_groups,
     part_masks,
 )
-from torchparse.semiring import MaxSemiring
+from torchparse.unary.features import EdgeFeatures
 
 
 def _crf(T: int, stride: int) -> tp.TreeCRF:
@@ -278,7 +279,9 @@ def test_parse_results_compute_the_pose_and_parse_maps_when_read_and_equal_the_d
     images = [data[0].image, data[1].image[:30, :33]]
     calls = []
     real_descend = passing.descend
-    monkeypatch.setattr("torchparse.distribution.descend", lambda *args: calls.append(args[2]) or real_descend(*args))
+    monkeypatch.setattr(
+        "torchparse.core.distribution.descend", lambda *args: calls.append(args[2]) or real_descend(*args)
+    )
     out = parser(images)
     assert calls == []  # nothing read yet: no max-product pass has run
     final = out[-1].map_poses
@@ -300,9 +303,9 @@ def test_parse_results_compute_the_pose_and_parse_maps_when_read_and_equal_the_d
 
 def test_the_region_iteration_improves_on_the_edge_model_on_synthetic_figures():
     """Figures over clutter: edges alone are confused by the distractors, colour is not."""
-    from torchparse.learn import TrainConfig, train
-    from torchparse.metrics import PARSE_STICKS, strict_pcp
-    from torchparse.parser import evaluate_parser, region_data
+    from torchparse.evaluation.metrics import PARSE_STICKS, strict_pcp
+    from torchparse.learning.learn import TrainConfig, train
+    from torchparse.parsing.parser import evaluate_parser, region_data
 
     torch.manual_seed(0)
     tree = PartTree.human10()

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchparse.semiring import LogSemiring, MaxSemiring, Stage, exp_normal, safe_logsumexp
+from torchparse.core.semiring import LogSemiring, MaxSemiring, Stage, exp_normal, safe_logsumexp
 
 
 def _reference_correlate(x, kernel, dim, starts, reduce):
@@ -178,7 +178,7 @@ def test_exp_normal_is_exp_except_below_the_normal_range(dtype):
 def test_fused_float32_message_stays_accurate_far_below_the_maximum():
     """Each map's maximum is put e^headroom above 1: sums 100 nats below it are still normal
     floats (without that they underflowed at about 58 nats and were recomputed in float64)."""
-    from torchparse.fastpaths import _fused_message
+    from torchparse.core.fastpaths import _fused_message
 
     g = torch.Generator().manual_seed(11)
     x = torch.randn(1, 4, 30, 28, generator=g, dtype=torch.float64)

@@ -1,4 +1,4 @@
-"""Out-of-fold training inputs of the region model (torchparse.stacking) and the inputs of
+"""Out-of-fold training inputs of the region model (torchparse.learning.stacking) and the inputs of
 every re-parse (region_data with iterations)."""
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from torchparse.data import MirroredDataset, SyntheticFigures
-from torchparse.features import EdgeFeatures
-from torchparse.learn import Prepared, TrainConfig, load_checkpoint, prepare, subset, train
-from torchparse.model import PoseModel, RegionModel
-from torchparse.parser import IterativeParser, region_data
-from torchparse.pose import PartTree, fit_geometry
-from torchparse.stacking import assign_folds, out_of_fold_region_data, source_name
+from torchparse.learning.learn import Prepared, TrainConfig, load_checkpoint, prepare, subset, train
+from torchparse.learning.stacking import assign_folds, out_of_fold_region_data, source_name
+from torchparse.parsing.model import PoseModel, RegionModel
+from torchparse.parsing.parser import IterativeParser, region_data
+from torchparse.parsing.pose import PartTree, fit_geometry
+from torchparse.unary.features import EdgeFeatures
 
 FEATURES = EdgeFeatures(blur=1.0)
 

@@ -13,7 +13,7 @@ from torchparse.data.synthetic import (
     generic_rest_pose,
     render_figure,
 )
-from torchparse.pose import PartSpec, PartTree
+from torchparse.parsing.pose import PartSpec, PartTree
 
 
 def animal_tree() -> PartTree:

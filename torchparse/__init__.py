@@ -6,20 +6,20 @@ CRF learning, and iterative parsing with per-image colour models (``IterativePar
 """
 
 from .allocator import keep_freed_memory
-from .crf import TreeCRF
-from .distribution import PoseDistribution
-from .features import EdgeFeatures
-from .filters import OrientedFilterBank, oriented_filter_responses
-from .model import PoseModel, RegionModel, UnsupportedPoseError
-from .pairwise import BinnedPairwise
-from .parser import IterativeParser, ParseResult, load_parser
-from .part import Part
-from .pose import PartGeometry, PartSpec, PartTree, fit_geometry
-from .pretrained import pretrained
-from .region import ColourSettings, clear_caches, parse_maps
-from .rotation import FilterRotator, orientation_angles
-from .semiring import LogSemiring, MaxSemiring
-from .skeleton import HUMAN10_NAMES, Skeleton
+from .core.crf import TreeCRF
+from .core.distribution import PoseDistribution
+from .core.pairwise import BinnedPairwise
+from .core.part import Part
+from .core.semiring import LogSemiring, MaxSemiring
+from .core.skeleton import HUMAN10_NAMES, Skeleton
+from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
+from .parsing.parser import IterativeParser, ParseResult, load_parser
+from .parsing.pose import PartGeometry, PartSpec, PartTree, fit_geometry
+from .parsing.pretrained import pretrained
+from .parsing.region import ColourSettings, clear_caches, parse_maps
+from .unary.features import EdgeFeatures
+from .unary.filters import OrientedFilterBank, oriented_filter_responses
+from .unary.rotation import FilterRotator, orientation_angles
 
 __all__ = [
     "HUMAN10_NAMES",

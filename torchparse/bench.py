@@ -28,16 +28,16 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
-from . import native
 from .allocator import keep_freed_memory
-from .crf import TreeCRF
+from .core import native
+from .core.crf import TreeCRF
+from .core.skeleton import Skeleton
 from .data import MirroredDataset, ParseDataset, SyntheticFigures
-from .features import EdgeFeatures
-from .learn import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
-from .model import PoseModel, RegionModel
-from .parser import IterativeParser, ParseResult
-from .pretrained import pretrained_checkpoint
-from .skeleton import Skeleton
+from .learning.learn import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
+from .parsing.model import PoseModel, RegionModel
+from .parsing.parser import IterativeParser, ParseResult
+from .parsing.pretrained import pretrained_checkpoint
+from .unary.features import EdgeFeatures
 
 DEFAULT_PARSE = "../shared/data/PARSE"
 

@@ -10,10 +10,10 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from ..allocator import keep_freed_memory
-from ..checkpoint import load_checkpoint
-from ..model import PoseModel, RegionModel
-from ..parser import IterativeParser
-from ..pretrained import pretrained, pretrained_checkpoint
+from ..parsing.checkpoint import load_checkpoint
+from ..parsing.model import PoseModel, RegionModel
+from ..parsing.parser import IterativeParser
+from ..parsing.pretrained import pretrained, pretrained_checkpoint
 
 __all__ = ["UsageError", "load_any", "load_model", "progress_bar", "require_non_negative", "start"]
 
@@ -54,7 +54,7 @@ def require_non_negative(args: argparse.Namespace, *names: str) -> None:
 
 
 def load_model(path: str | Path, device: str) -> tuple[PoseModel, dict]:
-    """:func:`~torchparse.checkpoint.load_checkpoint` for a command: a bad file is a
+    """:func:`~torchparse.learning.checkpoint.load_checkpoint` for a command: a bad file is a
     :class:`UsageError` with its reason, not a traceback."""
     try:
         return load_checkpoint(path, device)

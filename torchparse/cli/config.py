@@ -7,8 +7,8 @@ import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from ..features import EdgeFeatures
-from ..pose import PartTree
+from ..parsing.pose import PartTree
+from ..unary.features import EdgeFeatures
 from .common import UsageError
 
 __all__ = ["DATASETS", "RunConfig", "config_from", "featurizer", "part_tree_for", "plain_config"]

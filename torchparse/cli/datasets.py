@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..batching import Prepared, prepare
 from ..data import (
     CocoKeypoints,
     FirstImages,
@@ -18,8 +17,9 @@ from ..data import (
 )
 from ..data.base import JointDataset
 from ..data.images import ImageReadError
-from ..features import EdgeFeatures
-from ..pose import PartTree
+from ..data.prepared import Prepared, prepare
+from ..parsing.pose import PartTree
+from ..unary.features import EdgeFeatures
 from .common import UsageError, progress_bar
 from .config import DATASETS, RunConfig, featurizer, part_tree_for
 

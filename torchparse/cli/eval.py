@@ -8,9 +8,9 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..features import EdgeFeatures
-from ..parser import IterativeParser
-from ..pretrained import PRETRAINED
+from ..parsing.parser import IterativeParser
+from ..parsing.pretrained import PRETRAINED
+from ..unary.features import EdgeFeatures
 from .common import UsageError, load_any, require_non_negative, start
 from .config import DATASETS, config_from
 from .datasets import load_split

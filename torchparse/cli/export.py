@@ -1,5 +1,5 @@
 """``python -m torchparse export``: a pipeline checkpoint's weights and settings alone, without the
-optimiser state: the file :func:`torchparse.pretrained` ships."""
+optimiser state: the file :func:`torchparse.parsing.pretrained` ships."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..checkpoint import save_checkpoint
-from ..model import RegionModel
-from ..parser import IterativeParser
+from ..parsing.checkpoint import save_checkpoint
+from ..parsing.model import RegionModel
+from ..parsing.parser import IterativeParser
 from .common import UsageError, load_model, require_non_negative
 
 __all__ = ["export_main"]
@@ -19,7 +19,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m torchparse export",
         description="Write a pipeline checkpoint's weights and settings alone (no optimiser state): "
-        "the file torchparse.pretrained() ships.",
+        "the file torchparse.parsing.pretrained() ships.",
     )
     p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
     p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")

@@ -16,10 +16,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from ..data.images import ImageFiles, image_paths
-from ..parser import IterativeParser
-from ..pose import part_axes
-from ..pretrained import PRETRAINED, pretrained
-from ..viz import parse_figure, save_rgb
+from ..evaluation.viz import parse_figure, save_rgb
+from ..parsing.parser import IterativeParser
+from ..parsing.pose import part_axes
+from ..parsing.pretrained import PRETRAINED, pretrained
 from .common import UsageError, load_any, progress_bar, require_non_negative, start
 
 __all__ = ["parse_main"]

@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..batching import Prepared
-from ..learn import evaluate
-from ..metrics import (
+from ..data.prepared import Prepared
+from ..evaluation.metrics import (
     PARSE_STICKS,
     pck,
     perplexity_score,
@@ -17,9 +16,10 @@ from ..metrics import (
     summarize_pck,
     summarize_pcp,
 )
-from ..model import PoseModel
-from ..parser import IterativeParser, evaluate_parser
-from ..pose import PartTree
+from ..learning.learn import evaluate
+from ..parsing.model import PoseModel
+from ..parsing.parser import IterativeParser, evaluate_parser
+from ..parsing.pose import PartTree
 
 __all__ = ["evaluation_batch", "metrics_json", "metrics_of", "print_report", "report"]
 

@@ -15,15 +15,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..batching import Prepared, concat_prepared, subset
-from ..features import EdgeFeatures
-from ..learn import TrainConfig, TrainingInterruptedError, evaluate, train, unreachable_poses
-from ..model import PoseModel, RegionModel
-from ..parser import IterativeParser, evaluate_parser, region_data
-from ..pose import PartGeometry, PartTree, fit_geometry
-from ..region import ColourSettings
-from ..stacking import assign_folds, out_of_fold_region_data
-from ..viz import save_filter_image
+from ..data.prepared import Prepared, concat_prepared, subset
+from ..evaluation.viz import save_filter_image
+from ..learning.learn import TrainConfig, TrainingInterruptedError, evaluate, train, unreachable_poses
+from ..learning.stacking import assign_folds, out_of_fold_region_data
+from ..parsing.model import PoseModel, RegionModel
+from ..parsing.parser import IterativeParser, evaluate_parser, region_data
+from ..parsing.pose import PartGeometry, PartTree, fit_geometry
+from ..parsing.region import ColourSettings
+from ..unary.features import EdgeFeatures
 from .common import UsageError, load_model, progress_bar, start
 from .config import DATASETS, RunConfig, config_from, featurizer, part_tree_for, plain_config
 from .datasets import load_split

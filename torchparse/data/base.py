@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 # The joints of PARSE and LSP are the human model's keypoints too: defined with its parts.
-from ..skeleton import PARSE_JOINTS, PARSE_MIRROR
+from ..core.skeleton import PARSE_JOINTS, PARSE_MIRROR
 
 __all__ = ["PARSE_JOINTS", "PARSE_MIRROR", "Example", "JointDataset"]
 

@@ -27,7 +27,7 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from ..pose import PartTree
+from ..parsing.pose import PartTree
 from .base import Example, JointDataset
 
 __all__ = [

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .data.base import Example
+from .base import Example
 
 __all__ = ["Prepared", "batches", "concat_prepared", "pad_batch", "prepare", "subset"]
 
@@ -34,7 +34,7 @@ class Prepared:
         images: the RGB uint8 images ``(h, w, 3)`` when kept (the region model needs them).
         edge_unaries: for a region model's examples, the edge responses ``phi^e`` ``(K, T, h', w')``
             to use instead of its own edge model's (out-of-fold responses, see
-            :mod:`torchparse.stacking`); ``None``: computed by the region model's edge model.
+            :mod:`torchparse.learning.stacking`); ``None``: computed by the region model's edge model.
         skipped: why examples of the source were left out (e.g. an image file that cannot be read).
     """
 

@@ -72,7 +72,7 @@ def _first_line(err: BaseException) -> str:
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[PoseModel, dict]:
-    """Load a model saved by :func:`torchparse.learn.train`; returns ``(model, checkpoint dict)``.
+    """Load a model saved by :func:`torchparse.learning.learn.train`; returns ``(model, checkpoint dict)``.
 
     Raises:
         FileNotFoundError, ValueError: see :func:`read_checkpoint`; also for settings that describe

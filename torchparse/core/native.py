@@ -32,7 +32,7 @@ __all__ = ["available", "window_max"]
 
 logger = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("csrc") / "maxplus.cpp"
+_SOURCE = Path(__file__).parents[1] / "csrc" / "maxplus.cpp"
 _lock = threading.Lock()
 
 
@@ -117,5 +117,5 @@ def window_max(ext: Tensor, taps: Tensor, n: int, offsets: Sequence[int]) -> Ten
         naming the problem.
     """
     if not available():
-        raise RuntimeError("the max-plus operator is not available (see torchparse.native)")
+        raise RuntimeError("the max-plus operator is not available (see torchparse.core.native)")
     return torch.ops.torchparse.window_max(ext, taps.to(ext.dtype), int(n), [int(v) for v in offsets])

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .part import rotated_offsets
-from .skeleton import PARSE_JOINTS, PARSE_MIRROR
+from ..core.part import rotated_offsets
+from ..core.skeleton import PARSE_JOINTS, PARSE_MIRROR
 
 __all__ = [
     "PartGeometry",

@@ -9,7 +9,7 @@ import torch
 from kornia.geometry.conversions import angle_to_rotation_matrix
 from torch import Tensor, nn
 
-from .rotation import orientation_angles
+from ..unary.rotation import orientation_angles
 
 __all__ = ["Part", "rotated_offsets"]
 
@@ -29,10 +29,10 @@ class Part(nn.Module):
     (the paper's eq. 2) with ``l = (t, y, x)`` for this part and ``(t', y', x')`` for its parent,
     ``(dy, dx) = (y - y' - oy[t'], x - x' - ox[t'])`` the deviation from the expected anchor and
     ``psi = -inf`` outside the bin grid; :meth:`term` gives it as data for
-    :class:`~torchparse.pairwise.BinnedPairwise`.
+    :class:`~torchparse.core.pairwise.BinnedPairwise`.
 
     Convention:
-        Angles as in :class:`~torchparse.rotation.FilterRotator` (``theta_t = 2 pi t / T``,
+        Angles as in :class:`~torchparse.unary.rotation.FilterRotator` (``theta_t = 2 pi t / T``,
         0 = pointing down the image, counter-clockwise as displayed). ``mu = (dy, dx)`` is the
         expected offset of this part's anchor from its parent's, in feature-map pixels, for a
         parent at ``theta = 0``; for a parent at orientation ``t'`` it is rotated by ``theta_t'``

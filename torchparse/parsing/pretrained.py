@@ -31,7 +31,7 @@ def pretrained(name: str = "parse", device: str | torch.device = "cpu") -> Itera
 
     Example::
 
-        parser = torchparse.pretrained("parse")
+        parser = torchparse.parsing.pretrained("parse")
         results = parser([image])          # image: RGB uint8 (H, W, 3)
         joints = results[-1].map_joints[0]  # (14, 2) PARSE joints (x, y)
     """

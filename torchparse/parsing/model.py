@@ -14,12 +14,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .crf import TreeCRF
-from .distribution import PoseDistribution
+from ..core.crf import TreeCRF
+from ..core.distribution import PoseDistribution
+from ..core.semiring import _needs_grad
+from ..core.skeleton import Skeleton
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
 from .region import ColourSettings, part_groups
-from .semiring import _needs_grad
-from .skeleton import Skeleton
 
 __all__ = ["PoseModel", "RegionModel", "UnsupportedPoseError", "clamp_unary", "model_from_config"]
 
@@ -35,7 +35,7 @@ class PoseModel(nn.Module):
 
     Args:
         tree: the part tree (keypoints, parts, mirror map).
-        geometry: part lengths, widths, mean offsets and bins (see :func:`~torchparse.pose.fit_geometry`).
+        geometry: part lengths, widths, mean offsets and bins (see :func:`~torchparse.parsing.pose.fit_geometry`).
         num_orientations: ``T``.
         stride: state-grid step in pixels.
         in_channels: feature channels.
@@ -291,7 +291,7 @@ class RegionModel(PoseModel):
 
     Convention:
         ``features`` are ``(B, C_e + G, H, W)``: the edge model's ``C_e`` feature channels followed
-        by the ``G`` label images (see :func:`~torchparse.region.label_images`).
+        by the ``G`` label images (see :func:`~torchparse.parsing.region.label_images`).
     """
 
     def __init__(self, edge_model: PoseModel, colour: ColourSettings | None = None) -> None:

@@ -16,10 +16,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .batching import Prepared, concat_prepared, subset
-from .data.transforms import MIRROR_SUFFIX
-from .model import PoseModel, RegionModel
-from .parser import IterativeParser, region_data
+from ..data.prepared import Prepared, concat_prepared, subset
+from ..data.transforms import MIRROR_SUFFIX
+from ..parsing.model import PoseModel, RegionModel
+from ..parsing.parser import IterativeParser, region_data
 
 __all__ = ["assign_folds", "out_of_fold_region_data", "source_name"]
 
@@ -73,7 +73,7 @@ def out_of_fold_region_data(
         iterations: re-parses the final region model will run.
 
     Returns:
-        ``iterations * N`` examples with ``edge_unaries`` (see :func:`~torchparse.parser.region_data`).
+        ``iterations * N`` examples with ``edge_unaries`` (see :func:`~torchparse.parsing.parser.region_data`).
     """
     fold_of = np.asarray(fold_of)
     if fold_of.shape != (len(data),):

@@ -1,6 +1,6 @@
 """The fast paths of the semiring operations, behind one dispatch point: :func:`message`.
 
-:mod:`torchparse.semiring` defines every operation plainly (:func:`~torchparse.semiring.reference_stage`:
+:mod:`torchparse.core.semiring` defines every operation plainly (:func:`~torchparse.core.semiring.reference_stage`:
 each window gathered, its terms added and reduced); what runs by default is chosen here:
 
 - the log semiring's message fused in the exponential domain, the stages as banded matrix
@@ -8,7 +8,7 @@ each window gathered, its terms added and reduced); what runs by default is chos
   exactness checks that fall back to float64 and then to exact stage-by-stage sums;
 - without gradients the same steps in place (fewer passes over memory);
 - the max semiring's correlations as loops of whole-map operations, or, on the CPU, the compiled
-  ``torchparse::window_max`` operator (:mod:`torchparse.native`);
+  ``torchparse::window_max`` operator (:mod:`torchparse.core.native`);
 - kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference.
 
 Each path is tested against the reference (``tests/test_semiring.py``,
@@ -66,7 +66,7 @@ _FLUSH = 16
 def message(semiring: type[Semiring], x: Tensor, stages: list[Stage], checks: DeferredChecks | None = None) -> Tensor:
     """The dispatch point: ``stages`` in order on ``x`` ``(B, T, H, W)`` in ``semiring``, by the
     fastest path that serves them (see the module docstring); ``checks`` defers the log
-    semiring's accuracy tests (see :class:`~torchparse.semiring.DeferredChecks`)."""
+    semiring's accuracy tests (see :class:`~torchparse.core.semiring.DeferredChecks`)."""
     if any(s.batched for s in stages) or semiring not in (LogSemiring, MaxSemiring):
         return reference_message(semiring, x, stages)
     if semiring is LogSemiring:
@@ -401,7 +401,7 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
 
 
 def _compiled_fits(x: Tensor, stage: Stage) -> bool:
-    """Whether the compiled kernel (:mod:`torchparse.native`) serves this stage: a CPU map of
+    """Whether the compiled kernel (:mod:`torchparse.core.native`) serves this stage: a CPU map of
     float32/float64 and neither it nor the taps holding NaN or ``+inf`` (which the torch loop
     propagates as the kernel does not)."""
     if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or not native.available():

@@ -2,7 +2,7 @@
 
 :class:`OrientedFilterBank` holds one filter ``beta_i`` ``(C_i, h_i, w_i)`` per part and maps
 features ``(B, C, H, W)`` to the unary potentials ``(B, K, T, H', W')`` of the paper's eq. 3:
-each filter rotated to every orientation (:class:`~torchparse.rotation.FilterRotator`) and
+each filter rotated to every orientation (:class:`~torchparse.unary.rotation.FilterRotator`) and
 correlated with the features at every state of the grid. :func:`oriented_filter_responses` is
 the same without a module, for filters that come from elsewhere (another network, say).
 
@@ -48,10 +48,10 @@ class OrientedFilterBank(nn.Module):
 
     Attributes:
         filters: ``K`` parameters ``(C_i, h_i, w_i)``, initialised to zero.
-        rotators: one :class:`~torchparse.rotation.FilterRotator` per filter.
+        rotators: one :class:`~torchparse.unary.rotation.FilterRotator` per filter.
 
     Convention:
-        Angles, anchors and canvases as in :class:`~torchparse.rotation.FilterRotator`
+        Angles, anchors and canvases as in :class:`~torchparse.unary.rotation.FilterRotator`
         (``theta_t = 2 pi t / T``, 0 = pointing down the image, counter-clockwise as displayed;
         filter row 0 at the anchor). State ``(t, y, x)`` puts the anchor on pixel
         ``(stride*y, stride*x)``.

@@ -1,8 +1,8 @@
 """CRF parameter estimation (the paper's "Learning"): minimise the mean of -log P(L_gt | I).
 
 ``train`` fits a :class:`PoseModel` on examples prepared once (``prepare``, from
-:mod:`torchparse.batching`) with torch.optim on minibatches, seeded and reproducible,
-checkpointing atomically after every epoch (:mod:`torchparse.checkpoint`); ``evaluate`` reports
+:mod:`torchparse.data.prepared`) with torch.optim on minibatches, seeded and reproducible,
+checkpointing atomically after every epoch (:mod:`torchparse.learning.checkpoint`); ``evaluate`` reports
 the paper's score, strict PCP and PCK.
 """
 
@@ -19,12 +19,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .batching import Prepared, batches, concat_prepared, pad_batch, prepare, subset
-from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint, read_checkpoint, save_checkpoint
-from .model import PoseModel, UnsupportedPoseError
+from ..data.prepared import Prepared, batches, concat_prepared, pad_batch, prepare, subset
+from ..parsing.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, read_checkpoint, save_checkpoint
+from ..parsing.model import PoseModel, UnsupportedPoseError
 
-# Re-exported with the training API: prepared examples (torchparse.batching) and checkpoint files
-# (torchparse.checkpoint), which parsing uses too without importing training.
+# Re-exported with the training API: prepared examples (torchparse.data.prepared) and checkpoint files
+# (torchparse.parsing.checkpoint), which parsing uses too without importing training.
 __all__ = [
     "CHECKPOINT_FORMAT",
     "Prepared",
@@ -124,7 +124,7 @@ def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) ->
 
 
 def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64) -> None:
-    """Raise :class:`~torchparse.model.UnsupportedPoseError` for the first training pose the model
+    """Raise :class:`~torchparse.parsing.model.UnsupportedPoseError` for the first training pose the model
     cannot hold. Unlabelled parts are latent; an image whose labelled parts no pose of the model
     can join through them is refused too (see :func:`unreachable_poses`)."""
     for index in batches(data, batch_size):

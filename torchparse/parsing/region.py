@@ -23,10 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .crf import TreeCRF
-from .filters import fast_length
-from .rotation import FilterRotator
-from .skeleton import Skeleton
+from ..core.crf import TreeCRF
+from ..core.skeleton import Skeleton
+from ..unary.filters import fast_length
+from ..unary.rotation import FilterRotator
 
 __all__ = [
     "ColourModels",
@@ -46,7 +46,7 @@ def rectangle_masks(
     size: tuple[int, int], num_orientations: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
 ) -> Tensor:
     """A solid ``(h, w)`` rectangle rotated like a part's filter to every orientation: ``(T, Hc, Wc)``
-    with values in ``[0, 1]``, anchored as :class:`~torchparse.rotation.FilterRotator` says."""
+    with values in ``[0, 1]``, anchored as :class:`~torchparse.unary.rotation.FilterRotator` says."""
     rotator = FilterRotator(size, num_orientations).to(device)
     ones = torch.ones(1, *rotator.size, dtype=dtype, device=device)
     # the bilinear splat of a solid rectangle: 1 inside, fractional along the rotated border

@@ -11,7 +11,7 @@ Three sweeps serve every query of :class:`~torchparse.PoseDistribution`:
   ``select`` on ``psi + a_i``: the most likely pose (max) or exact samples (log).
 
 The unaries are ``(B, K, T, H', W')``; beliefs, messages and outside terms are per part
-``(B, T, H', W')``; the pairwise terms come from a :class:`~torchparse.pairwise.BinnedPairwise`.
+``(B, T, H', W')``; the pairwise terms come from a :class:`~torchparse.core.pairwise.BinnedPairwise`.
 """
 
 from __future__ import annotations

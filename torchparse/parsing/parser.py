@@ -17,10 +17,10 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from .batching import Prepared, batches, pad_batch
+from ..core.distribution import PoseDistribution
+from ..data.prepared import Prepared, batches, pad_batch
+from ..unary.features import EdgeFeatures
 from .checkpoint import load_checkpoint
-from .distribution import PoseDistribution
-from .features import EdgeFeatures
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images, parse_maps
 
@@ -373,7 +373,7 @@ def region_data(
         with_edge_unaries: also keep the parser's edge responses ``phi^e`` of every example
             (``Prepared.edge_unaries``, ``(K, T, h', w')``, one tensor shared by an example's
             iterations), so that a region model trained on them reads these responses instead of
-            computing its own edge model's (out-of-fold training, :mod:`torchparse.stacking`).
+            computing its own edge model's (out-of-fold training, :mod:`torchparse.learning.stacking`).
 
     Returns:
         ``iterations * N`` examples, iteration by iteration (all examples' first re-parse, then

@@ -2,7 +2,7 @@
 
 Both provide ``sum`` (the semiring sum over dimensions), ``correlate`` (a 1-D semiring
 correlation along ``y`` or ``x``) and ``circulant`` (a circular one along the orientations).
-Message passing in :mod:`torchparse.crf` is written once and runs in either: ``LogSemiring``
+Message passing in :mod:`torchparse.core.crf` is written once and runs in either: ``LogSemiring``
 (log-sum-exp: partition function and marginals) or ``MaxSemiring`` (max: the most likely pose).
 
 ``correlate(x, kernel, dim, start)`` for ``dim`` 2 (y) or 3 (x) returns
@@ -14,7 +14,7 @@ tensor (a per-orientation offset). ``circulant(x, w)`` returns
 A message is a sequence of such steps, each a :class:`Stage`; ``message(x, stages)`` runs them
 in order. Every operation is defined here plainly (:func:`reference_stage`); the paths that run
 by default (fused, blocked, in place, compiled) live behind one dispatch point,
-:func:`torchparse.fastpaths.message`, and are tested against the reference.
+:func:`torchparse.core.fastpaths.message`, and are tested against the reference.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .pose import PartTree
-from .skeleton import PARSE_JOINTS
+from ..core.skeleton import PARSE_JOINTS
+from ..parsing.pose import PartTree
 
 __all__ = [
     "PARSE_STICKS",

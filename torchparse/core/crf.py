@@ -10,8 +10,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from ..unary.filters import OrientedFilterBank, kept_while_unchanged
 from .distribution import PoseDistribution
-from .filters import OrientedFilterBank, kept_while_unchanged
 from .pairwise import BinnedPairwise
 from .part import Part
 from .skeleton import Skeleton
@@ -46,7 +46,7 @@ class TreeCRF(nn.Module):
     Convention:
         A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
         in the skeleton. Angles, anchors and bins are described in :class:`Part` and
-        :class:`~torchparse.rotation.FilterRotator`. Every method accepts an optional additive
+        :class:`~torchparse.unary.rotation.FilterRotator`. Every method accepts an optional additive
         ``unary`` of shape ``(B, K, T, H', W')``, added to the filter responses (``-inf`` forbids
         a state).
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from torch import Tensor
 
-from .crf import TreeCRF
+from ..core.crf import TreeCRF
 
 __all__ = ["filter_image", "parse_colour_image", "parse_figure", "part_colours", "save_filter_image", "save_rgb"]
 
@@ -179,7 +179,7 @@ def parse_figure(
     Args:
         image: RGB uint8 ``(H, W, 3)``.
         maps: parse maps ``(K, H, W)``.
-        best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.pose.part_axes`).
+        best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.parsing.pose.part_axes`).
         samples: optional sampled poses' axes ``(n, K, 2, 2)``.
 
     Returns:

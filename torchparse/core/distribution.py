@@ -1,7 +1,7 @@
 """``PoseDistribution``: the tree CRF's P(L | I) as a structured distribution over poses.
 
 Built from unaries ``(B, K, T, H', W')`` and pairwise terms (a
-:class:`~torchparse.pairwise.BinnedPairwise`), it computes what is asked when it is first asked
+:class:`~torchparse.core.pairwise.BinnedPairwise`), it computes what is asked when it is first asked
 and keeps it: log Z, the marginals, the most likely pose, exact samples, the score and
 probability of given poses, and the exact entropy. Every value is differentiable where that
 means something (log Z, marginals, scores, log-probabilities, entropy); poses are long tensors.

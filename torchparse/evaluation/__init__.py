@@ -1,0 +1,1 @@
+"""Evaluation: the paper's score, PCP and PCK, and pictures of parses and filters."""

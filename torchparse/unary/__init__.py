@@ -1,0 +1,1 @@
+"""Features and unaries: edge features, filter rotation and the oriented filter bank."""
