@@ -31,7 +31,10 @@ def load(name: str, root: Path):
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
-    importlib.import_module(f"{name}.bench")
+    try:  # an older checkout kept its benchmark inside the package
+        importlib.import_module(f"{name}.bench")
+    except ModuleNotFoundError:
+        sys.modules[f"{name}.bench"] = _suite_of(name, root)
     for sub in ("parsing.region", "region"):  # the layout of today's package, or a flat older one
         try:
             importlib.import_module(f"{name}.{sub}")
@@ -39,6 +42,26 @@ def load(name: str, root: Path):
         except ModuleNotFoundError:
             continue
     return module
+
+
+def _suite_of(name: str, root: Path):
+    """``root/bench/suite.py`` run against the package imported as ``name``: while it runs,
+    ``torchparse`` (and every submodule it imports) names that package, then the names go back."""
+    saved = {k: v for k, v in sys.modules.items() if k == "torchparse" or k.startswith("torchparse.")}
+    for key in saved:
+        del sys.modules[key]
+    for key, value in [(k, v) for k, v in sys.modules.items() if k == name or k.startswith(name + ".")]:
+        sys.modules["torchparse" + key[len(name) :]] = value
+    try:
+        spec = importlib.util.spec_from_file_location(f"{name}_suite", root / "bench" / "suite.py")
+        suite = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(suite)
+    finally:
+        for key in [k for k in sys.modules if k == "torchparse" or k.startswith("torchparse.")]:
+            module = sys.modules.pop(key)
+            sys.modules.setdefault(name + key[len("torchparse") :], module)
+        sys.modules.update(saved)
+    return suite
 
 
 def workloads(name: str, parse_root: str) -> dict:
@@ -77,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parse-root", default=str(HERE.parent / "shared" / "data" / "PARSE"))
     args = p.parse_args(argv)
     sys.path.insert(0, str(HERE))
+    sys.path.insert(0, str(HERE / "bench"))
     new = importlib.import_module("torchparse")  # this checkout's (already imported, if it is)
-    for sub in ("bench", "parsing.region"):
-        importlib.import_module(f"torchparse.{sub}")
+    importlib.import_module("torchparse.parsing.region")
+    sys.modules["torchparse.bench"] = importlib.import_module("suite")
     load("torchparse_base", args.base.resolve())
     new.keep_freed_memory()
     base_work, new_work = workloads("torchparse_base", args.parse_root), workloads("torchparse", args.parse_root)

@@ -27,5 +27,5 @@ python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.versio
 # every test parametrised over devices, on CUDA, and the check that a pass reads nothing back
 timeout 180 python3 -m pytest -q -x -k "cuda" tests 2>&1 | tee "$OUT/tests-cuda.txt" | tail -5
 # the benchmark's CUDA rows; batch 256 is the one for the parses-per-second figure
-timeout 330 python3 -m torchparse.bench --device cuda --batches 1 16 64 256 --repeat 3 --no-epoch --no-scaling \
+timeout 330 python3 bench/run.py --device cuda --batches 1 16 64 256 --repeat 3 --no-epoch --no-scaling \
     --profile --json "$OUT/bench-cuda.json" 2>&1 | tee "$OUT/bench-cuda.txt"

@@ -14,9 +14,9 @@ import statistics
 import time
 
 import torch
+from suite import bench_images, final_parse, human_parser
 
 from torchparse.allocator import keep_freed_memory
-from torchparse.bench import bench_images, final_parse, human_parser
 from torchparse.core import fastpaths
 
 

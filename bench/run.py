@@ -1,9 +1,8 @@
-"""The benchmark suite from a checkout: ``python bench/run.py [options]`` is
-``python -m torchparse.bench [options]`` (see :mod:`torchparse.bench`)."""
+"""The benchmark suite from a checkout: ``python bench/run.py [options]`` (see ``bench/suite.py``)."""
 
 import sys
 
-from torchparse.bench import main
+from suite import main
 
 if __name__ == "__main__":
     sys.exit(main())

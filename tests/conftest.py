@@ -2,3 +2,5 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+# the benchmark suite lives outside the package, in bench/
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))

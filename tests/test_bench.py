@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 
 import torch
-
-from torchparse.bench import fitted_exponent, human_parser, main, random_tree_crf
+from suite import fitted_exponent, human_parser, main, random_tree_crf
 
 
 def test_fitted_exponent_recovers_a_power_law():

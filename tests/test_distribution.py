@@ -218,7 +218,7 @@ def test_filter_bank_alone_and_its_functional_form_agree():
 
 
 def test_parse_results_are_built_on_the_distribution_and_pickle_their_values():
-    from torchparse.bench import human_parser
+    from suite import human_parser
 
     parser = human_parser(12)
     image = (torch.rand(60, 40, 3) * 255).to(torch.uint8).numpy()

@@ -100,7 +100,7 @@ def _parse_run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    generator = torch.Generator(parser.edge_model._device).manual_seed(args.seed)
+    generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed)
     # images are read (and bad files found) in worker processes while the models parse
     loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
     skipped = []

@@ -18,6 +18,7 @@ from .learn import (
     shard_batch,
     subset,
     train,
+    unreachable_poses,
 )
 
 __all__ = [
@@ -36,4 +37,5 @@ __all__ = [
     "shard_batch",
     "subset",
     "train",
+    "unreachable_poses",
 ]

@@ -41,6 +41,7 @@ __all__ = [
     "shard_batch",
     "subset",
     "train",
+    "unreachable_poses",
 ]
 
 logger = logging.getLogger(__name__)
@@ -84,7 +85,7 @@ def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
 
 def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[Tensor, Tensor, Tensor, list]:
     sizes = [data.sizes[i] for i in index]
-    feats = pad_batch([data.features[i] for i in index]).to(model._device, model._dtype)
+    feats = pad_batch([data.features[i] for i in index]).to(model.device, model.dtype)
     poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
     return feats, poses, known, sizes
 
@@ -94,7 +95,7 @@ def _batch_edge_unaries(model: PoseModel, data: Prepared, index: list[int]) -> T
     the padding), or ``None`` when the data carry none."""
     if data.edge_unaries is None:
         return None
-    return pad_batch([data.edge_unaries[i] for i in index]).to(model._device, model._dtype)
+    return pad_batch([data.edge_unaries[i] for i in index]).to(model.device, model.dtype)
 
 
 def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) -> list[int]:
@@ -213,7 +214,7 @@ def train(
     rank, world = _rank_and_world()
     net = _SummedLoss(model)
     if world > 1:  # gradients averaged over the processes by DistributedDataParallel
-        device = model._device
+        device = model.device
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device] if device.type == "cuda" else None)
     history: list[float] = []
     start_epoch = 0
@@ -252,7 +253,7 @@ def train(
                 # every process sees the whole batch's loss and anyone's stop request
                 stats = torch.stack([shard_sum.detach().double().cpu(), torch.tensor(float(stop.requested))])
                 if world > 1:
-                    stats = _all_reduce(stats, model._device)
+                    stats = _all_reduce(stats, model.device)
                 loss = float(stats[0]) / len(index)
                 if not math.isfinite(loss):
                     raise FloatingPointError(

@@ -129,18 +129,20 @@ class PoseModel(nn.Module):
         if all(tuple(s) == tuple(shape) for s in sizes):
             return None
         grid = self.crf.grid_size(*shape)
-        ys = torch.arange(grid[0], device=self._device) * self.stride
-        xs = torch.arange(grid[1], device=self._device) * self.stride
+        ys = torch.arange(grid[0], device=self.device) * self.stride
+        xs = torch.arange(grid[1], device=self.device) * self.stride
         rows = torch.stack([ys < h for h, _ in sizes])[:, :, None] & torch.stack([xs < w for _, w in sizes])[:, None]
-        outside = torch.zeros(rows.shape, dtype=self._dtype, device=self._device).masked_fill(~rows, float("-inf"))
+        outside = torch.zeros(rows.shape, dtype=self.dtype, device=self.device).masked_fill(~rows, float("-inf"))
         return outside[:, None, None].expand(-1, self.crf.num_parts, self.num_orientations, -1, -1)
 
     @property
-    def _device(self) -> torch.device:
+    def device(self) -> torch.device:
+        """Where the model's weights are."""
         return self.crf.filter_bank.filters[0].device
 
     @property
-    def _dtype(self) -> torch.dtype:
+    def dtype(self) -> torch.dtype:
+        """The dtype of the model's weights."""
         return self.crf.filter_bank.filters[0].dtype
 
     def encode(
@@ -161,8 +163,8 @@ class PoseModel(nn.Module):
             poses.append(p[0])
             known.append(k[0])
         return (
-            torch.as_tensor(np.stack(poses), device=self._device),
-            torch.as_tensor(np.stack(known), device=self._device),
+            torch.as_tensor(np.stack(poses), device=self.device),
+            torch.as_tensor(np.stack(known), device=self.device),
         )
 
     def decode(self, poses: Tensor) -> np.ndarray:
@@ -261,7 +263,7 @@ class PoseModel(nn.Module):
         if self.orientation_prior is None:
             return None
         grid = self.crf.grid_size(*shape)
-        prior = self.orientation_prior.to(self._dtype)[None, :, :, None, None]
+        prior = self.orientation_prior.to(self.dtype)[None, :, :, None, None]
         return prior.expand(batch, -1, -1, *grid)
 
 

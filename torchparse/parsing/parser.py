@@ -227,7 +227,7 @@ class IterativeParser(nn.Module):
             generator: random source for the samples (on the models' device).
         """
         feats, rgb, sizes = self.prepare(images)
-        device, dtype = self.edge_model._device, self.edge_model._dtype
+        device, dtype = self.edge_model.device, self.edge_model.dtype
         return self.parse_features(
             feats.to(device, dtype), rgb.to(device), sizes, iterations, num_samples, joints, labelled, generator
         )
@@ -348,8 +348,8 @@ def _images_of(data: Prepared) -> list[np.ndarray]:
 
 def _batch(edge: PoseModel, data: Prepared, images: list[np.ndarray], index: list[int]):
     """Padded edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of examples ``index``."""
-    feats = pad_batch([data.features[i] for i in index]).to(edge._device, edge._dtype)
-    rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge._device)
+    feats = pad_batch([data.features[i] for i in index]).to(edge.device, edge.dtype)
+    rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge.device)
     return feats, rgb, [data.sizes[i] for i in index]
 
 

@@ -139,7 +139,7 @@ class OrientedFilterBank(nn.Module):
         for i in fft:
             key = (self.reach(i), self.part_channels[i])
             if key not in spectra:
-                spectra[key] = _feature_spectrum(self._own_channels(i, features), self.reach(i), self.stride)
+                spectra[key] = _feature_spectrum(self.own_channels(i, features), self.reach(i), self.stride)
             own, size = spectra[key]
             phi.put(i, _fft_response(own, self._filter_spectrum(i, size), self.grid_size(*features.shape[2:])))
         direct: dict[tuple, list[int]] = {}  # filters correlated together, by canvas, anchor and channels
@@ -168,7 +168,8 @@ class OrientedFilterBank(nn.Module):
         if check_values and not bool(torch.isfinite(features).all()):
             raise ValueError("features contain NaN or infinite values")
 
-    def _own_channels(self, i: int, x: Tensor) -> Tensor:
+    def own_channels(self, i: int, x: Tensor) -> Tensor:
+        """The channels of features ``x`` ``(B, C, H, W)`` that filter ``i`` reads: ``(B, C_i, H, W)``."""
         if self.part_channels[i] == tuple(range(self.in_channels)):
             return x
         return x.index_select(1, getattr(self, f"_channels_{i}"))
@@ -180,9 +181,7 @@ class OrientedFilterBank(nn.Module):
         first = members[0]
         rot = self.rotators[first]
         bank = torch.cat([self.bank(i) for i in members])
-        responses = _direct_response(
-            self._own_channels(first, features), bank, rot.canvas_size, rot.anchor, self.stride
-        )
+        responses = _direct_response(self.own_channels(first, features), bank, rot.canvas_size, rot.anchor, self.stride)
         return list(responses.split(self.num_orientations, 1))
 
     def _filter_spectrum(self, i: int, size: tuple[int, int]) -> Tensor:

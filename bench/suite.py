@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m torchparse.bench [--device cuda] [--json FILE]``.
+"""Benchmarks: ``python bench/run.py [--device cuda] [--json FILE]`` (from a checkout).
 
 Prints one table (and writes the same figures as JSON) of the time and memory of every stage of
 parsing and training at the default settings (10-part human, ``T`` = 24, stride 2, PARSE-size
@@ -28,16 +28,20 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
-from .allocator import keep_freed_memory
-from .core import native
-from .core.crf import TreeCRF
-from .core.skeleton import Skeleton
-from .data import MirroredDataset, ParseDataset, SyntheticFigures
-from .learning.learn import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
-from .parsing.model import PoseModel, RegionModel
-from .parsing.parser import IterativeParser, ParseResult
-from .parsing.pretrained import pretrained_checkpoint
-from .unary.features import EdgeFeatures
+from torchparse import (
+    EdgeFeatures,
+    IterativeParser,
+    ParseResult,
+    PoseModel,
+    RegionModel,
+    Skeleton,
+    TreeCRF,
+    keep_freed_memory,
+)
+from torchparse.core import native
+from torchparse.data import MirroredDataset, ParseDataset, SyntheticFigures
+from torchparse.learning import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
+from torchparse.parsing.pretrained import pretrained_checkpoint
 
 DEFAULT_PARSE = "../shared/data/PARSE"
 
@@ -162,7 +166,7 @@ def per_part_unaries(
     on tensors in ``memory_format``)."""
     maps = []
     for i, bank in enumerate(banks):
-        own = crf.filter_bank._own_channels(i, features)
+        own = crf.filter_bank.own_channels(i, features)
         if memory_format is not None:
             own, bank = own.contiguous(memory_format=memory_format), bank.contiguous(memory_format=memory_format)
         maps.append(_conv(crf, i, own, bank))
@@ -186,7 +190,7 @@ def grouped_unaries(crf: TreeCRF, features: torch.Tensor, banks: list[torch.Tens
         together.setdefault(key, []).append(i)
     maps: list[torch.Tensor] = [features] * crf.num_parts
     for members in together.values():
-        own = torch.cat([crf.filter_bank._own_channels(i, features) for i in members], 1)
+        own = torch.cat([crf.filter_bank.own_channels(i, features) for i in members], 1)
         bank = torch.cat([banks[i] for i in members])
         out = _conv(crf, members[0], own, bank, groups=len(members))
         for i, response in zip(members, out.split(crf.num_orientations, 1), strict=True):
@@ -380,7 +384,7 @@ class Bench:
     def memory(self) -> None:
         """Peak memory of loading, inference (batch 1) and a training step (batch 8), each in a fresh process."""
         for what in ("idle", "inference", "train"):
-            command = [sys.executable, "-m", "torchparse.bench", "--memory-probe", what, "--device", self.args.device]
+            command = [sys.executable, __file__, "--memory-probe", what, "--device", self.args.device]
             command += ["--orientations", str(self.args.orientations), "--parse-root", str(self.args.parse_root)]
             command += ["--default-malloc"] if self.args.default_malloc else []
             result = subprocess.run(command, capture_output=True, text=True, check=False)
@@ -420,7 +424,7 @@ def every_parse(results: list[ParseResult]) -> list[ParseResult]:
 def training_step(model: PoseModel, data: Prepared, batch: int) -> Callable[[], None]:
     """One forward + backward of the training loss on the first ``batch`` examples, as a call."""
     index = list(range(min(batch, len(data))))
-    device = model._device
+    device = model.device
     feats = pad_batch([data.features[i] for i in index]).to(device)
     sizes = [data.sizes[i] for i in index]
     poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
@@ -489,7 +493,7 @@ def _header(args: argparse.Namespace, source: str) -> dict:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m torchparse.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python bench/run.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--parse-root", default=DEFAULT_PARSE, help="the PARSE folder (synthetic images if absent)")
     p.add_argument("--orientations", type=int, default=24, help="T of the default setting")
