@@ -156,3 +156,22 @@ def test_a_failed_build_falls_back_with_a_warning(monkeypatch, caplog):
         assert "could not be built (no compiler here)" in caplog.text
     finally:
         native._loaded.cache_clear()
+
+
+def test_a_compiler_refusing_march_native_gets_the_portable_flags(monkeypatch):
+    monkeypatch.delenv("TORCHPARSE_NATIVE", raising=False)
+    calls = []
+
+    def fussy(**kwargs):
+        calls.append(kwargs["extra_cflags"])
+        if "-march=native" in kwargs["extra_cflags"]:
+            raise RuntimeError("unrecognized command-line option '-march=native'")
+
+    monkeypatch.setattr("torch.utils.cpp_extension.load", fussy)
+    monkeypatch.setattr(native, "_registered", lambda: len(calls) == 2)  # registered once built
+    native._loaded.cache_clear()
+    try:
+        assert native.available()
+        assert len(calls) == 2 and "-march=native" in calls[0] and "-march=native" not in calls[1]
+    finally:
+        native._loaded.cache_clear()

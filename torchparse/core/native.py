@@ -8,8 +8,9 @@ without it a full parse of the shipped model takes about 18 % longer (``bench/na
 
 It is built on first use by :func:`torch.utils.cpp_extension.load` (a C++ compiler and ninja
 are needed) into torch's extension cache (``$TORCH_EXTENSIONS_DIR``), one build per source and
-processor; without them, or with ``TORCHPARSE_NATIVE=0``, :func:`available` is ``False`` and the
-torch operations run instead (on every other device they always do). Nothing here is needed for
+processor, with ``-march=native`` or, where the compiler refuses it, without; without a compiler
+or ninja, or with ``TORCHPARSE_NATIVE=0``, :func:`available` is ``False`` and the torch
+operations run instead (on every other device they always do). Nothing here is needed for
 gradients: it serves inference only.
 """
 
@@ -37,7 +38,12 @@ _lock = threading.Lock()
 
 
 def available() -> bool:
-    """Whether the operator can be used (building and loading it on the first call)."""
+    """Whether the operator can be used (building and loading it on the first call).
+
+    Examples:
+        >>> isinstance(available(), bool)
+        True
+    """
     return _loaded()
 
 
@@ -48,19 +54,25 @@ def _loaded() -> bool:
         return False
     if _registered():  # loaded already in this process
         return True
-    try:
-        from torch.utils import cpp_extension
+    from torch.utils import cpp_extension
 
-        _find_ninja()
-        with _lock:
-            cpp_extension.load(
-                name=f"torchparse_maxplus_{_build_key()}",
-                sources=[str(_SOURCE)],
-                extra_cflags=["-O3", "-march=native", "-fno-fast-math"],
-                is_python_module=False,
-                verbose=False,
-            )
-    except Exception as failure:  # no compiler, no ninja, a refused flag: the torch operations serve
+    _find_ninja()
+    failure: Exception | None = None
+    # -march=native first; a compiler that refuses it builds the portable flags instead
+    for name, flags in (("native", ["-march=native"]), ("portable", [])):
+        try:
+            with _lock:
+                cpp_extension.load(
+                    name=f"torchparse_maxplus_{name}_{_build_key()}",
+                    sources=[str(_SOURCE)],
+                    extra_cflags=["-O3", "-fno-fast-math", *flags],
+                    is_python_module=False,
+                    verbose=False,
+                )
+            break
+        except Exception as err:  # no compiler, no ninja, a refused flag: try the next, then torch ops
+            failure = err
+    else:
         logger.warning("the max-plus operator could not be built (%s): torch operations are used instead", failure)
         return False
     return _registered()
@@ -115,6 +127,13 @@ def window_max(ext: Tensor, taps: Tensor, n: int, offsets: Sequence[int]) -> Ten
     Returns:
         ``(planes, rows, n, inner)``. Bad shapes, dtypes or offsets raise ``RuntimeError``
         naming the problem.
+
+    Examples:
+        >>> ext = torch.tensor([0.0, 5.0, 1.0, 4.0, 2.0, 3.0]).view(1, 1, 6, 1)
+        >>> taps = torch.tensor([0.0, -1.0])
+        >>> expected = torch.maximum(ext[:, :, :5] + taps[0], ext[:, :, 1:] + taps[1])  # the definition, n = 5
+        >>> expected.flatten().tolist(), not available() or torch.equal(window_max(ext, taps, 5, [0]), expected)
+        ([4.0, 5.0, 3.0, 4.0, 2.0], True)
     """
     if not available():
         raise RuntimeError("the max-plus operator is not available (see torchparse.core.native)")
