@@ -3,6 +3,15 @@
 Implements D. Ramanan, "Learning to parse images of articulated bodies" (NIPS 2006) as PyTorch
 modules: exact sum-product inference (log Z and marginals), max-product (MAP) and exact sampling,
 CRF learning, and iterative parsing with per-image colour models (``IterativeParser``).
+
+Examples:
+    >>> import torch
+    >>> import torchparse as tp
+    >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+    >>> crf = tp.TreeCRF(sk, in_channels=1, num_orientations=4, stride=2)
+    >>> dist = crf(torch.randn(2, 1, 8, 8))  # a PoseDistribution per image of the batch
+    >>> type(dist).__name__, dist.log_partition.shape
+    ('PoseDistribution', torch.Size([2]))
 """
 
 from .allocator import keep_freed_memory

@@ -33,6 +33,12 @@ def keep_freed_memory(trim_threshold: int = 2**30) -> bool:
     The process's resident size then stays near its peak instead of shrinking after each
     parse. Returns whether the settings were applied (``False`` off glibc, e.g. on macOS or
     with musl, where nothing changes).
+
+    Examples:
+        >>> from torchparse.allocator import keep_freed_memory
+        >>> applied = keep_freed_memory()  # True on glibc (most Linux systems), False elsewhere
+        >>> isinstance(applied, bool)
+        True
     """
     if not sys.platform.startswith("linux"):
         return False

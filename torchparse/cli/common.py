@@ -54,7 +54,7 @@ def require_non_negative(args: argparse.Namespace, *names: str) -> None:
 
 
 def load_model(path: str | Path, device: str) -> tuple[PoseModel, dict]:
-    """:func:`~torchparse.learning.checkpoint.load_checkpoint` for a command: a bad file is a
+    """:func:`~torchparse.parsing.checkpoint.load_checkpoint` for a command: a bad file is a
     :class:`UsageError` with its reason, not a traceback."""
     try:
         return load_checkpoint(path, device)

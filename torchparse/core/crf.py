@@ -31,7 +31,8 @@ class TreeCRF(nn.Module):
         stride: state-grid step in feature pixels; the grid is ``H' = ceil(H / stride)`` by
             ``W' = ceil(W / stride)``, state ``(y, x)`` sitting on pixel ``(stride*y, stride*x)``.
         num_bins, bin_size: the pairwise bin grid (see :class:`Part`): an int, a pair ``(y, x)``,
-            or a list with one of those per part (the root's entry is ignored).
+            or a list with one of those per part (the root's entry is ignored; on a two-part tree a
+            list of two ints is read as one pair, so give per-part values as pairs there).
         angle_bin_size: orientation steps per angular bin.
         part_channels: optionally, for each part the feature channels it reads (a part's filter
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
@@ -46,9 +47,9 @@ class TreeCRF(nn.Module):
     Convention:
         A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
         in the skeleton. Angles, anchors and bins are described in :class:`Part` and
-        :class:`~torchparse.unary.rotation.FilterRotator`. Every method accepts an optional additive
-        ``unary`` of shape ``(B, K, T, H', W')``, added to the filter responses (``-inf`` forbids
-        a state).
+        :class:`~torchparse.unary.rotation.FilterRotator`. The methods that take features also take an
+        optional additive ``unary`` of shape ``(B, K, T, H', W')``, added to the filter responses
+        (``-inf`` forbids a state).
 
     Examples:
         >>> import torchparse as tp
@@ -94,22 +95,49 @@ class TreeCRF(nn.Module):
 
     @property
     def num_parts(self) -> int:
-        """``K``, the number of parts."""
+        """``K``, the number of parts.
+
+        Examples:
+            >>> TreeCRF(Skeleton.human10(), in_channels=1, num_orientations=4).num_parts
+            10
+        """
         return len(self.skeleton)
 
     @property
     def in_channels(self) -> int:
-        """``C`` of the feature maps."""
+        """``C`` of the feature maps.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> TreeCRF(sk, in_channels=3, num_orientations=4).in_channels
+            3
+        """
         return self.filter_bank.in_channels
 
     @property
     def part_channels(self) -> list[tuple[int, ...]]:
-        """The feature channels each part's filter reads."""
+        """The feature channels each part's filter reads.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> TreeCRF(sk, in_channels=3, num_orientations=4, part_channels=[[0, 1], [2]]).part_channels
+            [(0, 1), (2,)]
+            >>> TreeCRF(sk, in_channels=2, num_orientations=4).part_channels
+            [(0, 1), (0, 1)]
+        """
         return self.filter_bank.part_channels
 
     @property
     def unary_method(self) -> str:
-        """How the filter bank correlates: ``"auto"``, ``"direct"`` or ``"fft"``."""
+        """How the filter bank correlates: ``"auto"``, ``"direct"`` or ``"fft"``.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> crf.unary_method = "fft"
+            >>> crf.unary_method, crf.filter_bank.method
+            ('fft', 'fft')
+        """
         return self.filter_bank.method
 
     @unary_method.setter
@@ -119,7 +147,13 @@ class TreeCRF(nn.Module):
         self.filter_bank.method = method
 
     def grid_size(self, height: int, width: int) -> tuple[int, int]:
-        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels."""
+        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> TreeCRF(sk, in_channels=1, num_orientations=4, stride=2).grid_size(11, 8)
+            (6, 4)
+        """
         return self.filter_bank.grid_size(height, width)
 
     # -- the potentials ----------------------------------------------------------------------------
@@ -130,6 +164,14 @@ class TreeCRF(nn.Module):
         ``check_values=False`` leaves out the scans for NaN and infinite values (shapes, dtypes
         and devices are still checked): each reads a value back from the device, which callers
         whose inputs are computed, not given, need not pay on a GPU.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> extra = torch.arange(2 * 4 * 6 * 5.0).view(1, 2, 4, 6, 5)
+            >>> phi = crf.unaries(torch.ones(1, 1, 6, 5), unary=extra)
+            >>> phi.shape, torch.equal(phi, extra)  # the filters start at zero
+            (torch.Size([1, 2, 4, 6, 5]), True)
         """
         phi = self.filter_bank(features, check_values)
         if unary is None:
@@ -150,7 +192,15 @@ class TreeCRF(nn.Module):
     def pairwise(self) -> BinnedPairwise:
         """The pairwise terms of the parts' parameters; under ``torch.no_grad`` or
         ``torch.inference_mode`` kept (with the message stages derived from it) until a weight or
-        mean offset changes."""
+        mean offset changes.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> pw = crf.pairwise()
+            >>> pw.parents, pw.num_orientations, [w.shape for w in pw.weights()]
+            ([-1, 0], 4, [torch.Size([9]), torch.Size([9]), torch.Size([4])])
+        """
         tensors = [t for part in self.parts for t in (*part.parameters(), part.mu)]
         return kept_while_unchanged(self._kept, "pairwise", tensors, self._pairwise)
 
@@ -163,7 +213,15 @@ class TreeCRF(nn.Module):
 
     def distribution(self, phi: Tensor, pairwise: BinnedPairwise | None = None) -> PoseDistribution:
         """The :class:`~torchparse.PoseDistribution` of unaries ``phi`` ``(B, K, T, H', W')`` and
-        the given pairwise terms (default: this model's, :meth:`pairwise`)."""
+        the given pairwise terms (default: this model's, :meth:`pairwise`).
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> d = crf.distribution(torch.zeros(2, 2, 4, 5, 5))
+            >>> d.batch_shape, d.marginals.shape
+            (torch.Size([2]), torch.Size([2, 2, 4, 5, 5]))
+        """
         if (
             not isinstance(phi, Tensor)
             or phi.dim() != 5
@@ -177,32 +235,79 @@ class TreeCRF(nn.Module):
     def forward(self, features: Tensor, unary: Tensor | None = None) -> PoseDistribution:
         """P(L | I) of features ``(B, C, H, W)`` (plus an optional additive ``unary``
         ``(B, K, T, H', W')``): a :class:`~torchparse.PoseDistribution`, computing log Z,
-        marginals, the most likely pose and samples when asked."""
+        marginals, the most likely pose and samples when asked.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> d = crf(torch.ones(2, 1, 6, 5))
+            >>> type(d).__name__, d.log_partition.shape, d.argmax.shape
+            ('PoseDistribution', torch.Size([2]), torch.Size([2, 2, 3]))
+        """
         return self.distribution(self.unaries(features, unary))
 
     # -- conveniences over the distribution --------------------------------------------------------
 
     def log_partition(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
-        """``(B,)`` log Z from the upward pass alone."""
+        """``(B,)`` log Z from the upward pass alone.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> x = torch.ones(2, 1, 6, 5)
+            >>> crf.log_partition(x).shape, torch.allclose(crf.log_partition(x), crf(x).log_partition)
+            (torch.Size([2]), True)
+        """
         return self(features, unary).log_partition
 
     def score(self, features: Tensor, poses: Tensor, unary: Tensor | None = None) -> Tensor:
-        """Unnormalised log-potential of ``poses`` ``(B, K, 3)``: ``(B,)``, ``-inf`` if unsupported."""
+        """Unnormalised log-potential of ``poses`` ``(B, K, 3)``: ``(B,)``, ``-inf`` if unsupported.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> x = torch.ones(1, 1, 6, 5)
+            >>> torch.allclose(crf.score(x, crf.map(x)), crf(x).max_score)
+            True
+        """
         return self(features, unary).score(poses)
 
     def log_prob(self, features: Tensor, poses: Tensor, unary: Tensor | None = None) -> Tensor:
-        """``log P(poses | I)`` = score - log Z, ``(B,)``."""
+        """``log P(poses | I)`` = score - log Z, ``(B,)``.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> x, poses = torch.ones(1, 1, 6, 5), torch.tensor([[[0, 2, 2], [1, 3, 2]]])
+            >>> torch.allclose(crf.log_prob(x, poses), crf.score(x, poses) - crf.log_partition(x))
+            True
+        """
         return self(features, unary).log_prob(poses)
 
     def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
-        """The most likely pose by max-product: long ``(B, K, 3)``."""
+        """The most likely pose by max-product: long ``(B, K, 3)``.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> pose = crf.map(torch.ones(2, 1, 6, 5))
+            >>> pose.shape, pose.dtype
+            (torch.Size([2, 2, 3]), torch.int64)
+        """
         with torch.no_grad():
             return self(features, unary).argmax
 
     def sample(
         self, features: Tensor, n: int, unary: Tensor | None = None, generator: torch.Generator | None = None
     ) -> Tensor:
-        """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``."""
+        """``n`` exact samples from P(L | I) by ancestral sampling: long ``(n, B, K, 3)``.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
+            >>> crf.sample(torch.ones(2, 1, 6, 5), 3, generator=torch.Generator().manual_seed(0)).shape
+            torch.Size([3, 2, 2, 3])
+        """
         with torch.no_grad():
             return self(features, unary).sample(n, generator)
 

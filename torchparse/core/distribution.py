@@ -86,12 +86,26 @@ class PoseDistribution:
 
     @property
     def batch_shape(self) -> torch.Size:
-        """``(B,)``."""
+        """``(B,)``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> d.batch_shape
+            torch.Size([1])
+        """
         return self.unaries.shape[:1]
 
     @property
     def num_parts(self) -> int:
-        """``K``."""
+        """``K``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> d.num_parts
+            1
+        """
         return self.unaries.shape[1]
 
     def __repr__(self) -> str:
@@ -102,18 +116,39 @@ class PoseDistribution:
 
     @cached_property
     def log_partition(self) -> Tensor:
-        """``(B,)`` log Z (the upward pass alone, unless the marginals were computed first)."""
+        """``(B,)`` log Z (the upward pass alone, unless the marginals were computed first).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> d.log_partition.shape, torch.allclose(d.log_partition, torch.tensor(24.0).log())
+            (torch.Size([1]), True)
+        """
         beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
         return LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
 
     @property
     def marginals(self) -> Tensor:
-        """``(B, K, T, H', W')`` P(l_i | I); each part's map sums to 1 (0 where nothing is supported)."""
+        """``(B, K, T, H', W')`` P(l_i | I); each part's map sums to 1 (0 where nothing is supported).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> d.marginals.shape, torch.allclose(d.marginals, torch.full((1, 1, 2, 3, 4), 1 / 24))
+            (torch.Size([1, 1, 2, 3, 4]), True)
+        """
         return self._marginals[0]
 
     @property
     def log_marginals(self) -> Tensor:
-        """``(B, K, T, H', W')`` log P(l_i | I) (``-inf`` for unsupported states)."""
+        """``(B, K, T, H', W')`` log P(l_i | I) (``-inf`` for unsupported states).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.tensor([0.0, -math.inf]).view(1, 1, 2, 1, 1), pw)
+            >>> d.log_marginals.flatten().tolist()
+            [0.0, -inf]
+        """
         return self._marginals[1]
 
     @cached_property
@@ -146,18 +181,43 @@ class PoseDistribution:
     @cached_property
     def argmax(self) -> Tensor:
         """Long ``(B, K, 3)``: the most likely pose (max-product and backtracking). For an image
-        where nothing is supported the pose returned scores ``-inf``."""
+        where nothing is supported the pose returned scores ``-inf``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> phi = torch.zeros(1, 1, 2, 3, 4)
+            >>> phi[0, 0, 1, 2, 3] = 1.0
+            >>> PoseDistribution(phi, pw).argmax.tolist()
+            [[[1, 2, 3]]]
+        """
         with torch.no_grad():
             beliefs, _ = upward(self.unaries, self.pairwise, MaxSemiring)
             return descend(beliefs, self.pairwise, MaxSemiring)[0]
 
     @property
     def max_score(self) -> Tensor:
-        """``(B,)`` the score of :attr:`argmax`, the largest of any pose (differentiable)."""
+        """``(B,)`` the score of :attr:`argmax`, the largest of any pose (differentiable).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4)(torch.zeros(1, 1, 6, 6))
+            >>> all(bool((d.max_score >= d.score(pose)).all()) for pose in d.sample(8))
+            True
+        """
         return self.score(self.argmax)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
-        """``n`` exact samples by ancestral sampling: long ``(n, B, K, 3)`` (no gradient)."""
+        """``n`` exact samples by ancestral sampling: long ``(n, B, K, 3)`` (no gradient).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4)(torch.zeros(2, 1, 6, 6))
+            >>> poses = d.sample(5, generator=torch.Generator().manual_seed(0))
+            >>> poses.shape, poses.dtype
+            (torch.Size([5, 2, 2, 3]), torch.int64)
+        """
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
         with torch.no_grad():
@@ -173,7 +233,16 @@ class PoseDistribution:
 
     def score(self, poses: Tensor) -> Tensor:
         """Unnormalised log-potential ``sum phi + sum psi`` of ``poses`` ``(B, K, 3)``: ``(B,)``,
-        ``-inf`` where a pose leaves the pairwise bins or meets a forbidden state."""
+        ``-inf`` where a pose leaves the pairwise bins or meets a forbidden state.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4, num_bins=3, bin_size=1)(torch.zeros(1, 1, 6, 6))
+            >>> near, far = torch.tensor([[[0, 2, 2], [1, 3, 2]]]), torch.tensor([[[0, 2, 2], [1, 5, 2]]])
+            >>> d.score(near).tolist(), d.score(far).tolist()  # the head 1 cell off its torso, then 3 (off the bins)
+            ([0.0], [-inf])
+        """
         phi = self.unaries
         batch = phi.shape[0]
         self._check_poses(poses)
@@ -187,7 +256,14 @@ class PoseDistribution:
         return total
 
     def log_prob(self, poses: Tensor) -> Tensor:
-        """``log P(poses | I)`` = score - log Z, ``(B,)`` (``-inf`` where nothing is supported)."""
+        """``log P(poses | I)`` = score - log Z, ``(B,)`` (``-inf`` where nothing is supported).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> torch.allclose(d.log_prob(torch.tensor([[[1, 2, 3]]])), -torch.tensor(24.0).log())
+            True
+        """
         log_z = self.log_partition
         return torch.where(torch.isfinite(log_z), self.score(poses) - log_z, torch.full_like(log_z, -math.inf))
 
@@ -217,6 +293,12 @@ class PoseDistribution:
         the unaries, the expected bin counts for the pairwise weights. Differentiable when a
         gradient is being recorded (then a second-order graph); otherwise computed on detached
         copies, under ``torch.inference_mode`` too.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> torch.allclose(d.entropy, torch.tensor([24.0]).log())  # uniform: H = log(number of poses)
+            True
         """
         weights = self.pairwise.weights()
         differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in (self.unaries, *weights))

@@ -66,7 +66,15 @@ _FLUSH = 16
 def message(semiring: type[Semiring], x: Tensor, stages: list[Stage], checks: DeferredChecks | None = None) -> Tensor:
     """The dispatch point: ``stages`` in order on ``x`` ``(B, T, H, W)`` in ``semiring``, by the
     fastest path that serves them (see the module docstring); ``checks`` defers the log
-    semiring's accuracy tests (see :class:`~torchparse.core.semiring.DeferredChecks`)."""
+    semiring's accuracy tests (see :class:`~torchparse.core.semiring.DeferredChecks`).
+
+    Examples:
+        >>> x = torch.linspace(-3.0, 3.0, 120).view(1, 4, 6, 5)
+        >>> stages = [Stage(1, torch.zeros(4)), Stage(2, torch.zeros(3), -1), Stage(3, torch.zeros(3), -1)]
+        >>> fused = message(LogSemiring, x, stages)
+        >>> fused.shape, torch.allclose(fused, reference_message(LogSemiring, x, stages), atol=1e-5)
+        (torch.Size([1, 4, 6, 5]), True)
+    """
     if any(s.batched for s in stages) or semiring not in (LogSemiring, MaxSemiring):
         return reference_message(semiring, x, stages)
     if semiring is LogSemiring:
@@ -75,7 +83,13 @@ def message(semiring: type[Semiring], x: Tensor, stages: list[Stage], checks: De
 
 
 def stage(semiring: type[Semiring], x: Tensor, one: Stage) -> Tensor:
-    """One stage, exact, by the fastest path that serves it."""
+    """One stage, exact, by the fastest path that serves it.
+
+    Examples:
+        >>> x, one = torch.linspace(-3.0, 3.0, 120).view(1, 4, 6, 5), Stage(3, torch.tensor([0.0, -1.0, -2.0]), -1)
+        >>> torch.equal(stage(MaxSemiring, x, one), reference_stage(MaxSemiring, x, one))  # max-plus: bit for bit
+        True
+    """
     if one.batched or semiring not in (LogSemiring, MaxSemiring):
         return reference_stage(semiring, x, one)
     if semiring is LogSemiring:
@@ -295,7 +309,7 @@ def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
 
 def _linear_stage(e: Tensor, stage: Stage, kind: str) -> Tensor:
     """One stage on non-negative values ``e`` ``(B, T, H, W)`` (zero off the grid) with the
-    stage's ``kind`` of weights (see :meth:`Stage.weights`)."""
+    stage's ``kind`` of weights (see :func:`_weights`)."""
     if stage.dim == 1:
         return (_circulant_matrix(stage, kind, e.dtype) @ e.flatten(2)).view(e.shape)
     dim, n, length = stage.dim, e.shape[stage.dim], len(stage)

@@ -80,12 +80,26 @@ class BinnedPairwise:
 
     @property
     def num_parts(self) -> int:
-        """``K``."""
+        """``K``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> pw.num_parts, pw.root, pw.children
+            (2, 0, [[1], []])
+        """
         return len(self.parents)
 
     @property
     def num_orientations(self) -> int:
-        """``T``."""
+        """``T`` (0 for a one-part tree, which has no pairwise term to tell it).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> pw.num_orientations
+            4
+        """
         return self.offsets[self.order[1]].shape[0] if self.num_parts > 1 else 0
 
     def _check(self) -> int | None:
@@ -127,7 +141,15 @@ class BinnedPairwise:
 
     def spatial_kernels(self, i: int) -> tuple[tuple[Tensor, int], tuple[Tensor, int]]:
         """Per-cell log-kernels along y and x with their first deviation: ``((k_y, start_y), (k_x,
-        start_x))``, each kernel ``(L,)`` or ``(B, L)``."""
+        start_x))``, each kernel ``(L,)`` or ``(B, L)``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.tensor([-1.0, 0.0, -2.0])], [None, torch.zeros(3)],
+            ...                     [None, torch.zeros(4)], [None, torch.zeros(4, 2, dtype=torch.long)], [None, 2])
+            >>> (ky, start_y), _ = pw.spatial_kernels(1)
+            >>> ky.tolist(), start_y  # deviations -3 .. 2, two cells per bin
+            ([-1.0, -1.0, 0.0, 0.0, -2.0, -2.0], -3)
+        """
         out = []
         for alpha, b in ((self.alpha_y[i], self.bin_size[i][0]), (self.alpha_x[i], self.bin_size[i][1])):
             n = alpha.shape[-1]
@@ -135,14 +157,31 @@ class BinnedPairwise:
         return out[0], out[1]
 
     def angle_kernel(self, i: int) -> Tensor:
-        """``w[d]`` for the relative orientation ``d = (t - t') mod T``: ``(T,)`` or ``(B, T)``."""
+        """``w[d]`` for the relative orientation ``d = (t - t') mod T``: ``(T,)`` or ``(B, T)``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)],
+            ...                     [None, torch.tensor([0.0, -1.0])], [None, torch.zeros(4, 2, dtype=torch.long)],
+            ...                     [None, 1], angle_bin_size=2)
+            >>> pw.angle_kernel(1).tolist()  # bin 0 holds d = 3 and 0, bin 1 holds d = 1 and 2
+            [0.0, -1.0, -1.0, 0.0]
+        """
         num_t, b = self.offsets[i].shape[0], self.angle_bin_size
         alpha = self.alpha_theta[i]
         bins = ((torch.arange(num_t, device=alpha.device) + b // 2) % num_t) // b
         return alpha[..., bins]
 
     def stages(self, i: int, direction: str) -> list[Stage]:
-        """The stages of part ``i``'s message ``"up"`` to its parent or ``"down"`` from it (kept)."""
+        """The stages of part ``i``'s message ``"up"`` to its parent or ``"down"`` from it (kept).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> [s.dim for s in pw.stages(1, "up")], [s.dim for s in pw.stages(1, "down")]
+            ([1, 2, 3], [3, 2, 1])
+            >>> pw.stages(1, "up") is pw.stages(1, "up")
+            True
+        """
         if direction not in ("up", "down"):
             raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
         key = (i, direction)
@@ -168,7 +207,16 @@ class BinnedPairwise:
 
     def message(self, i: int, semiring: type[Semiring], x: Tensor, direction: str) -> Tensor:
         """Part ``i``'s message ``"up"`` (eq. 4: ``(B, T, H', W')`` over its own states -> over its
-        parent's) or ``"down"`` (over the parent's states -> over its own)."""
+        parent's) or ``"down"`` (over the parent's states -> over its own).
+
+        Examples:
+            >>> from torchparse.core.semiring import LogSemiring
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> m = pw.message(1, LogSemiring, torch.zeros(1, 4, 5, 5), "up")
+            >>> m.shape, torch.allclose(m[0, :, 2, 2], torch.tensor(36.0).log())  # 4 * 3 * 3 child states, weight 0
+            (torch.Size([1, 4, 5, 5]), True)
+        """
         return semiring.message(x, self.stages(i, direction))
 
     # -- states ------------------------------------------------------------------------------------
@@ -176,7 +224,14 @@ class BinnedPairwise:
     def score(self, i: int, states: Tensor, parent_states: Tensor, batch: Tensor | None = None) -> Tensor:
         """``psi_i`` for long ``(N, 3)`` own and parent states: ``(N,)``, ``-inf`` off the bins.
 
-        ``batch``: long ``(N,)`` the image of each query, needed when the weights are batched."""
+        ``batch``: long ``(N,)`` the image of each query, needed when the weights are batched.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> pw.score(1, torch.tensor([[0, 1, 0], [0, 3, 0]]), torch.zeros(2, 3, dtype=torch.long)).tolist()
+            [0.0, -inf]
+        """
         (ky, sy), (kx, sx) = self.spatial_kernels(i)
         batch = self._batch_of(batch, states.shape[0], states.device)
         offset = self.offsets[i].to(states.device)[parent_states[:, 0]]
@@ -197,6 +252,14 @@ class BinnedPairwise:
             ``scores`` ``(N, T, Ly, Lx)`` = ``psi + a`` (``-inf`` where unsupported) and the box
             origin, long ``(N, 2)`` as ``(y, x)``: score ``[n, t, i, j]`` is state
             ``(t, origin_y + i, origin_x + j)``.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> parent = torch.tensor([[0, 2, 2]])  # one query, image 0
+            >>> scores, origin = pw.conditional(1, torch.zeros(1, 4, 5, 5), torch.tensor([0]), parent)
+            >>> scores.shape, origin.tolist()  # the 3 x 3 cells around the parent, every orientation
+            (torch.Size([1, 4, 3, 3]), [[1, 1]])
         """
         _, num_t, height, width = belief.shape
         (ky, sy), (kx, sx) = self.spatial_kernels(i)
@@ -229,13 +292,28 @@ class BinnedPairwise:
         return torch.arange(n, device=device)
 
     def with_weights(self, alpha_y, alpha_x, alpha_theta) -> BinnedPairwise:
-        """The same geometry with other weights (per part, ``None`` for the root)."""
+        """The same geometry with other weights (per part, ``None`` for the root).
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> ones = pw.with_weights([None, torch.ones(3)], [None, torch.ones(3)], [None, torch.ones(4)])
+            >>> ones.score(1, torch.tensor([[0, 1, 0]]), torch.tensor([[0, 0, 0]])).tolist()
+            [3.0]
+        """
         return BinnedPairwise(
             self.parents, alpha_y, alpha_x, alpha_theta, self.offsets, self.bin_size, self.angle_bin_size
         )
 
     def weights(self) -> list[Tensor]:
-        """Every weight tensor, part by part (``alpha_y``, ``alpha_x``, ``alpha_theta``), the root's left out."""
+        """Every weight tensor, part by part (``alpha_y``, ``alpha_x``, ``alpha_theta``), the root's left out.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+            ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])
+            >>> [w.shape for w in pw.weights()]
+            [torch.Size([3]), torch.Size([3]), torch.Size([4])]
+        """
         return [a for i in self.order[1:] for a in (self.alpha_y[i], self.alpha_x[i], self.alpha_theta[i])]
 
 

@@ -53,6 +53,13 @@ class Part(nn.Module):
         bin_size: cells per spatial bin along ``(y, x)``.
         angle_bin_size: orientation steps per angular bin; must divide ``T``.
         has_parent: ``False`` for the root, which has no pairwise term.
+
+    Examples:
+        >>> part = Part(num_orientations=4, num_bins=5, bin_size=2)
+        >>> part.alpha_y.shape, part.alpha_x.shape, part.alpha_theta.shape, part.mu.tolist()
+        (torch.Size([5]), torch.Size([5]), torch.Size([4]), [0.0, 0.0])
+        >>> [name for name, _ in Part(4, has_parent=False).named_parameters()]
+        []
     """
 
     def __init__(
@@ -85,18 +92,40 @@ class Part(nn.Module):
         self.register_buffer("mu", torch.zeros(2))
 
     def set_mean_offset(self, mu: Sequence[float] | Tensor) -> None:
-        """Set ``mu = (dy, dx)``, the expected anchor offset from the parent (pixels, parent at 0)."""
+        """Set ``mu = (dy, dx)``, the expected anchor offset from the parent (pixels, parent at 0).
+
+        Examples:
+            >>> part = Part(num_orientations=4)
+            >>> part.set_mean_offset((3.0, -1.0))
+            >>> part.mu.tolist()
+            [3.0, -1.0]
+        """
         mu = torch.as_tensor(mu, dtype=self.mu.dtype, device=self.mu.device).reshape(-1)
         if mu.numel() != 2 or not torch.isfinite(mu).all():
             raise ValueError(f"mu must be two finite numbers (dy, dx), got {mu.tolist()}")
         self.mu.copy_(mu)
 
     def offsets(self) -> Tensor:
-        """Expected anchor offset from the parent per parent orientation, long ``(T, 2)`` as (oy, ox)."""
+        """Expected anchor offset from the parent per parent orientation, long ``(T, 2)`` as (oy, ox).
+
+        Examples:
+            >>> part = Part(num_orientations=4)
+            >>> part.set_mean_offset((3.0, 0.0))  # 3 pixels below the parent's anchor
+            >>> part.offsets().tolist()  # the parent turned by 0, 90, 180 and 270 degrees
+            [[3, 0], [0, 3], [-3, 0], [0, -3]]
+        """
         return rotated_offsets(self.mu, self.num_orientations, self.stride)
 
     def term(self) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[int, int]] | None:
-        """``(alpha_y, alpha_x, alpha_theta, offsets, bin_size)``, or ``None`` for the root."""
+        """``(alpha_y, alpha_x, alpha_theta, offsets, bin_size)``, or ``None`` for the root.
+
+        Examples:
+            >>> alpha_y, alpha_x, alpha_theta, offsets, bin_size = Part(num_orientations=4, num_bins=5).term()
+            >>> alpha_y.shape, offsets.shape, bin_size
+            (torch.Size([5]), torch.Size([4, 2]), (3, 3))
+            >>> Part(4, has_parent=False).term() is None
+            True
+        """
         if not self.has_parent:
             return None
         return self.alpha_y, self.alpha_x, self.alpha_theta, self.offsets(), self.bin_size
@@ -104,7 +133,12 @@ class Part(nn.Module):
 
 def rotated_offsets(mu: Tensor, num_orientations: int, stride: int) -> Tensor:
     """``mu = (dy, dx)`` pixels rotated by every orientation, in grid cells rounded half away from
-    zero: long ``(T, 2)`` as ``(oy, ox)`` (see :class:`Part` for the convention)."""
+    zero: long ``(T, 2)`` as ``(oy, ox)`` (see :class:`Part` for the convention).
+
+    Examples:
+        >>> rotated_offsets(torch.tensor([3.0, 0.0]), num_orientations=4, stride=2).tolist()  # 1.5 cells -> 2
+        [[2, 0], [0, 2], [-2, 0], [0, -2]]
+    """
     mu = torch.as_tensor(mu)
     degrees = torch.rad2deg(orientation_angles(num_orientations)).to(mu.device)
     rotation = angle_to_rotation_matrix(degrees)  # acts on (x, y)

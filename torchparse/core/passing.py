@@ -26,7 +26,16 @@ __all__ = ["descend", "downward", "upward"]
 
 
 def upward(phi: Tensor, pairwise: BinnedPairwise, semiring: type[Semiring]) -> tuple[list[Tensor], list[Tensor | None]]:
-    """Beliefs ``a_i`` (eq. 5) and messages ``m_i`` to the parent (eq. 4, ``None`` for the root)."""
+    """Beliefs ``a_i`` (eq. 5) and messages ``m_i`` to the parent (eq. 4, ``None`` for the root).
+
+    Examples:
+        >>> from torchparse.core.semiring import LogSemiring
+        >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+        ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])  # 3 bins of 1 cell, T = 4
+        >>> beliefs, messages = upward(torch.zeros(1, 2, 4, 5, 5), pw, LogSemiring)
+        >>> messages[0], messages[1].shape, torch.allclose(messages[1][0, :, 2, 2], torch.tensor(36.0).log())
+        (None, torch.Size([1, 4, 5, 5]), True)
+    """
     k = pairwise.num_parts
     beliefs: list[Tensor] = [phi[:, 0]] * k
     messages: list[Tensor | None] = [None] * k
@@ -45,7 +54,17 @@ def downward(
     phi: Tensor, messages: list[Tensor | None], pairwise: BinnedPairwise, semiring: type[Semiring]
 ) -> list[Tensor]:
     """The outside term of every part (eq. 6): the semiring sum over the states of all other parts
-    of their potentials, given the part's state (the root's: zeros)."""
+    of their potentials, given the part's state (the root's: zeros).
+
+    Examples:
+        >>> from torchparse.core.semiring import LogSemiring
+        >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+        ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])  # 3 bins of 1 cell, T = 4
+        >>> phi = torch.zeros(1, 2, 4, 5, 5)
+        >>> outside = downward(phi, upward(phi, pw, LogSemiring)[1], pw, LogSemiring)
+        >>> bool((outside[0] == 0).all()), torch.allclose(outside[1][0, :, 2, 2], torch.tensor(36.0).log())
+        (True, True)
+    """
     outside: list[Tensor] = [torch.zeros_like(phi[:, 0])] * pairwise.num_parts
     for i in pairwise.order[1:]:
         j = pairwise.parents[i]
@@ -71,6 +90,14 @@ def descend(
     The root's state by ``semiring.select`` on its belief, every other part's by ``select`` on
     ``psi + a_i`` given its parent's state (max: backtracking of the most likely pose; log:
     ancestral sampling, ``n`` independent draws).
+
+    Examples:
+        >>> from torchparse.core.semiring import LogSemiring
+        >>> pw = BinnedPairwise([-1, 0], [None, torch.zeros(3)], [None, torch.zeros(3)], [None, torch.zeros(4)],
+        ...                     [None, torch.zeros(4, 2, dtype=torch.long)], [None, 1])  # 3 bins of 1 cell, T = 4
+        >>> beliefs, _ = upward(torch.zeros(2, 2, 4, 5, 5), pw, LogSemiring)
+        >>> descend(beliefs, pw, LogSemiring, n=3, generator=torch.Generator().manual_seed(0)).shape
+        torch.Size([3, 2, 2, 3])
     """
     root = beliefs[pairwise.root]
     batch_size = root.shape[0]

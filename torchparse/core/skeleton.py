@@ -47,6 +47,12 @@ class Skeleton:
     Raises:
         ValueError: with a message naming the problem (lengths differ, no root or several roots,
             a cycle, an out-of-range parent, a non-positive size, duplicate names, bad pairs).
+
+    Examples:
+        >>> sk = Skeleton(["torso", "left_arm", "right_arm"], [-1, 0, 0], [(4, 3), (3, 1), (3, 1)],
+        ...               symmetric_pairs=[("left_arm", "right_arm")])
+        >>> sk.root, sk.order, sk.symmetric_pairs
+        (0, (0, 1, 2), ((1, 2),))
     """
 
     def __init__(
@@ -119,7 +125,13 @@ class Skeleton:
         return tuple(out)
 
     def index(self, part: int | str) -> int:
-        """Index of a part given by name or index."""
+        """Index of a part given by name or index.
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> sk.index("head"), sk.index(0)
+            (1, 0)
+        """
         if isinstance(part, str):
             if part not in self.names:
                 raise ValueError(f"no part named {part!r}; parts are {list(self.names)}")
@@ -134,15 +146,32 @@ class Skeleton:
 
     @property
     def num_parts(self) -> int:
-        """``K``, the number of parts."""
+        """``K``, the number of parts.
+
+        Examples:
+            >>> Skeleton.human10().num_parts
+            10
+        """
         return len(self.names)
 
     def children(self, part: int) -> list[int]:
-        """The parts whose parent is part ``i``, in part order."""
+        """The parts whose parent is part ``i``, in part order.
+
+        Examples:
+            >>> sk = Skeleton.human10()
+            >>> sk.children(0), sk.children(2), sk.children(3)
+            ([1, 2, 4, 6, 8], [3], [])
+        """
         return [i for i, p in enumerate(self.parents) if p == part]
 
     def mirror(self, part: int) -> int:
-        """The part's left/right counterpart (itself if it has none)."""
+        """The part's left/right counterpart (itself if it has none).
+
+        Examples:
+            >>> sk = Skeleton.human10()
+            >>> sk.names[sk.mirror(2)], sk.mirror(0)
+            ('right_upper_arm', 0)
+        """
         for a, b in self.symmetric_pairs:
             if part == a:
                 return b
@@ -152,11 +181,21 @@ class Skeleton:
 
     @property
     def mirror_permutation(self) -> list[int]:
-        """``perm[i]`` is the part that part ``i`` becomes under a horizontal flip."""
+        """``perm[i]`` is the part that part ``i`` becomes under a horizontal flip.
+
+        Examples:
+            >>> Skeleton.human10().mirror_permutation
+            [0, 1, 4, 5, 2, 3, 8, 9, 6, 7]
+        """
         return [self.mirror(i) for i in range(len(self.names))]
 
     def to_dict(self) -> dict:
-        """Plain-data form (for checkpoints loadable with ``torch.load(weights_only=True)``)."""
+        """Plain-data form (for checkpoints loadable with ``torch.load(weights_only=True)``).
+
+        Examples:
+            >>> Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)]).to_dict()
+            {'names': ['torso', 'head'], 'parents': [-1, 0], 'part_sizes': [[3, 2], [2, 2]], 'symmetric_pairs': []}
+        """
         return {
             "names": list(self.names),
             "parents": list(self.parents),
@@ -166,7 +205,13 @@ class Skeleton:
 
     @classmethod
     def from_dict(cls, data: dict) -> Skeleton:
-        """Rebuild from :meth:`to_dict`."""
+        """Rebuild from :meth:`to_dict`.
+
+        Examples:
+            >>> sk = Skeleton.human10()
+            >>> Skeleton.from_dict(sk.to_dict()) == sk
+            True
+        """
         return cls(
             data["names"],
             data["parents"],
@@ -186,6 +231,11 @@ class Skeleton:
 
         Default sizes ``(h, w)`` fit people about 150 px tall (PARSE); learning code replaces them
         with sizes measured on training data.
+
+        Examples:
+            >>> sk = Skeleton.human10()
+            >>> sk.names[sk.root], sk.parents[3], sk.part_sizes[1], len(sk.symmetric_pairs)
+            ('torso', 2, (24, 18), 4)
         """
         if part_sizes is None:
             part_sizes = [

@@ -25,6 +25,15 @@ class Example:
         labelled: ``(J,)`` bool; False only where the joint has no coordinates (COCO ``v = 0``).
         name: the image's file name (no folder).
         meta: anything else a data set wants to keep (e.g. a COCO annotation id).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.data import Example
+        >>> joints = np.array([[3.0, 2.0], [np.nan, np.nan]])  # the second joint is not labelled
+        >>> flags = np.array([True, False])
+        >>> ex = Example(np.zeros((4, 6, 3), np.uint8), joints, visible=flags, labelled=flags, name="a.png")
+        >>> ex.image.shape, ex.labelled.tolist(), ex.meta
+        ((4, 6, 3), [True, False], {})
     """
 
     image: np.ndarray
@@ -40,6 +49,14 @@ class JointDataset:
 
     Subclasses set ``joint_names`` and ``mirror_map`` (``mirror_map[j]`` is the joint that joint
     ``j`` becomes under a horizontal flip) and implement ``__len__`` and ``__getitem__``.
+
+    Examples:
+        >>> from torchparse.data import JointDataset, SyntheticFigures
+        >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+        >>> isinstance(data, JointDataset), len(data), len(data.joint_names)
+        (True, 4, 14)
+        >>> data.joint_names[0], data.joint_names[data.mirror_map[0]]
+        ('right_ankle', 'left_ankle')
     """
 
     joint_names: Sequence[str] = ()

@@ -37,6 +37,18 @@ class CocoKeypoints(JointDataset):
     Raises:
         FileNotFoundError: naming a missing folder or file.
         ValueError: for a missing or ambiguous category, or malformed annotations.
+
+    Examples:
+        >>> import json, pathlib, tempfile
+        >>> from torchparse.data import CocoKeypoints
+        >>> cat = {"id": 1, "name": "cat", "keypoints": ["left_ear", "right_ear", "nose"]}
+        >>> ann = {"id": 5, "image_id": 1, "category_id": 1, "keypoints": [3, 4, 2, 8, 4, 1, 0, 0, 0]}
+        >>> coco = {"images": [{"id": 1, "file_name": "a.png"}], "annotations": [ann], "categories": [cat]}
+        >>> with tempfile.TemporaryDirectory() as d:  # (images are read only by data[i])
+        ...     _ = pathlib.Path(d, "a.json").write_text(json.dumps(coco))
+        ...     data = CocoKeypoints(d, pathlib.Path(d, "a.json"))
+        >>> len(data), data.names, data.joint_names, data.mirror_map
+        (1, ['a.png'], ('left_ear', 'right_ear', 'nose'), (1, 0, 2))
     """
 
     def __init__(

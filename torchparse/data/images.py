@@ -27,7 +27,20 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".p
 
 
 class ImageReadError(ValueError):
-    """An image file that is missing, truncated or not an image (the message names it)."""
+    """An image file that is missing, truncated or not an image (the message names it).
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> from torchparse.data import ImageReadError, read_rgb
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = pathlib.Path(d, "notes.png").write_text("not an image")
+        ...     read_rgb(pathlib.Path(d, "notes.png"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchparse.data.images.ImageReadError: cannot read ...notes.png: not an image OpenCV can decode
+        >>> issubclass(ImageReadError, ValueError)
+        True
+    """
 
 
 def _truncated(data: bytes) -> str | None:
@@ -49,6 +62,15 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     Raises:
         FileNotFoundError: the file does not exist (or is a folder).
         ImageReadError: the file is empty, truncated, not an image, or of an unsupported kind.
+
+    Examples:
+        >>> import tempfile, cv2, numpy as np
+        >>> from torchparse.data import read_rgb
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = cv2.imwrite(f"{d}/grey.png", np.full((5, 4), 200, np.uint8))  # one channel
+        ...     image = read_rgb(f"{d}/grey.png")
+        >>> image.shape, image.dtype, image[0, 0].tolist()
+        ((5, 4, 3), dtype('uint8'), [200, 200, 200])
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -93,6 +115,15 @@ def image_paths(sources: Sequence[str | os.PathLike]) -> list[Path]:
     Raises:
         FileNotFoundError: a folder holds no image file (files that are missing are left for
             :func:`read_rgb` to report, so that a batch run can skip them).
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> from torchparse.data import image_paths
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     for name in ("b.png", "a.JPG", "notes.txt"):
+        ...         _ = pathlib.Path(d, name).write_bytes(b"")
+        ...     print([p.name for p in image_paths([d, "missing.jpg"])])
+        ['a.JPG', 'b.png', 'missing.jpg']
     """
     paths: list[Path] = []
     for source in sources:
@@ -109,7 +140,18 @@ def image_paths(sources: Sequence[str | os.PathLike]) -> list[Path]:
 
 class ImageFiles:
     """Images of a list of files for a DataLoader: item ``i`` is ``(path, image, error)`` with the
-    RGB uint8 image, or ``None`` and the reason it could not be read."""
+    RGB uint8 image, or ``None`` and the reason it could not be read.
+
+    Examples:
+        >>> import tempfile, cv2, numpy as np
+        >>> from torchparse.data import ImageFiles
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = cv2.imwrite(f"{d}/a.png", np.zeros((6, 8, 3), np.uint8))
+        ...     files = ImageFiles([f"{d}/a.png", f"{d}/missing.png"])
+        ...     (_, image, error), (_, none, reason) = files[0], files[1]
+        >>> len(files), image.shape, error, none, reason.startswith("image not found")
+        (2, (6, 8, 3), None, None, True)
+    """
 
     def __init__(self, paths: Sequence[str | os.PathLike]) -> None:
         self.paths = [Path(p) for p in paths]

@@ -25,8 +25,9 @@ class LSPDataset(JointDataset):
     """LSP images with their 14 joints, in the order of :data:`PARSE_JOINTS`.
 
     ``joints.mat`` holds ``joints`` of shape ``(3, 14, N)``: ``(x, y, flag)``, joint, image, 1-based;
-    flag 1 marks an occluded joint. Joints come back 0-based, all labelled, visible where the
-    flag is 0. Only images with labels are used: the split's images beyond ``N`` are not there
+    flag 1 marks an occluded joint. Joints come back 0-based, labelled unless their coordinates
+    are NaN, visible where the flag is 0 (and labelled). Only images with labels are used: the
+    split's images beyond ``N`` are not there
     (the LSP training half has ``N = 1000``, so its ``"test"`` split is empty, which is an error).
 
     Args:
@@ -40,6 +41,19 @@ class LSPDataset(JointDataset):
     Raises:
         FileNotFoundError: naming the missing folder, label file or image.
         ValueError: for an unknown split, a split with no labelled images here, or bad labels.
+
+    Examples:
+        >>> from torchparse.data import LSPDataset
+        >>> len(LSPDataset.joint_names), LSPDataset.joint_names[LSPDataset.mirror_map[6]]
+        (14, 'left_wrist')
+        >>> LSPDataset("no_such_folder")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: LSP folder not found: no_such_folder
+        >>> LSPDataset("no_such_folder", split="val")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown LSP split 'val'; expected one of ['all', 'test', 'train']
     """
 
     joint_names = PARSE_JOINTS

@@ -61,6 +61,16 @@ def load_mat(path: str | os.PathLike) -> dict[str, object]:
         FileNotFoundError: if ``path`` does not exist.
         ValueError: if the file is not a level-5 MAT file (v7.3/HDF5 and v4 files included), is
             truncated or corrupt, or holds content this reader does not support (objects).
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> from torchparse.data import load_mat
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = pathlib.Path(d, "new.mat").write_bytes(b"MATLAB 7.3 MAT-file".ljust(128))  # a v7.3 header
+        ...     load_mat(pathlib.Path(d, "new.mat"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: ...new.mat: this is a MATLAB v7.3 MAT file, which is HDF5; only level-5 MAT files (v5/v6/v7) ...
     """
     path = os.fspath(path)
     if not os.path.isfile(path):

@@ -45,7 +45,7 @@ class ParseDataset(JointDataset):
 
     Index ``i`` of ``labels.mat``'s ``ptsAll`` is joint ``i`` of :data:`PARSE_JOINTS` (PARSE's own
     ``segmentTypes`` names the same joints by the image's side). Joints come back 0-based (MATLAB's
-    ``(x, y)`` minus one), all visible and labelled.
+    ``(x, y)`` minus one), visible and labelled unless their coordinates are NaN.
 
     Args:
         root: the PARSE folder (``im0001.jpg`` .. ``im0305.jpg`` and ``labels.mat``).
@@ -58,6 +58,15 @@ class ParseDataset(JointDataset):
     Raises:
         FileNotFoundError: naming the missing folder, label file or image.
         ValueError: for an unknown split or labels of an unexpected shape.
+
+    Examples:
+        >>> from torchparse.data import PARSE_JOINTS, ParseDataset
+        >>> ParseDataset.joint_names == PARSE_JOINTS, ParseDataset.joint_names[:2]
+        (True, ('right_ankle', 'right_knee'))
+        >>> ParseDataset("no_such_folder", split="test")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: PARSE folder not found: no_such_folder
     """
 
     joint_names = PARSE_JOINTS

@@ -36,6 +36,14 @@ class Prepared:
             to use instead of its own edge model's (out-of-fold responses, see
             :mod:`torchparse.learning.stacking`); ``None``: computed by the region model's edge model.
         skipped: why examples of the source were left out (e.g. an image file that cannot be read).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared
+        >>> features = [torch.zeros(1, 4, 6), torch.zeros(1, 5, 3)]  # two examples, J = 2 keypoints
+        >>> data = Prepared(features, np.zeros((2, 2, 2)), np.ones((2, 2), bool), ["a", "b"])
+        >>> len(data), data.sizes, data.images, data.edge_unaries
+        (2, [(4, 6), (5, 3)], None, None)
     """
 
     features: list[Tensor]
@@ -51,7 +59,14 @@ class Prepared:
 
     @property
     def sizes(self) -> list[tuple[int, int]]:
-        """Each example's real ``(h, w)``."""
+        """Each example's real ``(h, w)``.
+
+        Examples:
+            >>> import numpy as np, torch
+            >>> from torchparse.data.prepared import Prepared
+            >>> Prepared([torch.zeros(3, 4, 6)], np.zeros((1, 2, 2)), np.ones((1, 2), bool), ["a"]).sizes
+            [(4, 6)]
+        """
         return [tuple(f.shape[-2:]) for f in self.features]
 
 
@@ -59,7 +74,16 @@ def prepare(
     examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor], keep_images: bool = False
 ) -> Prepared:
     """Compute features ``(C, h, w)`` of every example's image with ``featurize`` (and keep the
-    images themselves if asked)."""
+    images themselves if asked).
+
+    Examples:
+        >>> from torchparse import EdgeFeatures
+        >>> from torchparse.data import SyntheticFigures
+        >>> from torchparse.data.prepared import prepare
+        >>> data = prepare(list(SyntheticFigures(4, image_size=(48, 40), seed=0)), EdgeFeatures(), keep_images=True)
+        >>> len(data), data.features[0].shape, data.joints.shape, data.labelled.shape, data.images[0].shape
+        (4, torch.Size([1, 48, 40]), (4, 14, 2), (4, 14), (48, 40, 3))
+    """
     feats = [featurize(e.image) for e in examples]
     joints = np.stack([e.joints for e in examples]) if examples else np.zeros((0, 0, 2))
     labelled = np.stack([e.labelled for e in examples]) if examples else np.zeros((0, 0), bool)
@@ -90,7 +114,16 @@ def _report_joints_outside(examples: Sequence[Example], joints: np.ndarray, labe
 
 
 def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
-    """One :class:`Prepared` holding the examples of all ``parts`` in order (same keypoint set)."""
+    """One :class:`Prepared` holding the examples of all ``parts`` in order (same keypoint set).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared, concat_prepared, subset
+        >>> data = Prepared([torch.zeros(1, 4, 6)] * 5, np.zeros((5, 2, 2)), np.ones((5, 2), bool), list("abcde"))
+        >>> both = concat_prepared([data, subset(data, [0])])
+        >>> len(both), both.names, both.joints.shape
+        (6, ['a', 'b', 'c', 'd', 'e', 'a'], (6, 2, 2))
+    """
     if len({p.joints.shape[1:] for p in parts}) > 1:
         raise ValueError(f"cannot join data sets with different keypoints: {[p.joints.shape[1:] for p in parts]}")
     images = None if any(p.images is None for p in parts) else [im for p in parts for im in p.images]
@@ -108,7 +141,16 @@ def concat_prepared(parts: Sequence[Prepared]) -> Prepared:
 
 
 def subset(data: Prepared, keep: Sequence[int]) -> Prepared:
-    """The examples ``keep`` of ``data``, in that order."""
+    """The examples ``keep`` of ``data``, in that order.
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared, subset
+        >>> data = Prepared([torch.zeros(1, 4, 6)] * 5, np.zeros((5, 2, 2)), np.ones((5, 2), bool), list("abcde"))
+        >>> some = subset(data, [3, 0])
+        >>> some.names, some.joints.shape, len(some.features)
+        (['d', 'a'], (2, 2, 2), 2)
+    """
     keep = [int(i) for i in keep]
     return Prepared(
         [data.features[i] for i in keep],
@@ -121,14 +163,30 @@ def subset(data: Prepared, keep: Sequence[int]) -> Prepared:
 
 
 def pad_batch(features: Sequence[Tensor]) -> Tensor:
-    """Stack ``(C, h, w)`` maps into ``(B, C, H, W)``, zero-padding bottom and right."""
+    """Stack ``(C, h, w)`` maps into ``(B, C, H, W)``, zero-padding bottom and right.
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.data.prepared import pad_batch
+        >>> batch = pad_batch([torch.ones(1, 2, 3), torch.ones(1, 3, 2)])
+        >>> batch.shape, batch[0, 0].int().tolist()
+        (torch.Size([2, 1, 3, 3]), [[1, 1, 1], [1, 1, 1], [0, 0, 0]])
+    """
     height = max(f.shape[-2] for f in features)
     width = max(f.shape[-1] for f in features)
     return torch.stack([F.pad(f, (0, width - f.shape[-1], 0, height - f.shape[-2])) for f in features])
 
 
 def batches(data: Prepared, batch_size: int, order: Sequence[int] | None = None) -> Iterator[list[int]]:
-    """Index lists of consecutive minibatches over ``order`` (default: data order)."""
+    """Index lists of consecutive minibatches over ``order`` (default: data order).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared, batches
+        >>> data = Prepared([torch.zeros(1, 4, 6)] * 5, np.zeros((5, 2, 2)), np.ones((5, 2), bool), list("abcde"))
+        >>> list(batches(data, 2)), list(batches(data, 3, order=[4, 2, 0]))
+        ([[0, 1], [2, 3], [4]], [[4, 2, 0]])
+    """
     order = list(range(len(data))) if order is None else list(order)
     for start in range(0, len(order), batch_size):
         yield order[start : start + batch_size]

@@ -78,6 +78,16 @@ class Texture:
         amplitude: relative brightness change.
         period: stripe period in pixels.
         across: stripes run across the part (bands along its axis) rather than along it.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse import PartSpec, PartTree
+        >>> from torchparse.data.synthetic import Texture, render_figure
+        >>> stick = PartTree(["top", "bottom"], [PartSpec("stick", None, ("top",), ("bottom",), 0.4)], [0, 1])
+        >>> image = render_figure(np.zeros((30, 20, 3), np.uint8), np.array([[10.0, 5.0], [10.0, 25.0]]), stick,
+        ...                       np.array([[100, 100, 100]], np.uint8), textures=[Texture("stripes", 0.2, period=8.0)])
+        >>> image[5:13, 10, 0].tolist()  # down the part: bands 4 pixels long, 100 * (1 + 0.2) and 100 * (1 - 0.2)
+        [120, 120, 120, 120, 80, 80, 80, 80]
     """
 
     kind: str = "flat"
@@ -107,6 +117,12 @@ def part_rectangles(ends: np.ndarray, width_ratios: Sequence[float]) -> np.ndarr
     Returns:
         ``(K, 4, 2)`` corners ``(x, y)`` in order around the rectangle: proximal +side, distal
         +side, distal -side, proximal -side.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.data.synthetic import part_rectangles
+        >>> part_rectangles(np.array([[[0.0, 0.0], [0.0, 10.0]]]), [0.4]).tolist()  # 10 long, 4 wide
+        [[[2.0, 0.0], [2.0, 10.0], [-2.0, 10.0], [-2.0, 0.0]]]
     """
     ends = np.asarray(ends, dtype=np.float64)
     axis = ends[:, 1] - ends[:, 0]
@@ -159,10 +175,19 @@ def generic_rest_pose(tree: PartTree, root_length: float = 40.0) -> np.ndarray:
     place hangs from the parent's distal end (left/right keypoints at its sides). A child joined
     near its parent's proximal end points back (or sideways, for left/right parts); one joined
     further on continues the parent's direction (turned slightly outwards for left/right parts).
-    Children are 0.75 times their parent's length; ends with several keypoints spread them across.
+    Children are 0.75 times their parent's length (at least 0.3 times the root's); ends with
+    several keypoints spread them across.
 
     Returns:
         ``(J, 2)`` keypoints ``(x, y)`` in template units (keypoints of no part at the origin).
+
+    Examples:
+        >>> from torchparse import PartSpec, PartTree
+        >>> from torchparse.data.synthetic import generic_rest_pose
+        >>> leg = PartTree(["hip", "knee", "foot"], [PartSpec("thigh", None, ("hip",), ("knee",)),
+        ...                                          PartSpec("shin", "thigh", ("knee",), ("foot",))], [0, 1, 2])
+        >>> generic_rest_pose(leg).tolist()  # the shin continues the thigh, 0.75 times as long
+        [[0.0, 0.0], [0.0, 40.0], [0.0, 70.0]]
     """
     sides = _keypoint_sides(tree)
     pos = np.zeros((len(tree.keypoints), 2))
@@ -247,6 +272,16 @@ def render_figure(
 
     Returns:
         ``(H, W, 3)`` uint8 RGB image.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse import PartSpec, PartTree
+        >>> from torchparse.data.synthetic import render_figure
+        >>> stick = PartTree(["top", "bottom"], [PartSpec("stick", None, ("top",), ("bottom",), 0.4)], [0, 1])
+        >>> joints = np.array([[10.0, 5.0], [10.0, 25.0]])  # a part 20 long down the image, 8 wide
+        >>> image = render_figure(np.zeros((30, 20, 3), np.uint8), joints, stick, np.array([[255, 0, 0]], np.uint8))
+        >>> image.shape, image[15, 10].tolist(), image[15, 16].tolist(), image[2, 10].tolist()
+        ((30, 20, 3), [255, 0, 0], [0, 0, 0], [0, 0, 0])
     """
     ends, _ = part_tree.part_ends(joints)
     image = background.copy()
@@ -370,6 +405,15 @@ class SyntheticFigures(JointDataset):
     Examples have ``meta`` with ``colours`` ``(K, 3)`` uint8, ``textures`` (a :class:`Texture` per
     part), ``draw_order`` (part indices, back to front), ``part_ends`` ``(K, 2, 2)`` and ``scale``
     (pixels per template unit).
+
+    Examples:
+        >>> from torchparse.data import SyntheticFigures
+        >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+        >>> ex = data[3]
+        >>> len(data), ex.image.shape, ex.joints.shape, ex.meta["part_ends"].shape, bool(ex.visible.all()), ex.name
+        (4, (48, 40, 3), (14, 2), (10, 2, 2), True, 'synthetic_0_00003.png')
+        >>> bool((SyntheticFigures(4, image_size=(48, 40), seed=0)[3].image == ex.image).all())  # (seed, i) only
+        True
     """
 
     def __init__(
@@ -540,7 +584,16 @@ class SyntheticFigures(JointDataset):
 
     def sample_joints(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
         """A random pose placed in the image: ``(J, 2)`` joints ``(x, y)`` with the figure (all its
-        rectangles) inside the image, and the scale in pixels per template unit."""
+        rectangles) inside the image, and the scale in pixels per template unit.
+
+        Examples:
+            >>> import numpy as np
+            >>> from torchparse.data import SyntheticFigures
+            >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+            >>> joints, scale = data.sample_joints(np.random.default_rng(0))
+            >>> joints.shape, bool(((joints >= 0) & (joints <= [39, 47])).all()), scale > 0
+            ((14, 2), True, True)
+        """
         K, (H, W) = len(self.part_tree), self.image_size
         tilt = self.tilt * rng.standard_normal()
         deltas = rng.uniform(self._angles[:, 0], self._angles[:, 1])
@@ -563,6 +616,16 @@ class SyntheticFigures(JointDataset):
 
         Groups of mirror-image parts get evenly spread hues (in random order, with jitter under
         a third of the spacing), so different groups always differ in colour.
+
+        Examples:
+            >>> import numpy as np
+            >>> from torchparse.data import SyntheticFigures
+            >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+            >>> colours, textures = data.sample_colours(np.random.default_rng(0))
+            >>> colours.shape, colours.dtype, len(textures)
+            ((10, 3), dtype('uint8'), 10)
+            >>> all((colours[i] == colours[j]).all() for i, j in data.part_tree.symmetric_pairs)  # left = right
+            True
         """
         groups = sorted(set(self._groups))
         G = len(groups)

@@ -37,6 +37,15 @@ def mirror_map_from_names(names: Sequence[str]) -> tuple[int, ...]:
 
     Raises:
         ValueError: if names repeat, or a sided name's partner is not among the names.
+
+    Examples:
+        >>> from torchparse.data import mirror_map_from_names
+        >>> mirror_map_from_names(["nose", "left_eye", "right_eye", "L paw", "R paw"])
+        (0, 2, 1, 4, 3)
+        >>> mirror_map_from_names(["nose", "left_eye"])
+        Traceback (most recent call last):
+        ...
+        ValueError: joint 'left_eye' has a side but its mirror partner 'right_eye' is not among ['nose', 'left_eye']
     """
     names = list(names)
     if len(set(names)) != len(names):
@@ -70,6 +79,16 @@ def mirror_example(example: Example, mirror_map: Sequence[int]) -> Example:
 
     Raises:
         ValueError: if ``mirror_map`` is not a permutation of the example's joints.
+
+    Examples:
+        >>> from torchparse.data import SyntheticFigures, mirror_example
+        >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+        >>> ex, flipped = data[0], mirror_example(data[0], data.mirror_map)
+        >>> flipped.name, bool((flipped.joints[:, 0] == 39 - ex.joints[data.mirror_map, 0]).all())  # x -> (W - 1) - x
+        ('synthetic_0_00000.png#mirror', True)
+        >>> again = mirror_example(flipped, data.mirror_map)  # mirroring twice gives back the original
+        >>> again.name, "mirrored" in again.meta, bool((again.image == ex.image).all())
+        ('synthetic_0_00000.png', False, True)
     """
     J = len(example.joints)
     perm = _check_mirror_map(mirror_map, J)
@@ -105,12 +124,19 @@ class MirroredDataset(JointDataset):
     Args:
         dataset: any :class:`JointDataset` (or indexable, sized thing of examples).
         mirror_map: the flip's joint permutation; the data set's ``mirror_map`` by default.
+
+    Examples:
+        >>> from torchparse.data import MirroredDataset, SyntheticFigures
+        >>> both = MirroredDataset(SyntheticFigures(4, image_size=(48, 40), seed=0))
+        >>> len(both), both[1].name, both[5].name
+        (8, 'synthetic_0_00001.png', 'synthetic_0_00001.png#mirror')
     """
 
     def __init__(self, dataset: JointDataset, mirror_map: Sequence[int] | None = None) -> None:
         self.dataset = dataset
         self.joint_names = tuple(getattr(dataset, "joint_names", ()))
-        self.mirror_map = tuple(int(j) for j in (dataset.mirror_map if mirror_map is None else mirror_map))
+        given = getattr(dataset, "mirror_map", None) if mirror_map is None else mirror_map
+        self.mirror_map = tuple(int(j) for j in (given or ()))
         if not self.mirror_map:
             raise ValueError("MirroredDataset needs a mirror_map: the data set has none, so pass one")
         if self.joint_names:
@@ -127,7 +153,14 @@ class MirroredDataset(JointDataset):
 
 class ImageRange(JointDataset):
     """The examples ``start .. stop - 1`` of a data set (clipped to its length), e.g. a validation
-    split carved from the end of a training split."""
+    split carved from the end of a training split.
+
+    Examples:
+        >>> from torchparse.data import ImageRange, SyntheticFigures
+        >>> tail = ImageRange(SyntheticFigures(4, image_size=(48, 40), seed=0), 3, 10)
+        >>> len(tail), tail[0].name
+        (1, 'synthetic_0_00003.png')
+    """
 
     def __init__(self, dataset: JointDataset, start: int, stop: int) -> None:
         if not 0 <= start <= stop:
@@ -146,7 +179,14 @@ class ImageRange(JointDataset):
 
 
 class FirstImages(ImageRange):
-    """The first ``count`` examples of a data set (all of them if it has fewer)."""
+    """The first ``count`` examples of a data set (all of them if it has fewer).
+
+    Examples:
+        >>> from torchparse.data import FirstImages, SyntheticFigures
+        >>> data = SyntheticFigures(4, image_size=(48, 40), seed=0)
+        >>> len(FirstImages(data, 2)), len(FirstImages(data, 10)), FirstImages(data, 2)[-1].name
+        (2, 4, 'synthetic_0_00001.png')
+    """
 
     def __init__(self, dataset: JointDataset, count: int) -> None:
         if count < 0:
@@ -156,7 +196,16 @@ class FirstImages(ImageRange):
 
 def resize_example(example: Example, longest_side: int) -> Example:
     """The example with its image scaled (area interpolation down, linear up) so that its longer
-    side is ``longest_side`` pixels, and its joints scaled with it (pixel centres kept)."""
+    side is ``longest_side`` pixels, and its joints scaled with it (pixel centres kept).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.data import SyntheticFigures, resize_example
+        >>> ex = SyntheticFigures(4, image_size=(48, 40), seed=0)[0]
+        >>> half = resize_example(ex, 24)
+        >>> half.image.shape, half.meta["scale"], bool(np.allclose(half.joints, (ex.joints + 0.5) / 2 - 0.5))
+        ((24, 20, 3), [0.5, 0.5], True)
+    """
     height, width = example.image.shape[:2]
     scale = longest_side / max(height, width)
     size = (max(1, round(width * scale)), max(1, round(height * scale)))
@@ -169,7 +218,14 @@ def resize_example(example: Example, longest_side: int) -> Example:
 
 class Resized(JointDataset):
     """Every image scaled to the same longer side (a scale normalisation that needs no labels:
-    for data sets with one object filling each image, it evens out the object's size)."""
+    for data sets with one object filling each image, it evens out the object's size).
+
+    Examples:
+        >>> from torchparse.data import Resized, SyntheticFigures
+        >>> data = Resized(SyntheticFigures(4, image_size=(48, 40), seed=0), 96)
+        >>> len(data), data[0].image.shape, data.mirror_map == data.dataset.mirror_map
+        (4, (96, 80, 3), True)
+    """
 
     def __init__(self, dataset: JointDataset, longest_side: int) -> None:
         if longest_side < 8:

@@ -48,6 +48,15 @@ class Stick:
         name: stick name.
         a: joint indices averaged for end ``a`` (the proximal end for the built-in sticks).
         b: joint indices averaged for end ``b``.
+
+    Examples:
+        >>> from torchparse.evaluation.metrics import PARSE_STICKS, Stick
+        >>> PARSE_STICKS[0]  # shoulder midpoint (joints 9, 8) to hip midpoint (joints 3, 2)
+        Stick(name='torso', a=(9, 8), b=(3, 2))
+        >>> Stick("tail", (0,), ())
+        Traceback (most recent call last):
+            ...
+        ValueError: stick 'tail' needs at least one joint at each end, got a=(0,), b=()
     """
 
     name: str
@@ -98,6 +107,13 @@ def sticks_from_part_tree(tree: PartTree) -> tuple[Stick, ...]:
 
     Returns:
         ``K`` sticks in the tree's part order, named like the parts.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.evaluation.metrics import PARSE_STICKS, sticks_from_part_tree
+        >>> sticks = sticks_from_part_tree(tp.PartTree.human10())
+        >>> sticks[0], sticks[1] == PARSE_STICKS[1]  # the torso starts at the neck (joint 12)
+        (Stick(name='torso', a=(12,), b=(3, 2)), True)
     """
     index = {name: j for j, name in enumerate(tree.keypoints)}
     return tuple(
@@ -186,6 +202,16 @@ def strict_pcp(
     Raises:
         ValueError: for inconsistent shapes or sticks that name joints beyond ``J``.
         TypeError: for non-numeric poses or a non-boolean ``labelled``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import strict_pcp
+        >>> gt = np.arange(28.0).reshape(1, 14, 2) * 10  # one image, the 14 PARSE joints
+        >>> pred = gt.copy()
+        >>> pred[0, 13] += 100  # the head top far off: the head stick is wrong
+        >>> correct, valid = strict_pcp(pred, gt)
+        >>> correct.shape, correct[0].tolist()[:3], int(correct.sum()), bool(valid.all())
+        ((1, 10), [True, False, True], 9, True)
     """
     pred, gt, known = _poses(pred, gt, labelled)
     _check_sticks(sticks, gt.shape[1])
@@ -245,6 +271,16 @@ def summarize_pcp(
         images in which that stick is labelled, plus ``"overall"``: all correct sticks over all
         valid sticks pooled (this equals the mean of the per-stick values when every stick is
         labelled in every image). A stick with no valid instance scores ``nan`` (and is logged).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import strict_pcp, summarize_pcp
+        >>> gt = np.arange(28.0).reshape(1, 14, 2) * 10
+        >>> pred = gt.copy()
+        >>> pred[0, 13] += 100  # the head top far off
+        >>> scores = summarize_pcp(*strict_pcp(pred, gt))
+        >>> len(scores), scores["torso"], scores["head"], scores["overall"]  # 10 sticks and "overall"
+        (11, 100.0, 0.0, 90.0)
     """
     return _summarize(correct, valid, _names(names), "S")
 
@@ -271,6 +307,15 @@ def pck(
     Returns:
         ``correct`` and ``valid``, both ``(N, J)`` bool; ``valid`` is False for unlabelled joints,
         which are never ``correct``. Summarize with :func:`summarize_pck`.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import pck
+        >>> gt = np.array([[[0.0, 0.0], [10.0, 0.0], [10.0, 20.0]]])  # a 10 x 20 box: threshold 0.1 * 20 = 2
+        >>> pred = gt + [[[2.0, 0.0], [0.0, 1.0], [0.0, 3.0]]]
+        >>> correct, valid = pck(pred, gt, alpha=0.1)
+        >>> correct.tolist(), valid.tolist()  # 2 pixels off still counts
+        ([[True, True, False]], [[True, True, True]])
     """
     if not alpha > 0:
         raise ValueError(f"alpha must be positive, got {alpha}")
@@ -294,6 +339,14 @@ def summarize_pck(correct: ArrayLike, valid: ArrayLike, names: Sequence[str] = P
     Returns:
         ``{name: percent}`` per joint over the images where it is labelled, and ``"overall"``
         pooled over all valid joints; ``nan`` where nothing is valid.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import summarize_pck
+        >>> correct = np.array([[True, True, False], [True, False, False]])
+        >>> valid = np.array([[True, True, True], [True, True, False]])  # joint c unlabelled in image 1
+        >>> summarize_pck(correct, valid, names=["a", "b", "c"])
+        {'a': 100.0, 'b': 50.0, 'c': 0.0, 'overall': 60.0}
     """
     return _summarize(correct, valid, _names(names), "J")
 
@@ -314,7 +367,7 @@ def perplexity_score(log_probs: ArrayLike) -> dict[str, float | int]:
 
     Args:
         log_probs: ``(N,)`` natural-log ``log P(L_gt | I)`` per image, e.g. from
-            ``TreeCRF.log_prob``; ``-inf`` marks an unsupported ground truth.
+            ``PoseDistribution.log_prob``; ``-inf`` marks an unsupported ground truth.
 
     Returns:
         ``{"mean_neg_log_prob": float, "num_images": N, "num_scored": int,
@@ -323,16 +376,22 @@ def perplexity_score(log_probs: ArrayLike) -> dict[str, float | int]:
 
     Raises:
         ValueError: for a shape other than ``(N,)``, or ``nan`` / ``+inf`` values (not an
-            unsupported pose; but note that ``TreeCRF.log_prob`` currently gives ``nan`` for an
-            image where no pose at all is supported, ``log Z = -inf``: set those to ``-inf``).
+            unsupported pose: ``PoseDistribution.log_prob`` gives ``-inf`` for those, and for an
+            image where no pose at all is supported).
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.evaluation.metrics import perplexity_score
+        >>> perplexity_score(torch.tensor([-1.0, -3.0, float("-inf")]))  # the third pose is unsupported
+        {'mean_neg_log_prob': 2.0, 'num_images': 3, 'num_scored': 2, 'num_unsupported': 1}
     """
     lp = _as_float(log_probs, "log_probs")
     if lp.ndim != 1:
         raise ValueError(f"log_probs must have shape (N,), got {lp.shape}")
     if bool(np.isnan(lp).any()) or bool((lp == np.inf).any()):
         raise ValueError(
-            "log_probs contain nan or +inf; only -inf (unsupported pose) is allowed. A nan can come from "
-            "score - log Z = -inf - (-inf) on an image with no supported pose at all: map those to -inf"
+            "log_probs contain nan or +inf; only -inf (unsupported pose) is allowed; a log-probability "
+            "computed as score - log Z by hand gives nan on an image with no supported pose: map those to -inf"
         )
     finite = np.isfinite(lp)
     scored = int(finite.sum())

@@ -60,6 +60,14 @@ def filter_image(crf: TreeCRF, scale: int = 4, channels: str = "all", normalize:
 
     Raises:
         ValueError: for a bad ``scale``, ``channels`` or ``normalize``.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.evaluation.viz import filter_image
+        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)]), 1, num_orientations=4)
+        >>> image = filter_image(crf, scale=4)
+        >>> image.ndim, image.dtype, int((image == 128).all(-1).sum())  # new filters: (3*2 + 2*2) * 4 * 4 mid-grey
+        (3, dtype('uint8'), 160)
     """
     if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
         raise ValueError(f"scale must be a positive integer, got {scale!r}")
@@ -126,6 +134,18 @@ def save_filter_image(crf: TreeCRF, path: str | Path, **kwargs: object) -> Path:
 
     Raises:
         OSError: when OpenCV cannot write the file (missing folder, unknown extension).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import cv2
+        >>> import torchparse as tp
+        >>> from torchparse.evaluation.viz import filter_image, save_filter_image
+        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)]), 1, num_orientations=4)
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_filter_image(crf, Path(folder) / "filters.png", scale=2)
+        ...     path.name, cv2.imread(str(path)).shape == filter_image(crf, scale=2).shape
+        ('filters.png', True)
     """
     path = Path(path)
     image = filter_image(crf, **kwargs)  # type: ignore[arg-type]
@@ -144,14 +164,33 @@ _PALETTE = (
 
 
 def part_colours(num_parts: int) -> np.ndarray:
-    """A distinct RGB colour per part, ``(K, 3)`` uint8 (the palette repeats after 18 parts)."""
+    """A distinct RGB colour per part, ``(K, 3)`` uint8 (the palette repeats after 18 parts).
+
+    Examples:
+        >>> from torchparse.evaluation.viz import part_colours
+        >>> part_colours(3).tolist()
+        [[230, 25, 75], [60, 180, 75], [255, 225, 25]]
+        >>> colours = part_colours(20)
+        >>> colours.shape, colours[18].tolist() == colours[0].tolist()
+        ((20, 3), True)
+    """
     return np.array([_PALETTE[i % len(_PALETTE)] for i in range(num_parts)], dtype=np.uint8)
 
 
 def parse_colour_image(maps: Tensor | np.ndarray, colours: np.ndarray | None = None) -> np.ndarray:
     """Colour-coded parse of one image: parse maps ``(K, H, W)`` in ``[0, 1]`` -> RGB uint8
     ``(H, W, 3)``, each pixel the sum of the parts' colours weighted by their coverage (black =
-    background), as the paper's Figs. 2-4."""
+    background), as the paper's Figs. 2-4.
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.evaluation.viz import parse_colour_image
+        >>> maps = torch.zeros(2, 4, 5)  # K = 2 parts
+        >>> maps[1, :2] = 1.0  # part 1 covers the top two rows
+        >>> image = parse_colour_image(maps)
+        >>> image.shape, image[0, 0].tolist(), image[3, 0].tolist()  # part 1's colour; black background
+        ((4, 5, 3), [60, 180, 75], [0, 0, 0])
+    """
     maps = maps.detach().cpu().numpy() if isinstance(maps, Tensor) else np.asarray(maps)
     if maps.ndim != 3:
         raise ValueError(f"parse maps must be (K, H, W), got {maps.shape}")
@@ -184,6 +223,15 @@ def parse_figure(
 
     Returns:
         RGB uint8 ``(H + title, 4 W + gaps, 3)``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.viz import parse_figure
+        >>> image, maps = np.zeros((40, 30, 3), np.uint8), np.zeros((2, 40, 30))
+        >>> best = np.array([[[15.0, 5.0], [15.0, 20.0]], [[15.0, 20.0], [25.0, 30.0]]])  # K = 2 axes (x, y)
+        >>> figure = parse_figure(image, maps, best, samples=best[None].repeat(3, 0))
+        >>> figure.shape, figure.dtype  # 16 rows of titles, 4 panels and 3 gaps of 4 pixels
+        ((56, 132, 3), dtype('uint8'))
     """
     colours = part_colours(len(best))
     height, width = image.shape[:2]
@@ -204,7 +252,21 @@ def parse_figure(
 
 
 def save_rgb(image: np.ndarray, path: str | Path, what: str = "the image") -> Path:
-    """Write an RGB uint8 image with OpenCV; raises :class:`OSError` naming ``what`` if it cannot."""
+    """Write an RGB uint8 image with OpenCV; raises :class:`OSError` naming ``what`` if it cannot.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import cv2
+        >>> import numpy as np
+        >>> from torchparse.evaluation.viz import save_rgb
+        >>> red = np.zeros((4, 6, 3), np.uint8)
+        >>> red[..., 0] = 255
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_rgb(red, Path(folder) / "red.png")
+        ...     cv2.imread(str(path))[0, 0].tolist()  # OpenCV reads it back as BGR
+        [0, 0, 255]
+    """
     path = Path(path)
     try:
         ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))

@@ -2,7 +2,7 @@
 
 ``train`` fits a :class:`PoseModel` on examples prepared once (``prepare``, from
 :mod:`torchparse.data.prepared`) with torch.optim on minibatches, seeded and reproducible,
-checkpointing atomically after every epoch (:mod:`torchparse.learning.checkpoint`); ``evaluate`` reports
+checkpointing atomically after every epoch (:mod:`torchparse.parsing.checkpoint`); ``evaluate`` reports
 the paper's score, strict PCP and PCK.
 """
 
@@ -49,7 +49,17 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings (model sizes live in the model's own config)."""
+    """Optimisation settings (model sizes live in the model's own config).
+
+    Examples:
+        >>> from torchparse.learning import TrainConfig
+        >>> TrainConfig(epochs=1, batch_size=4)
+        TrainConfig(epochs=1, batch_size=4, lr=0.02, weight_decay=0.001, optimizer='adam', seed=0)
+        >>> TrainConfig(optimizer="lbfgs")
+        Traceback (most recent call last):
+        ...
+        ValueError: optimizer must be 'adam' or 'sgd', got 'lbfgs'
+    """
 
     epochs: int = 6
     batch_size: int = 8
@@ -101,7 +111,17 @@ def _batch_edge_unaries(model: PoseModel, data: Prepared, index: list[int]) -> T
 def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) -> list[int]:
     """Indices of the examples whose labelled pose the model cannot hold: a pair of labelled parts
     outside the pairwise bins, or labelled parts that no pose joins through the unlabelled
-    (latent) ones (log Z with the labelled parts clamped is ``-inf``)."""
+    (latent) ones (log Z with the labelled parts clamped is ``-inf``).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.learning import prepare, unreachable_poses
+        >>> data = prepare(list(tp.data.SyntheticFigures(4, image_size=(48, 40), seed=0)), tp.EdgeFeatures())
+        >>> tree = tp.PartTree.human10()
+        >>> model = tp.PoseModel(tree, tp.fit_geometry(tree, data.joints, data.labelled, 4, 4), 4, 4)
+        >>> unreachable_poses(model, data)  # the geometry was fitted on these very poses
+        []
+    """
     bad: list[int] = []
     for index in batches(data, batch_size):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
@@ -143,7 +163,14 @@ def check_training_poses(model: PoseModel, data: Prepared, batch_size: int = 64)
 
 
 class TrainingInterruptedError(Exception):
-    """Training was interrupted (Ctrl-C) and its state saved: ``checkpoint`` resumes it exactly."""
+    """Training was interrupted (Ctrl-C) and its state saved: ``checkpoint`` resumes it exactly.
+
+    Examples:
+        >>> from torchparse.learning import TrainingInterruptedError
+        >>> err = TrainingInterruptedError("stopped at the end of epoch 2", "run/model.pt")
+        >>> str(err), err.checkpoint
+        ('stopped at the end of epoch 2; saved to run/model.pt (resume from it to continue)', 'run/model.pt')
+    """
 
     def __init__(self, message: str, checkpoint: str | Path | None) -> None:
         where = f"; saved to {checkpoint} (resume from it to continue)" if checkpoint is not None else ""
@@ -208,6 +235,15 @@ def train(
         TrainingInterruptedError: after Ctrl-C, once the step in progress is done and the state (also
             inside an epoch) is saved to ``checkpoint``; resuming from it gives the same result
             as training straight through.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.learning import TrainConfig, prepare, train
+        >>> data = prepare(list(tp.data.SyntheticFigures(4, image_size=(48, 40), seed=0)), tp.EdgeFeatures())
+        >>> tree = tp.PartTree.human10()
+        >>> model = tp.PoseModel(tree, tp.fit_geometry(tree, data.joints, data.labelled, 4, 4), 4, 4)
+        >>> train(model, data, TrainConfig(epochs=1, batch_size=4))[0] > 0  # one epoch's mean -log P(L_gt | I)
+        True
     """
     check_training_poses(model, data)
     optimizer = _optimizer(model, config)
@@ -324,6 +360,13 @@ def shard_batch(index: Sequence[int], rank: int, world: int) -> tuple[list[int],
 
     A process whose share would be empty (a batch smaller than the number of processes) takes the
     batch's first example with weight 0, so that every process still runs a step.
+
+    Examples:
+        >>> from torchparse.learning import shard_batch
+        >>> shard_batch([10, 11, 12, 13, 14], rank=1, world=2)
+        ([11, 13], 1.0)
+        >>> shard_batch([10], rank=1, world=2)
+        ([10], 0.0)
     """
     shard = list(index)[rank::world]
     return (shard, 1.0) if shard else ([index[0]], 0.0)
@@ -353,6 +396,15 @@ def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
     Returns:
         ``{"joints": (N, J, 2) predicted keypoints, "log_prob": (N,) with -inf for ground-truth
         poses outside the model's support; unlabelled parts are marginalised}``.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.learning import evaluate, prepare
+        >>> data = prepare(list(tp.data.SyntheticFigures(4, image_size=(48, 40), seed=0)), tp.EdgeFeatures())
+        >>> tree = tp.PartTree.human10()
+        >>> model = tp.PoseModel(tree, tp.fit_geometry(tree, data.joints, data.labelled, 4, 4), 4, 4)
+        >>> {key: value.shape for key, value in evaluate(model, data, batch_size=2).items()}
+        {'joints': (4, 14, 2), 'log_prob': (4,)}
     """
     predicted, log_probs = [], []
     for index in batches(data, batch_size):

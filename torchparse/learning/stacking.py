@@ -27,7 +27,13 @@ logger = logging.getLogger(__name__)
 
 
 def source_name(name: str) -> str:
-    """The name of the photograph an example comes from: a mirror image's without its suffix."""
+    """The name of the photograph an example comes from: a mirror image's without its suffix.
+
+    Examples:
+        >>> from torchparse.learning.stacking import source_name
+        >>> source_name("im0001.jpg#mirror"), source_name("im0001.jpg")
+        ('im0001.jpg', 'im0001.jpg')
+    """
     return name[: -len(MIRROR_SUFFIX)] if name.endswith(MIRROR_SUFFIX) else name
 
 
@@ -39,6 +45,14 @@ def assign_folds(names: list[str], folds: int, seed: int = 0) -> np.ndarray:
 
     Raises:
         ValueError: for fewer than 2 folds, or more folds than photographs.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.learning.stacking import assign_folds
+        >>> names = ["a.jpg", "b.jpg", "c.jpg", "a.jpg#mirror", "b.jpg#mirror", "c.jpg#mirror"]
+        >>> fold = assign_folds(names, 2, seed=0)
+        >>> fold.shape, bool((fold[:3] == fold[3:]).all()), sorted(np.bincount(fold[:3]).tolist())
+        ((6,), True, [1, 2])
     """
     sources = sorted({source_name(n) for n in names})
     if folds < 2 or folds > len(sources):
@@ -74,6 +88,18 @@ def out_of_fold_region_data(
 
     Returns:
         ``iterations * N`` examples with ``edge_unaries`` (see :func:`~torchparse.parsing.parser.region_data`).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.learning import prepare
+        >>> from torchparse.learning.stacking import out_of_fold_region_data
+        >>> figures = list(tp.data.SyntheticFigures(4, image_size=(48, 40), seed=0))
+        >>> data, tree = prepare(figures, tp.EdgeFeatures(), keep_images=True), tp.PartTree.human10()
+        >>> edge = lambda fold, part: tp.PoseModel(tree, tp.fit_geometry(tree, part.joints, part.labelled, 4, 4), 4, 4)
+        >>> parser = lambda edge_model: tp.IterativeParser(edge_model, tp.RegionModel(edge_model))
+        >>> out = out_of_fold_region_data(data, [0, 1, 0, 1], edge, None, parser)  # 1 iteration: no train_region
+        >>> len(out), out.features[0].shape, out.edge_unaries[0].shape  # features: edges and 6 label images
+        (4, torch.Size([7, 48, 40]), torch.Size([10, 4, 12, 10]))
     """
     fold_of = np.asarray(fold_of)
     if fold_of.shape != (len(data),):

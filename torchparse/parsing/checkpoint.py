@@ -20,7 +20,18 @@ CHECKPOINT_FORMAT = 1
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:
-    """Write ``payload`` with ``torch.save`` atomically: a temporary file, then a rename."""
+    """Write ``payload`` with ``torch.save`` atomically: a temporary file, then a rename.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchparse.parsing.checkpoint import read_checkpoint, save_checkpoint
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = Path(folder) / "runs" / "model.pt"
+        ...     save_checkpoint(path, {"model_config": {}, "epoch": 3})  # makes runs/ too
+        ...     [p.name for p in path.parent.iterdir()], read_checkpoint(path)  # no temporary file left
+        (['model.pt'], {'format': 1, 'model_config': {}, 'epoch': 3})
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -43,6 +54,20 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         ValueError: naming the file, for a file that is truncated or not a checkpoint, one that
             carries pickled Python objects (refused: they could run code), or one written by a
             newer torchparse.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from torchparse.parsing.checkpoint import read_checkpoint
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     torch.save({"model_config": {}, "state_dict": {"w": torch.ones(2)}}, Path(folder) / "old.pt")
+        ...     read_checkpoint(Path(folder) / "old.pt")  # no "format": version 1
+        {'model_config': {}, 'state_dict': {'w': tensor([1., 1.])}}
+        >>> read_checkpoint("no/such/model.pt")
+        Traceback (most recent call last):
+            ...
+        FileNotFoundError: checkpoint not found: no/such/model.pt
     """
     if not Path(path).is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -77,6 +102,19 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     Raises:
         FileNotFoundError, ValueError: see :func:`read_checkpoint`; also for settings that describe
             no model, or weights that do not fit the model the settings describe.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.checkpoint import load_checkpoint, save_checkpoint
+        >>> edge = tp.pretrained("parse").edge_model
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = Path(folder) / "edge.pt"
+        ...     save_checkpoint(path, {"model_config": edge.config(), "state_dict": edge.state_dict()})
+        ...     model, checkpoint = load_checkpoint(path)
+        >>> type(model).__name__, model.config() == edge.config(), sorted(checkpoint)
+        ('PoseModel', True, ['format', 'model_config', 'state_dict'])
     """
     checkpoint = read_checkpoint(path, map_location)
     try:

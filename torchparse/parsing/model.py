@@ -27,7 +27,15 @@ logger = logging.getLogger(__name__)
 
 
 class UnsupportedPoseError(ValueError):
-    """A labelled pose lies outside the model's pairwise support (its probability is zero)."""
+    """A labelled pose lies outside the model's pairwise support (its probability is zero).
+
+    Raised by :meth:`PoseModel.check_supported`.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> issubclass(tp.UnsupportedPoseError, ValueError)
+        True
+    """
 
 
 class PoseModel(nn.Module):
@@ -50,6 +58,17 @@ class PoseModel(nn.Module):
         Keypoints are ``(x, y)`` in 0-based pixels of the feature map (= the image). Feature maps
         of a batch share one size; ``sizes`` gives each image's real ``(h, w)``: states whose anchor
         falls outside it are forbidden, so each image's distribution is its own.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> model.crf.num_parts, model.crf.grid_size(16, 12)
+        (2, (8, 6))
+        >>> model.posterior(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)]).marginals.shape  # (B, K, T, H', W')
+        torch.Size([2, 2, 4, 8, 6])
     """
 
     def __init__(
@@ -93,23 +112,65 @@ class PoseModel(nn.Module):
 
     @property
     def num_orientations(self) -> int:
-        """``T``."""
+        """``T``.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.num_orientations
+            4
+        """
         return self.crf.num_orientations
 
     @property
     def stride(self) -> int:
-        """State-grid step in pixels."""
+        """State-grid step in pixels.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.stride, model.crf.grid_size(16, 12)  # a state per 2 x 2 pixels
+            (2, (8, 6))
+        """
         return self.crf.stride
 
     # -- plain-data form ---------------------------------------------------------------------------
 
     def config(self) -> dict:
-        """Everything but the weights, as plain data (for ``torch.load(weights_only=True)``)."""
+        """Everything but the weights, as plain data (for ``torch.load(weights_only=True)``).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> sorted(model.config())  # doctest: +NORMALIZE_WHITESPACE
+            ['angle_bin_size', 'geometry', 'in_channels', 'num_orientations', 'orientation_prior', 'part_channels',
+             'stride', 'tree']
+            >>> model.config()["stride"], model.config()["geometry"]["num_bins"]
+            (2, [[1, 1], [3, 3]])
+        """
         return {"tree": self.tree.to_dict(), "geometry": self.geometry.to_dict(), **self.settings}
 
     @classmethod
     def from_config(cls, config: dict) -> PoseModel:
-        """Rebuild from :meth:`config` (the weights are loaded separately)."""
+        """Rebuild from :meth:`config` (the weights are loaded separately).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> clone = tp.PoseModel.from_config(model.config())
+            >>> clone.load_state_dict(model.state_dict())
+            <All keys matched successfully>
+            >>> clone.config() == model.config()
+            True
+        """
         return cls(
             PartTree.from_dict(config["tree"]),
             PartGeometry.from_dict(config["geometry"]),
@@ -125,7 +186,19 @@ class PoseModel(nn.Module):
 
     def support(self, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]) -> Tensor | None:
         """Additive unary ``(B, K, T, H', W')``: 0 inside each image's real area, ``-inf`` outside;
-        ``None`` when every image fills the map."""
+        ``None`` when every image fills the map.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> support = model.support([(16, 12), (8, 12)], shape=(16, 12))  # image 1 is padded to 16 rows
+            >>> support.shape, int(support[0].isinf().sum()), int(support[1, 0, 0].isinf().sum())  # 4 rows x 6
+            (torch.Size([2, 2, 4, 8, 6]), 0, 24)
+            >>> model.support([(16, 12)], shape=(16, 12)) is None
+            True
+        """
         if all(tuple(s) == tuple(shape) for s in sizes):
             return None
         grid = self.crf.grid_size(*shape)
@@ -137,19 +210,49 @@ class PoseModel(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        """Where the model's weights are."""
+        """Where the model's weights are.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.device
+            device(type='cpu')
+        """
         return self.crf.filter_bank.filters[0].device
 
     @property
     def dtype(self) -> torch.dtype:
-        """The dtype of the model's weights."""
+        """The dtype of the model's weights.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.dtype, model.double().dtype
+            (torch.float32, torch.float64)
+        """
         return self.crf.filter_bank.filters[0].dtype
 
     def encode(
         self, joints: np.ndarray, labelled: np.ndarray | None, sizes: Sequence[tuple[int, int]]
     ) -> tuple[Tensor, Tensor]:
         """Keypoints ``(B, J, 2)`` to long poses ``(B, K, 3)`` and ``known`` ``(B, K)``, anchors
-        clamped into each image's grid."""
+        clamped into each image's grid.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> joints = np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]], [[8.0, 4.0], [8.0, 10.0], [8.0, 30.0]]])
+            >>> poses, known = model.encode(joints, None, sizes=[(16, 12), (16, 12)])
+            >>> poses.tolist(), known.tolist()  # the second tail's anchor stays inside its 8 x 6 grid
+            ([[[0, 2, 4], [0, 5, 4]], [[0, 2, 4], [0, 5, 4]]], [[True, True], [True, True]])
+        """
         poses, known = [], []
         for b, (h, w) in enumerate(sizes):
             p, k = encode_poses(
@@ -168,14 +271,42 @@ class PoseModel(nn.Module):
         )
 
     def decode(self, poses: Tensor) -> np.ndarray:
-        """Long poses ``(..., K, 3)`` to keypoints ``(..., J, 2)`` (``nan`` where no part end is one)."""
+        """Long poses ``(..., K, 3)`` to keypoints ``(..., J, 2)`` (``nan`` where no part end is one).
+
+        Examples:
+            >>> import numpy as np
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.decode(torch.tensor([[[0, 2, 4], [0, 5, 4]]])).tolist()  # anchors at (x, y) = (8, 4) and (8, 10)
+            [[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]]
+            >>> joints = np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]])
+            >>> bool(np.array_equal(model.decode(model.encode(joints, None, [(16, 12)])[0]), joints))
+            True
+        """
         return decode_poses(self.tree, poses.cpu().numpy(), self.geometry.lengths, self.num_orientations, self.stride)
 
     # -- learning and prediction -------------------------------------------------------------------
 
     def check_supported(self, poses: Tensor, names: Sequence[str] | None = None, known: Tensor | None = None) -> None:
         """Raise :class:`UnsupportedPoseError` naming the image and part of any pose that the
-        pairwise bins cannot hold (only between parts that are both ``known``, when given)."""
+        pairwise bins cannot hold (only between parts that are both ``known``, when given).
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.check_supported(torch.tensor([[[0, 2, 4], [0, 5, 4]]]))  # the tail where the body ends: fine
+            >>> model.check_supported(torch.tensor([[[0, 2, 4], [0, 0, 0]]]), names=["im1"])  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+                ...
+            torchparse.parsing.model.UnsupportedPoseError: image im1: part 'tail' deviates by (dy, dx) = (-5, -4) ...
+            >>> model.check_supported(torch.tensor([[[0, 2, 4], [0, 0, 0]]]), known=torch.tensor([[True, False]]))
+        """
         pairwise = self.crf.pairwise()
         for i, part in enumerate(self.crf.parts):
             j = self.crf.skeleton.parents[i]
@@ -206,7 +337,18 @@ class PoseModel(nn.Module):
         edge_unaries: Tensor | None = None,
     ) -> Tensor:
         """Unary potentials ``(B, K, T, H', W')`` with each image's support (``-inf`` outside it).
-        ``edge_unaries`` are a region model's input (:meth:`RegionModel.unaries`), refused here."""
+        ``edge_unaries`` are a region model's input (:meth:`RegionModel.unaries`), refused here.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> phi = model.unaries(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
+            >>> phi.shape, int(phi[0].isinf().sum()), int(phi[1].isinf().sum())  # image 1: 2 parts x 4 angles x 4 x 6
+            (torch.Size([2, 2, 4, 8, 6]), 0, 192)
+        """
         if edge_unaries is not None:
             raise ValueError("edge_unaries are an input of a region model; an edge model computes its own unaries")
         return self.crf.unaries(features, self.with_support(unary, sizes, tuple(features.shape[-2:])))
@@ -225,13 +367,38 @@ class PoseModel(nn.Module):
         ``known`` ``(B, K)`` marks the labelled parts; the others are latent and marginalised:
         ``log P(L_known | I) = log Z(labelled parts clamped) - log Z``. ``edge_unaries``: a region
         model's edge responses when given (see :meth:`RegionModel.unaries`); an edge model has none.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> features, poses = torch.zeros(1, 1, 16, 12), torch.tensor([[[0, 2, 4], [0, 5, 4]]])
+            >>> loss = model.nll(features, poses, sizes=[(16, 12)])
+            >>> loss.shape, bool(torch.allclose(loss, -model.posterior(features, [(16, 12)]).log_prob(poses)))
+            (torch.Size([1]), True)
+            >>> bool(model.nll(features, poses, [(16, 12)], known=torch.tensor([[True, False]])) < loss)  # tail latent
+            True
         """
         return self.nll_unaries(self.unaries(features, sizes, unary, edge_unaries=edge_unaries), poses, known)
 
     def nll_unaries(
         self, phi: Tensor, poses: Tensor, known: Tensor | None = None, log_z: Tensor | None = None
     ) -> Tensor:
-        """:meth:`nll` given unaries ``(B, K, T, H', W')`` (and optionally their log Z)."""
+        """:meth:`nll` given unaries ``(B, K, T, H', W')`` (and optionally their log Z).
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> features, poses = torch.zeros(1, 1, 16, 12), torch.tensor([[[0, 2, 4], [0, 5, 4]]])
+            >>> phi = model.unaries(features, sizes=[(16, 12)])
+            >>> bool(torch.allclose(model.nll_unaries(phi, poses), model.nll(features, poses, [(16, 12)])))
+            True
+        """
         posterior = self.crf.distribution(phi)
         log_z = posterior.log_partition if log_z is None else log_z
         if known is None or bool(known.all()):
@@ -241,12 +408,36 @@ class PoseModel(nn.Module):
     def posterior(
         self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None
     ) -> PoseDistribution:
-        """P(L | I) of each image, its support kept (see :class:`~torchparse.PoseDistribution`)."""
+        """P(L | I) of each image, its support kept (see :class:`~torchparse.PoseDistribution`).
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> posterior = model.posterior(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
+            >>> posterior.log_partition.shape, posterior.marginals.shape
+            (torch.Size([2]), torch.Size([2, 2, 4, 8, 6]))
+            >>> bool((posterior.marginals[1, :, :, 4:] == 0).all())  # no part of image 1 anchored below its 8 rows
+            True
+        """
         return self.crf.distribution(self.unaries(features, sizes, unary))
 
     @torch.no_grad()
     def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
-        """MAP poses, long ``(B, K, 3)``."""
+        """MAP poses, long ``(B, K, 3)``.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> poses = model.predict(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
+            >>> poses.shape, poses.dtype, bool((poses[1, :, 1] < 4).all())  # (t, y, x); image 1 has 4 rows of states
+            (torch.Size([2, 2, 3]), torch.int64, True)
+        """
         return self.posterior(features, sizes, unary).argmax
 
     def with_support(
@@ -254,7 +445,19 @@ class PoseModel(nn.Module):
     ) -> Tensor | None:
         """``unary`` ``(B, K, T, H', W')`` (or ``None``) plus each image's support for feature maps
         padded to ``shape`` = ``(H, W)`` (``-inf`` at states outside an image's real size) and the
-        orientation prior, if the model has one."""
+        orientation prior, if the model has one.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.with_support(None, [(16, 12)], shape=(16, 12)) is None  # nothing to add
+            True
+            >>> int(model.with_support(torch.zeros(1, 2, 4, 8, 6), [(8, 12)], shape=(16, 12)).isinf().sum())
+            192
+        """
         terms = [t for t in (unary, self.support(sizes, shape), self._prior(len(sizes), shape)) if t is not None]
         return sum(terms[1:], terms[0]) if terms else None
 
@@ -269,7 +472,16 @@ class PoseModel(nn.Module):
 
 def clamp_unary(phi: Tensor, poses: Tensor, known: Tensor) -> Tensor:
     """Additive unary like ``phi`` ``(B, K, T, H', W')`` that clamps every known part to its pose:
-    ``-inf`` at all other states of a known part, ``0`` everywhere for a latent one."""
+    ``-inf`` at all other states of a known part, ``0`` everywhere for a latent one.
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.parsing.model import clamp_unary
+        >>> phi, poses = torch.zeros(1, 2, 4, 8, 6), torch.tensor([[[0, 2, 4], [0, 5, 4]]])
+        >>> clamp = clamp_unary(phi, poses, known=torch.tensor([[True, False]]))
+        >>> clamp.isfinite().sum((2, 3, 4)).tolist(), float(clamp[0, 0, 0, 2, 4])  # 1 state of 192 left to part 0
+        ([[1, 192]], 0.0)
+    """
     batch, parts = known.shape
     keep = ~known[:, :, None, None, None].expand_as(phi).clone()
     b = torch.arange(batch, device=phi.device)[:, None].expand(-1, parts)
@@ -294,6 +506,19 @@ class RegionModel(PoseModel):
     Convention:
         ``features`` are ``(B, C_e + G, H, W)``: the edge model's ``C_e`` feature channels followed
         by the ``G`` label images (see :func:`~torchparse.parsing.region.label_images`).
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> region = tp.RegionModel(model)
+        >>> edges = torch.rand(1, 1, 16, 12, generator=torch.Generator().manual_seed(0))
+        >>> features = torch.cat([edges, torch.zeros(1, region.num_groups, 16, 12)], 1)  # edges, then G label images
+        >>> log_z = region.posterior(features, [(16, 12)]).log_partition
+        >>> bool(torch.allclose(log_z, model.posterior(edges, [(16, 12)]).log_partition))  # it starts as the edge model
+        True
     """
 
     def __init__(self, edge_model: PoseModel, colour: ColourSettings | None = None) -> None:
@@ -322,21 +547,58 @@ class RegionModel(PoseModel):
 
     @property
     def edge_channels(self) -> int:
-        """``C_e``, the edge model's feature channels (the first of the region model's features)."""
+        """``C_e``, the edge model's feature channels (the first of the region model's features).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> region = tp.pretrained("parse").region_model
+            >>> region.edge_channels, region.crf.in_channels  # edge channels, then one label image per group
+            (1, 6)
+        """
         return self.edge_model.settings["in_channels"]
 
     @property
     def num_groups(self) -> int:
-        """``G``, the number of colour-model groups (label images)."""
+        """``G``, the number of colour-model groups (label images).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> region = tp.pretrained("parse").region_model
+            >>> region.num_groups, region.groups  # left/right parts share a colour model
+            (6, [0, 1, 2, 3, 2, 3, 4, 5, 4, 5])
+        """
         return max(self.groups) + 1
 
     def config(self) -> dict:
-        """Everything but the weights, as plain data (the edge model's included)."""
+        """Everything but the weights, as plain data (the edge model's included).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> config = tp.RegionModel(model).config()
+            >>> sorted(config), config["kind"], config["edge"] == model.config()
+            (['colour', 'edge', 'kind'], 'region', True)
+        """
         return {"kind": "region", "edge": self.edge_model.config(), "colour": self.colour.to_dict()}
 
     @classmethod
     def from_config(cls, config: dict) -> RegionModel:
-        """Rebuild from :meth:`config` (the weights are loaded separately)."""
+        """Rebuild from :meth:`config` (the weights are loaded separately).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> region = tp.RegionModel(model, tp.ColourSettings(bins=4))
+            >>> clone = tp.RegionModel.from_config(region.config())
+            >>> clone.load_state_dict(region.state_dict())
+            <All keys matched successfully>
+            >>> clone.colour.bins, clone.edge_model.config() == model.config()
+            (4, True)
+        """
         return cls(PoseModel.from_config(config["edge"]), ColourSettings(**config["colour"]))
 
     def unaries(
@@ -349,7 +611,20 @@ class RegionModel(PoseModel):
     ) -> Tensor:
         """Unary potentials ``(B, K, T, H', W')``; ``edge_unaries``: the frozen edge model's filter
         responses to the same edge channels ``(B, K, T, H', W')``, when already computed;
-        ``check_values``: see :meth:`TreeCRF.unaries`."""
+        ``check_values``: see :meth:`TreeCRF.unaries`.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> region, features = tp.RegionModel(model), torch.zeros(1, 1 + 2, 16, 12)  # C_e = 1 edge channel, G = 2
+            >>> phi = region.unaries(features, sizes=[(16, 12)])
+            >>> phi_e = model.crf.unaries(features[:, :1])  # the frozen edge model's responses, computed once
+            >>> phi.shape, bool(torch.equal(phi, region.unaries(features, [(16, 12)], edge_unaries=phi_e)))
+            (torch.Size([1, 2, 4, 8, 6]), True)
+        """
         expected = self.edge_channels + self.num_groups
         if features.dim() != 4 or features.shape[1] != expected:
             raise ValueError(
@@ -369,5 +644,16 @@ class RegionModel(PoseModel):
 
 
 def model_from_config(config: dict) -> PoseModel:
-    """Rebuild an edge model (:class:`PoseModel`) or a :class:`RegionModel` from its ``config()``."""
+    """Rebuild an edge model (:class:`PoseModel`) or a :class:`RegionModel` from its ``config()``.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.model import model_from_config
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> edge, region = model_from_config(model.config()), model_from_config(tp.RegionModel(model).config())
+        >>> type(edge).__name__, type(region).__name__
+        ('PoseModel', 'RegionModel')
+    """
     return RegionModel.from_config(config) if config.get("kind") == "region" else PoseModel.from_config(config)

@@ -51,6 +51,19 @@ class ParseResult:
         samples: long ``(n, B, K, 3)`` poses drawn from P(L | I) (``None`` unless asked for).
         log_prob: ``(B,)`` log P(L_gt | I) of given ground truth (``None`` unless given); parts
             not labelled are marginalised.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+        >>> [r.iteration for r in results], results[0].label_images is None, results[1].label_images.shape
+        ([0, 1], True, torch.Size([2, 2, 24, 20]))
+        >>> results[1].marginals.shape, results[1].map_joints.shape  # (B, K, T, H', W') and (B, J, 2)
+        (torch.Size([2, 2, 4, 12, 10]), (2, 3, 2))
     """
 
     def __init__(
@@ -80,32 +93,111 @@ class ParseResult:
 
     @property
     def log_partition(self) -> Tensor:
-        """``(B,)`` log Z."""
+        """``(B,)`` log Z.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+            >>> results[0].log_partition.shape, bool(torch.isfinite(results[0].log_partition).all())
+            (torch.Size([2]), True)
+        """
         return self._value("log_partition", lambda: self.distribution.log_partition)
 
     @property
     def marginals(self) -> Tensor:
-        """``(B, K, T, H', W')`` P(l_i | I)."""
+        """``(B, K, T, H', W')`` P(l_i | I).
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+            >>> marginals = results[-1].marginals
+            >>> marginals.shape, bool(torch.allclose(marginals.sum((2, 3, 4)), torch.ones(2, 2)))  # each part sums to 1
+            (torch.Size([2, 2, 4, 12, 10]), True)
+        """
         return self._value("marginals", lambda: self.distribution.marginals)
 
     @property
     def map_poses(self) -> Tensor:
-        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access)."""
+        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+            >>> results[-1].map_poses.shape, results[-1].map_poses.dtype  # (t, y, x) of each part
+            (torch.Size([2, 2, 3]), torch.int64)
+        """
         return self._value("map_poses", lambda: self.distribution.argmax)
 
     @property
     def map_joints(self) -> np.ndarray:
-        """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels."""
+        """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+            >>> joints = results[-1].map_joints
+            >>> joints.shape, joints.dtype, bool(np.array_equal(joints, model.decode(results[-1].map_poses)))
+            ((2, 3, 2), dtype('float64'), True)
+        """
         return self._value("map_joints", lambda: self._decode(self.map_poses))
 
     @property
     def entropy(self) -> Tensor:
-        """``(B,)`` the exact entropy of P(L | I) in nats (on first access)."""
+        """``(B,)`` the exact entropy of P(L | I) in nats (on first access).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
+            >>> entropy = results[0].entropy
+            >>> entropy.shape, bool((entropy > 0).all())  # more than one pose is possible
+            (torch.Size([2]), True)
+        """
         return self._value("entropy", lambda: self.distribution.entropy)
 
     @property
     def parse_maps(self) -> Tensor:
-        """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image."""
+        """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> images = [e.image for e in SyntheticFigures(1, image_size=(24, 20), part_tree=model.tree)]
+            >>> maps = parser(images + [images[0][:16]])[-1].parse_maps  # the second image is padded to 24 rows
+            >>> maps.shape, bool(((maps >= 0) & (maps <= 1)).all()), bool((maps[1, :, 16:] == 0).all())
+            (torch.Size([2, 2, 24, 20]), True, True)
+        """
         return self._value("parse_maps", self._parse_maps)
 
     def __getstate__(self) -> dict:
@@ -143,6 +235,14 @@ class IterativeParser(nn.Module):
     Convention:
         Images are RGB uint8 ``(H, W, 3)`` (NumPy or torch); a batch is a list (sizes may differ,
         each image's distribution is its own). Keypoints are ``(x, y)`` pixels, 0-based.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> parser = tp.pretrained("parse")  # the shipped 10-part human
+        >>> results = parser([SyntheticFigures(1, image_size=(150, 120))[0].image])  # one RGB uint8 image
+        >>> len(results), results[-1].map_joints.shape, results[-1].parse_maps.shape  # edge parse + 1 re-parse
+        (2, (1, 14, 2), torch.Size([1, 10, 150, 120]))
     """
 
     def __init__(
@@ -165,7 +265,20 @@ class IterativeParser(nn.Module):
     # -- inputs ------------------------------------------------------------------------------------
 
     def prepare(self, images: Sequence[np.ndarray | Tensor]) -> tuple[Tensor, Tensor, list[tuple[int, int]]]:
-        """Edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of a list of images."""
+        """Edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of a list of images.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
+            >>> features, rgb, sizes = parser.prepare([images[0], images[1][:16]])  # padded to the largest
+            >>> features.shape, rgb.shape, rgb.dtype, sizes
+            (torch.Size([2, 1, 24, 20]), torch.Size([2, 3, 24, 20]), torch.uint8, [(24, 20), (16, 20)])
+        """
         if len(images) == 0:
             raise ValueError("no images to parse")
         rgb = [_to_chw(im) for im in images]
@@ -194,7 +307,22 @@ class IterativeParser(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Label images ``(B, G, H, W)`` from ``model``'s marginals, and the region model's input
         ``(B, C_e + G, H, W)`` (edge features then label images). ``maps``: the parse maps of those
-        marginals ``(B, K, H, W)`` when already computed."""
+        marginals ``(B, K, H, W)`` when already computed.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
+            >>> features, rgb, sizes = parser.prepare(images)
+            >>> marginals = model.posterior(features, sizes).marginals  # the edge model's soft parse
+            >>> labels, region_input = parser.region_features(features, rgb, sizes, marginals, model)
+            >>> labels.shape, region_input.shape  # G = 2 label images; C_e + G = 3 channels
+            (torch.Size([2, 2, 24, 20]), torch.Size([2, 3, 24, 20]))
+        """
         height, width = edge_features.shape[-2:]
         valid = _valid_mask(sizes, (height, width), edge_features.device)
         if maps is None:
@@ -225,6 +353,19 @@ class IterativeParser(nn.Module):
             num_samples: poses to draw from each iteration's P(L | I).
             joints, labelled: optional ground truth ``(B, J, 2)`` / ``(B, J)`` for ``log_prob``.
             generator: random source for the samples (on the models' device).
+
+        Examples:
+            >>> import numpy as np
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> image, truth = np.zeros((24, 20, 3), np.uint8), np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]])
+            >>> results = parser([image], num_samples=3, joints=truth, generator=torch.Generator().manual_seed(0))
+            >>> len(results), results[-1].samples.shape, bool(torch.isfinite(results[-1].log_prob).all())
+            (2, torch.Size([3, 1, 2, 3]), True)
         """
         feats, rgb, sizes = self.prepare(images)
         device, dtype = self.edge_model.device, self.edge_model.dtype
@@ -244,7 +385,21 @@ class IterativeParser(nn.Module):
         labelled: np.ndarray | None = None,
         generator: torch.Generator | None = None,
     ) -> list[ParseResult]:
-        """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``."""
+        """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> from torchparse.data import SyntheticFigures
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
+            >>> results = parser.parse_features(*parser.prepare(images), iterations=0)  # the edge parse only
+            >>> len(results), bool(torch.allclose(results[0].log_partition, parser(images)[0].log_partition))
+            (1, True)
+        """
         iterations = self.iterations if iterations is None else iterations
         truth = None if joints is None else self.edge_model.encode(joints, labelled, sizes)
         model: PoseModel = self.edge_model
@@ -286,7 +441,23 @@ class IterativeParser(nn.Module):
     # -- plain-data form ---------------------------------------------------------------------------
 
     def checkpoint(self) -> dict:
-        """Everything needed to rebuild the parser, for ``torch.save`` (loadable ``weights_only``)."""
+        """Everything needed to rebuild the parser, for ``torch.save`` (loadable ``weights_only``).
+
+        Examples:
+            >>> import io
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> sorted(parser.checkpoint()), parser.checkpoint()["parser"]
+            (['model_config', 'parser', 'state_dict'], {'iterations': 1, 'features': {'kind': 'edges', 'blur': 0.0}})
+            >>> buffer = io.BytesIO()
+            >>> torch.save(parser.checkpoint(), buffer)
+            >>> sorted(torch.load(io.BytesIO(buffer.getvalue()), weights_only=True)["model_config"])
+            ['colour', 'edge', 'kind']
+        """
         return {
             "model_config": self.region_model.config(),
             "state_dict": self.region_model.state_dict(),
@@ -295,7 +466,20 @@ class IterativeParser(nn.Module):
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict) -> IterativeParser:
-        """Rebuild from a dict written by :meth:`checkpoint` (or a region checkpoint of ``train.py``)."""
+        """Rebuild from a dict written by :meth:`checkpoint` (or a region checkpoint of ``train.py``).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> clone = tp.IterativeParser.from_checkpoint(parser.checkpoint())
+            >>> clone.iterations, clone.features, clone.region_model.config() == parser.region_model.config()
+            (1, EdgeFeatures(kind='edges', blur=0.0), True)
+            >>> clone.edge_model is clone.region_model.edge_model  # the region model's frozen edge model serves both
+            True
+        """
         region = RegionModel.from_config(checkpoint["model_config"])
         region.load_state_dict(checkpoint["state_dict"])
         return cls._around(region, checkpoint)
@@ -333,7 +517,23 @@ def _valid_mask(sizes: Sequence[tuple[int, int]], shape: tuple[int, int], device
 
 
 def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> IterativeParser:
-    """An :class:`IterativeParser` from a pipeline checkpoint (``train.py``'s ``model.pt``)."""
+    """An :class:`IterativeParser` from a pipeline checkpoint (``train.py``'s ``model.pt``).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.checkpoint import save_checkpoint
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     save_checkpoint(Path(folder) / "model.pt", parser.checkpoint())
+        ...     loaded = tp.load_parser(Path(folder) / "model.pt")
+        >>> type(loaded).__name__, loaded.iterations, loaded.region_model.config() == parser.region_model.config()
+        ('IterativeParser', 1, True)
+    """
     model, checkpoint = load_checkpoint(path, map_location)
     if not isinstance(model, RegionModel):
         raise ValueError(f"{path} holds an edge model only, not the iterative pipeline (train it with region epochs)")
@@ -378,6 +578,20 @@ def region_data(
     Returns:
         ``iterations * N`` examples, iteration by iteration (all examples' first re-parse, then
         all their second one, ...).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> from torchparse.data.prepared import prepare
+        >>> from torchparse.parsing.parser import region_data
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
+        >>> inputs = region_data(parser, data, iterations=1, with_edge_unaries=True)
+        >>> len(inputs), inputs.features[0].shape, inputs.edge_unaries[0].shape  # C_e + G channels; (K, T, h', w')
+        (3, torch.Size([3, 24, 20]), torch.Size([2, 4, 12, 10]))
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -415,6 +629,20 @@ def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8
     Returns:
         One dict per iteration: ``{"joints": (N, J, 2), "log_prob": (N,)}`` (``-inf`` for a
         ground-truth pose outside the model's support).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> from torchparse.data.prepared import prepare
+        >>> from torchparse.parsing.parser import evaluate_parser
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
+        >>> scores = evaluate_parser(parser, data)
+        >>> len(scores), scores[0]["joints"].shape, scores[-1]["log_prob"].shape  # edge parse, then 1 re-parse
+        (2, (3, 3, 2), (3,))
     """
     images = _images_of(data)
     per_iteration: list[dict[str, list]] = [{"joints": [], "log_prob": []} for _ in range(parser.iterations + 1)]

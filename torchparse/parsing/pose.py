@@ -39,6 +39,13 @@ class PartSpec:
         proximal: keypoint names averaged for the anchor end.
         distal: keypoint names averaged for the far end.
         width_ratio: part width as a fraction of its length.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> tp.PartSpec("head", "torso", ("neck",), ("head_top",))
+        PartSpec(name='head', parent='torso', proximal=('neck',), distal=('head_top',), width_ratio=0.35)
+        >>> tp.PartTree.human10().parts[0].distal  # the torso ends at the hip midpoint
+        ('left_hip', 'right_hip')
     """
 
     name: str
@@ -59,6 +66,17 @@ class PartTree:
 
     Raises:
         ValueError: naming the part or keypoint that is wrong.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> tree = tp.PartTree(["a", "b", "c"], specs, keypoint_mirror=[0, 1, 2])
+        >>> len(tree), tree.names, tree.parents
+        (2, ('body', 'tail'), (-1, 0))
+        >>> tp.PartTree(["a", "b"], [tp.PartSpec("body", None, ("a",), ("z",))], [0, 1])
+        Traceback (most recent call last):
+            ...
+        ValueError: part 'body' uses keypoint 'z', which is not among ['a', 'b']
     """
 
     def __init__(self, keypoints: Sequence[str], parts: Sequence[PartSpec], keypoint_mirror: Sequence[int]) -> None:
@@ -94,7 +112,16 @@ class PartTree:
 
     @property
     def symmetric_pairs(self) -> list[tuple[int, int]]:
-        """Index pairs of left/right mirror-image parts."""
+        """Index pairs of left/right mirror-image parts.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.human10()
+            >>> tree.symmetric_pairs
+            [(2, 4), (3, 5), (6, 8), (7, 9)]
+            >>> tree.names[2], tree.names[4]
+            ('left_upper_arm', 'right_upper_arm')
+        """
         return [(i, j) for i, j in enumerate(self.mirror_parts) if i < j]
 
     def __len__(self) -> int:
@@ -110,6 +137,16 @@ class PartTree:
         Returns:
             ``ends`` ``(..., K, 2, 2)`` as ``[part, (proximal, distal), (x, y)]`` and ``known``
             ``(..., K)``: whether both ends of the part are determined.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.human10()
+            >>> ends, known = tree.part_ends(np.arange(28.0).reshape(14, 2))
+            >>> ends.shape, ends[0].tolist()  # the torso: neck to the midpoint of the hips (joints 2 and 3)
+            ((10, 2, 2), [[24.0, 25.0], [5.0, 6.0]])
+            >>> int(tree.part_ends(np.arange(28.0).reshape(14, 2), labelled=np.arange(14) != 13)[1].sum())
+            9
         """
         joints = np.asarray(joints, dtype=np.float64)
         if labelled is None:
@@ -126,7 +163,16 @@ class PartTree:
 
     def joints_from_ends(self, ends: np.ndarray) -> np.ndarray:
         """Keypoints ``(..., J, 2)`` from part ends ``(..., K, 2, 2)``: each keypoint is the mean of
-        the ends that are exactly it; ``nan`` for keypoints that no end is."""
+        the ends that are exactly it; ``nan`` for keypoints that no end is.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.human10()
+            >>> joints = np.arange(28.0).reshape(14, 2)
+            >>> bool(np.allclose(tree.joints_from_ends(tree.part_ends(joints)[0]), joints))
+            True
+        """
         ends = np.asarray(ends, dtype=np.float64)
         total = np.zeros((*ends.shape[:-3], len(self.keypoints), 2))
         count = np.zeros(len(self.keypoints))
@@ -139,7 +185,16 @@ class PartTree:
             return np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], np.nan)
 
     def to_dict(self) -> dict:
-        """Plain-data form (JSON-able; the inverse of ``from_dict``)."""
+        """Plain-data form (JSON-able; the inverse of ``from_dict``).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.human10()
+            >>> tree.to_dict()["parts"][1]
+            {'name': 'head', 'parent': 'torso', 'proximal': ['neck'], 'distal': ['head_top'], 'width_ratio': 0.75}
+            >>> tp.PartTree.from_dict(tree.to_dict()).to_dict() == tree.to_dict()
+            True
+        """
         return {
             "keypoints": list(self.keypoints),
             "keypoint_mirror": list(self.keypoint_mirror),
@@ -158,7 +213,17 @@ class PartTree:
     @classmethod
     def from_dict(cls, data: dict) -> PartTree:
         """Build from plain data, e.g. a JSON file: ``{"keypoints": [...], "keypoint_mirror": [...],
-        "parts": [{"name", "parent", "proximal": [...], "distal": [...], "width_ratio"}, ...]}``."""
+        "parts": [{"name", "parent", "proximal": [...], "distal": [...], "width_ratio"}, ...]}``.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.from_dict({
+            ...     "keypoints": ["a", "b", "c"], "keypoint_mirror": [0, 1, 2],
+            ...     "parts": [{"name": "body", "parent": None, "proximal": ["a"], "distal": ["b"]},
+            ...               {"name": "tail", "parent": "body", "proximal": ["b"], "distal": ["c"]}]})
+            >>> tree.names, tree.parents, tree.parts[1].width_ratio
+            (('body', 'tail'), (-1, 0), 0.35)
+        """
         parts = [
             PartSpec(
                 p["name"], p.get("parent"), tuple(p["proximal"]), tuple(p["distal"]), float(p.get("width_ratio", 0.35))
@@ -169,7 +234,16 @@ class PartTree:
 
     @classmethod
     def human10(cls) -> PartTree:
-        """The paper's 10-part human over the 14 PARSE/LSP joints (part order of ``Skeleton.human10``)."""
+        """The paper's 10-part human over the 14 PARSE/LSP joints (part order of ``Skeleton.human10``).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> tree = tp.PartTree.human10()
+            >>> len(tree), len(tree.keypoints), tree.names[:3]
+            (10, 14, ('torso', 'head', 'left_upper_arm'))
+            >>> tree.names == tp.Skeleton.human10().names
+            True
+        """
 
         def side(s: str) -> list[PartSpec]:
             return [
@@ -217,6 +291,12 @@ class PartGeometry:
             anchor in the parent's frame (parent at angle 0); ``(0, 0)`` for the root.
         num_bins: ``K`` pairs ``(ny, nx)`` of odd bin counts covering the training deviations.
         bin_size: cells per spatial bin.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> geometry.part_sizes, geometry.num_bins[1]
+        ([(7, 3), (5, 3)], (3, 3))
     """
 
     lengths: list[float]
@@ -227,11 +307,26 @@ class PartGeometry:
 
     @property
     def part_sizes(self) -> list[tuple[int, int]]:
-        """Filter sizes ``(h, w)``: rows from the anchor to the distal end, and the width."""
+        """Filter sizes ``(h, w)``: rows from the anchor to the distal end, and the width.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> geometry = tp.PartGeometry([6.0, 4.4], [3, 1], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> geometry.part_sizes  # round(length) + 1 rows
+            [(7, 3), (5, 1)]
+        """
         return [(max(1, round(length) + 1), w) for length, w in zip(self.lengths, self.widths, strict=True)]
 
     def to_dict(self) -> dict:
-        """Plain-data form (JSON-able; the inverse of ``from_dict``)."""
+        """Plain-data form (JSON-able; the inverse of ``from_dict``).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> geometry.to_dict()  # doctest: +NORMALIZE_WHITESPACE
+            {'lengths': [6.0, 4.0], 'widths': [3, 3], 'mean_offsets': [[0.0, 0.0], [6.0, 0.0]],
+             'num_bins': [[1, 1], [3, 3]], 'bin_size': 1}
+        """
         return {
             "lengths": list(self.lengths),
             "widths": list(self.widths),
@@ -242,7 +337,15 @@ class PartGeometry:
 
     @classmethod
     def from_dict(cls, data: dict) -> PartGeometry:
-        """Rebuild from :meth:`to_dict`."""
+        """Rebuild from :meth:`to_dict`.
+
+        Examples:
+            >>> import json
+            >>> import torchparse as tp
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> tp.PartGeometry.from_dict(json.loads(json.dumps(geometry.to_dict()))) == geometry
+            True
+        """
         return cls(
             [float(v) for v in data["lengths"]],
             [int(v) for v in data["widths"]],
@@ -261,6 +364,16 @@ def part_poses(tree: PartTree, joints: np.ndarray, labelled: np.ndarray | None =
     Returns:
         ``anchors`` ``(N, K, 2)`` as ``(x, y)``, ``angles`` ``(N, K)`` radians, ``lengths``
         ``(N, K)`` and ``known`` ``(N, K)`` (both ends labelled).
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.pose import part_poses
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+        >>> anchors, angles, lengths, known = part_poses(tree, np.array([[[8.0, 4.0], [8.0, 10.0], [12.0, 10.0]]]))
+        >>> anchors.tolist(), np.degrees(angles).tolist(), lengths.tolist()  # 0 = down the image (+y), 90 = +x
+        ([[[8.0, 4.0], [8.0, 10.0]]], [[0.0, 90.0]], [[6.0, 4.0]])
     """
     ends, known = tree.part_ends(joints, labelled)
     delta = ends[..., 1, :] - ends[..., 0, :]
@@ -287,6 +400,18 @@ def fit_geometry(
         coverage: the fraction of training deviations (per axis, central) the bins must hold;
             below 1, outlying poses (often label noise) fall outside the support and long-tailed
             data gets far fewer bins (cheaper inference). Training leaves such poses out.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> tree = tp.PartTree.human10()
+        >>> joints = np.stack([e.joints for e in SyntheticFigures(20, image_size=(80, 64))])  # (20, 14, 2)
+        >>> geometry = tp.fit_geometry(tree, joints, None, num_orientations=12, stride=2)
+        >>> len(geometry.lengths), geometry.num_bins[0], all(ny % 2 == nx % 2 == 1 for ny, nx in geometry.num_bins)
+        (10, (1, 1), True)
+        >>> model = tp.PoseModel(tree, geometry, num_orientations=12, stride=2)
+        >>> model.check_supported(model.encode(joints, None, [(80, 64)] * 20)[0])  # every training pose fits
     """
     if not 0 < coverage <= 1:
         raise ValueError(f"coverage must be in (0, 1], got {coverage}")
@@ -357,6 +482,16 @@ def encode_poses(
     Returns:
         ``poses`` int64 ``(N, K, 3)`` as ``(t, y, x)`` (zeros for unknown parts) and ``known``
         ``(N, K)``.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.pose import encode_poses
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> joints = np.array([[[8.0, 4.0], [8.0, 10.0], [12.0, 10.0]]])  # the tail points along +x
+        >>> poses, known = encode_poses(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), joints, None, 4, stride=2)
+        >>> poses.tolist(), known.tolist()
+        ([[[0, 2, 4], [1, 5, 4]]], [[True, True]])
     """
     anchors, angles, _, known = part_poses(tree, joints, labelled)
     t = np.round(np.nan_to_num(angles) / (2 * math.pi / num_orientations)).astype(np.int64) % num_orientations
@@ -371,7 +506,17 @@ def encode_poses(
 def part_axes(poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int) -> np.ndarray:
     """Discrete part poses ``(..., K, 3)`` as ``(t, y, x)`` to each part's axis, its anchor and far
     end: ``(..., K, 2, 2)`` pixel points ``(x, y)``; part ``i`` runs ``lengths[i]`` pixels from its
-    anchor along its orientation."""
+    anchor along its orientation.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.parsing.pose import part_axes
+        >>> axes = part_axes(np.array([[0, 2, 4], [1, 5, 4]]), [6.0, 4.0], num_orientations=4, stride=2)
+        >>> axes.shape, axes[0].tolist()
+        ((2, 2, 2), [[8.0, 4.0], [8.0, 10.0]])
+        >>> bool(np.allclose(axes[1], [[8.0, 10.0], [12.0, 10.0]]))  # t = 1 of 4: a quarter turn, along +x
+        True
+    """
     poses = np.asarray(poses)
     anchor = np.stack([poses[..., 2], poses[..., 1]], -1).astype(np.float64) * stride  # (x, y)
     direction = direction_of(poses[..., 0] * (2 * math.pi / num_orientations))
@@ -383,5 +528,15 @@ def decode_poses(
     tree: PartTree, poses: np.ndarray, lengths: Sequence[float], num_orientations: int, stride: int
 ) -> np.ndarray:
     """Discrete part poses ``(N, K, 3)`` to keypoints ``(N, J, 2)`` (``nan`` for keypoints no part
-    end is), through :func:`part_axes`."""
+    end is), through :func:`part_axes`.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.pose import decode_poses
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+        >>> decode_poses(tree, np.array([[[0, 2, 4], [0, 5, 4]]]), [6.0, 4.0], num_orientations=4, stride=2).tolist()
+        [[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]]
+    """
     return tree.joints_from_ends(part_axes(poses, lengths, num_orientations, stride))

@@ -16,7 +16,14 @@ and their mirror images (the command that makes it is in the README)."""
 
 
 def pretrained_checkpoint(name: str = "parse") -> dict:
-    """The shipped checkpoint dict (plain tensors and data, loaded with ``weights_only=True``)."""
+    """The shipped checkpoint dict (plain tensors and data, loaded with ``weights_only=True``).
+
+    Examples:
+        >>> from torchparse.parsing.pretrained import PRETRAINED, pretrained_checkpoint
+        >>> checkpoint = pretrained_checkpoint("parse")
+        >>> PRETRAINED, {"model_config", "state_dict", "parser"} <= set(checkpoint), checkpoint["model_config"]["kind"]
+        (('parse',), True, 'region')
+    """
     if name not in PRETRAINED:
         raise ValueError(f"no pretrained model {name!r}; available: {', '.join(PRETRAINED)}")
     source = resources.files("torchparse").joinpath("weights", f"{name}.pt")
@@ -29,10 +36,13 @@ def pretrained_checkpoint(name: str = "parse") -> dict:
 def pretrained(name: str = "parse", device: str | torch.device = "cpu") -> IterativeParser:
     """The shipped :class:`~torchparse.IterativeParser` ``name`` on ``device``, in eval mode.
 
-    Example::
-
-        parser = torchparse.parsing.pretrained("parse")
-        results = parser([image])          # image: RGB uint8 (H, W, 3)
-        joints = results[-1].map_joints[0]  # (14, 2) PARSE joints (x, y)
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> parser = tp.pretrained("parse")
+        >>> image = SyntheticFigures(1, image_size=(150, 120))[0].image  # RGB uint8 (H, W, 3)
+        >>> results = parser([image])
+        >>> results[-1].map_joints[0].shape  # (14, 2) PARSE joints (x, y)
+        (14, 2)
     """
     return IterativeParser.from_checkpoint(pretrained_checkpoint(name)).to(device).eval()

@@ -46,7 +46,16 @@ def rectangle_masks(
     size: tuple[int, int], num_orientations: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
 ) -> Tensor:
     """A solid ``(h, w)`` rectangle rotated like a part's filter to every orientation: ``(T, Hc, Wc)``
-    with values in ``[0, 1]``, anchored as :class:`~torchparse.unary.rotation.FilterRotator` says."""
+    with values in ``[0, 1]``, anchored as :class:`~torchparse.unary.rotation.FilterRotator` says.
+
+    Examples:
+        >>> from torchparse.parsing.region import rectangle_masks
+        >>> masks = rectangle_masks((5, 3), num_orientations=4)
+        >>> masks.shape, masks.sum((1, 2)).tolist()  # the 15 pixels of the rectangle at every angle
+        (torch.Size([4, 9, 9]), [15.0, 15.0, 15.0, 15.0])
+        >>> masks[0, 4:, 3:6].tolist() == [[1.0] * 3] * 5  # orientation 0: from the anchor (4, 4) downwards
+        True
+    """
     rotator = FilterRotator(size, num_orientations).to(device)
     ones = torch.ones(1, *rotator.size, dtype=dtype, device=device)
     # the bilinear splat of a solid rectangle: 1 inside, fractional along the rotated border
@@ -55,7 +64,15 @@ def rectangle_masks(
 
 def part_masks(crf: TreeCRF) -> list[Tensor]:
     """Each part's rectangle (its filter's footprint) at every orientation: ``K`` tensors
-    ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.filter_bank.rotators[i].anchor``."""
+    ``(T, Hc, Wc)`` with values in ``[0, 1]``, anchored at ``crf.filter_bank.rotators[i].anchor``.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.region import part_masks
+        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(5, 3), (3, 3)]), 1, num_orientations=4)
+        >>> [tuple(m.shape) for m in part_masks(crf)], [r.anchor for r in crf.filter_bank.rotators]
+        ([(4, 9, 9), (4, 5, 5)], [(4, 4), (2, 2)])
+    """
     like = crf.filter_bank.filters[0]
     rotators = crf.filter_bank.rotators
     return [rectangle_masks(rot.size, crf.num_orientations, like.dtype, like.device) for rot in rotators]
@@ -72,6 +89,16 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     Returns:
         ``(B, K, H, W)`` with values in ``[0, 1]``: each marginal scattered through the part's
         rotated rectangles (a convolution by FFT, summed over orientations; no sampling).
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(5, 3), (3, 3)]), 1, 4, stride=2)
+        >>> marginals = torch.zeros(1, 2, 4, 6, 5)
+        >>> marginals[0, :, 0, 1, 2] = 1.0  # both parts surely at t = 0 with the anchor on pixel (2, 4)
+        >>> maps = tp.parse_maps(marginals, crf, image_size=(12, 10))
+        >>> maps.shape, maps.sum((2, 3)).round().tolist(), (maps[0, 0] > 0.5).any(1).nonzero().flatten().tolist()
+        (torch.Size([1, 2, 12, 10]), [[15.0, 9.0]], [2, 3, 4, 5, 6])
     """
     if marginals.dim() != 5 or marginals.shape[1:3] != (crf.num_parts, crf.num_orientations):
         raise ValueError(
@@ -142,14 +169,32 @@ def _mask_spectra(
 def clear_caches() -> None:
     """Empty the two process-wide caches of this module: the rectangles' spectra (at most 8
     grids, about 22 MB each for the human at PARSE size in float32) and the parts' group indices
-    (at most 16 small tensors). They hold nothing learned; they are refilled when next needed."""
+    (at most 16 small tensors). They hold nothing learned; they are refilled when next needed.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(5, 3), (3, 3)]), 1, 4, stride=2)
+        >>> marginals = torch.full((1, 2, 4, 6, 5), 1 / 120)
+        >>> before = tp.parse_maps(marginals, crf, (12, 10))
+        >>> tp.clear_caches()
+        >>> bool(torch.equal(tp.parse_maps(marginals, crf, (12, 10)), before))  # the same maps, recomputed
+        True
+    """
     _mask_spectra.cache_clear()
     _group_index.cache_clear()
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:
     """The colour model of each part: ``K`` indices into ``G`` groups, numbered in part order;
-    the two parts of a symmetric pair share one group."""
+    the two parts of a symmetric pair share one group.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.region import part_groups
+        >>> part_groups(tp.Skeleton.human10())  # left and right limbs share a colour model: G = 6
+        [0, 1, 2, 3, 2, 3, 4, 5, 4, 5]
+    """
     partner = {a: b for a, b in skeleton.symmetric_pairs} | {b: a for a, b in skeleton.symmetric_pairs}
     groups: list[int] = []
     for i in range(len(skeleton)):
@@ -171,6 +216,15 @@ class ColourSettings:
             soft ratio separates each part from the rest of the image better (0.90 vs 0.79
             standard deviations between the mean inside and outside the true part).
         clip: the log-ratio's range ``[-clip, clip]`` for ``soft``.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> tp.ColourSettings(bins=4)
+        ColourSettings(bins=4, prior=20.0, soft=True, clip=4.0)
+        >>> tp.ColourSettings(bins=0)
+        Traceback (most recent call last):
+            ...
+        ValueError: colour bins per channel must be in 1..64, got 0
     """
 
     bins: int = 8
@@ -187,13 +241,32 @@ class ColourSettings:
             raise ValueError(f"the log-ratio clip must be positive, got {self.clip}")
 
     def to_dict(self) -> dict:
-        """Plain-data form (for checkpoints)."""
+        """Plain-data form (for checkpoints).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> settings = tp.ColourSettings(bins=4, soft=False)
+            >>> settings.to_dict()
+            {'bins': 4, 'prior': 20.0, 'soft': False, 'clip': 4.0}
+            >>> tp.ColourSettings(**settings.to_dict()) == settings
+            True
+        """
         return asdict(self)
 
 
 def colour_codes(images: Tensor, bins: int) -> Tensor:
     """Quantised colour of every pixel: ``(B, 3, H, W)`` RGB in ``[0, 255]`` -> long ``(B, H, W)``
-    in ``0 .. bins**3 - 1``."""
+    in ``0 .. bins**3 - 1``.
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.parsing.region import colour_codes
+        >>> rgb = torch.tensor([0, 128, 255]).view(1, 3, 1, 1)  # one pixel: levels 0, 4 and 7 of 8
+        >>> colour_codes(rgb, bins=8).tolist()  # (0 * 8 + 4) * 8 + 7
+        [[[39]]]
+        >>> colour_codes(torch.zeros(2, 3, 5, 4, dtype=torch.uint8), bins=8).shape
+        torch.Size([2, 5, 4])
+    """
     if images.dim() != 4 or images.shape[1] != 3:
         raise ValueError(f"images must be RGB (B, 3, H, W), got {tuple(images.shape)}")
     levels = (images.to(torch.float32).clamp(0, 255) * (bins / 256.0)).long().clamp_(0, bins - 1)
@@ -207,13 +280,39 @@ class ColourModels:
     Attributes:
         foreground: ``(B, G, bins**3)`` ``P(fg_g(k))``, each row summing to 1.
         background: ``(B, G, bins**3)`` ``P(bg_g(k))``.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.region import colour_codes, colour_models, label_images
+        >>> rgb = torch.zeros(1, 3, 4, 4)
+        >>> rgb[:, 0, :, :2] = 255  # left half red, right half black
+        >>> codes, settings = colour_codes(rgb, bins=2), tp.ColourSettings(bins=2)
+        >>> models = colour_models(codes, rgb[:, :1] / 255, groups=[0], settings=settings)  # a part on the red
+        >>> models.foreground.shape, bool(torch.allclose(models.background.sum(2), torch.ones(1, 1)))
+        (torch.Size([1, 1, 8]), True)
+        >>> bool(models.foreground[0, 0, 4] > models.background[0, 0, 4])  # red (code 4) is the part's colour
+        True
     """
 
     foreground: Tensor
     background: Tensor
 
     def log_ratio(self, codes: Tensor) -> Tensor:
-        """``log P(fg_g(im)) - log P(bg_g(im))`` at every pixel: ``(B, H, W)`` codes -> ``(B, G, H, W)``."""
+        """``log P(fg_g(im)) - log P(bg_g(im))`` at every pixel: ``(B, H, W)`` codes -> ``(B, G, H, W)``.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> from torchparse.parsing.region import colour_codes, colour_models, label_images
+            >>> rgb = torch.zeros(1, 3, 4, 4)
+            >>> rgb[:, 0, :, :2] = 255  # left half red, right half black
+            >>> codes, settings = colour_codes(rgb, bins=2), tp.ColourSettings(bins=2)
+            >>> models = colour_models(codes, rgb[:, :1] / 255, groups=[0], settings=settings)  # a part on the red
+            >>> ratio = models.log_ratio(codes)
+            >>> ratio.shape, (ratio[0, 0, 0] > 0).tolist()  # the part's colour on the left
+            (torch.Size([1, 1, 4, 4]), [True, True, False, False])
+        """
         table = self.foreground.log() - self.background.log()
         flat = codes.flatten(1)[:, None].expand(-1, table.shape[1], -1)
         return table.gather(2, flat).view(*table.shape[:2], *codes.shape[1:])
@@ -234,6 +333,19 @@ def colour_models(
     Returns:
         :class:`ColourModels`; the foreground of a group weights pixels by the sum of its parts'
         parse maps, the background by the sum of ``1 - p_i``.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.region import colour_codes, colour_models, label_images
+        >>> rgb = torch.zeros(1, 3, 4, 4)
+        >>> rgb[:, 0, :, :2] = 255  # left half red, right half black
+        >>> codes, settings = colour_codes(rgb, bins=2), tp.ColourSettings(bins=2)
+        >>> models = colour_models(codes, rgb[:, :1] / 255, groups=[0], settings=settings)  # a part on the red
+        >>> models.foreground.shape, models.background.shape  # (B, G, bins**3)
+        (torch.Size([1, 1, 8]), torch.Size([1, 1, 8]))
+        >>> int(models.foreground[0, 0].argmax()), int(models.background[0, 0].argmax())  # red, black
+        (4, 0)
     """
     if maps.dim() != 4 or maps.shape[0] != codes.shape[0] or maps.shape[2:] != codes.shape[1:]:
         raise ValueError(f"parse maps {tuple(maps.shape)} do not match colour codes {tuple(codes.shape)}")
@@ -272,7 +384,22 @@ def _group_index(groups: tuple[int, ...], device: torch.device) -> Tensor:
 
 def label_images(codes: Tensor, models: ColourModels, settings: ColourSettings, valid: Tensor | None = None) -> Tensor:
     """The region features: ``(B, G, H, W)``, 1 where ``P(fg_g) > P(bg_g)`` else 0 (or, with
-    ``settings.soft``, the log-ratio clipped to ``[-clip, clip]``); 0 outside ``valid`` pixels."""
+    ``settings.soft``, the log-ratio clipped to ``[-clip, clip]``); 0 outside ``valid`` pixels.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> from torchparse.parsing.region import colour_codes, colour_models, label_images
+        >>> rgb = torch.zeros(1, 3, 4, 4)
+        >>> rgb[:, 0, :, :2] = 255  # left half red, right half black
+        >>> codes, settings = colour_codes(rgb, bins=2), tp.ColourSettings(bins=2)
+        >>> models = colour_models(codes, rgb[:, :1] / 255, groups=[0], settings=settings)  # a part on the red
+        >>> label_images(codes, models, tp.ColourSettings(bins=2, soft=False))[0, 0, 0].tolist()
+        [1.0, 1.0, 0.0, 0.0]
+        >>> soft = label_images(codes, models, settings, valid=torch.ones(1, 4, 4, dtype=torch.bool))
+        >>> soft.shape, bool(torch.equal(soft > 0, label_images(codes, models, tp.ColourSettings(2, soft=False)) > 0))
+        (torch.Size([1, 1, 4, 4]), True)
+    """
     ratio = models.log_ratio(codes)
     labels = ratio.clamp(-settings.clip, settings.clip) if settings.soft else (ratio > 0).to(ratio.dtype)
     return labels if valid is None else labels * valid[:, None].to(labels.dtype)

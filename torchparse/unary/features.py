@@ -136,6 +136,11 @@ def edge_maps(
         TypeError: for a non-uint8 image or an input that is not an array, tensor or list.
         ValueError: for a shape other than ``(H, W, 3)`` per image, empty input, or bad
             thresholds.
+
+    Examples:
+        >>> features, sizes = edge_maps([np.zeros((8, 10, 3), np.uint8), np.zeros((12, 6, 3), np.uint8)])
+        >>> features.shape, features.dtype, sizes.tolist()
+        (torch.Size([2, 1, 12, 10]), torch.float32, [[8, 10], [12, 6]])
     """
     _check_params(low, high, blur)
     maps = [_canny(*_gradients(im, blur), low, high)[None].astype(np.float32) for im in _image_list(images)]
@@ -149,6 +154,13 @@ def edge_map(
 
     Parameters as in :func:`edge_maps`; add a batch axis (``[None]``) to feed a :class:`TreeCRF`
     with ``in_channels=1``.
+
+    Examples:
+        >>> image = np.zeros((8, 8, 3), np.uint8)
+        >>> image[2:6, 2:6] = 255  # a white square
+        >>> edges = edge_map(image)
+        >>> edges.shape, edges.unique().tolist()  # 1 on the square's outline, 0 elsewhere
+        (torch.Size([1, 8, 8]), [0.0, 1.0])
     """
     _check_params(low, high, blur)
     edges = _canny(*_gradients(_one_image(image, "image"), blur), low, high)
@@ -196,6 +208,13 @@ def oriented_edges(
 
     Raises:
         TypeError, ValueError: as :func:`edge_maps`, and ValueError for a bad ``num_bins``.
+
+    Examples:
+        >>> image = np.zeros((8, 8, 3), np.uint8)
+        >>> image[2:6, 2:6] = 255  # a white square
+        >>> features, sizes = oriented_edges(image, num_bins=4)
+        >>> features.shape, torch.equal(features.sum(1), edge_maps(image)[0][:, 0])  # the channels sum to the edges
+        (torch.Size([1, 4, 8, 8]), True)
     """
     _check_bins(num_bins)
     _check_params(low, high, blur)
@@ -212,6 +231,13 @@ def oriented_edge_map(
     """Oriented edges of one uint8 RGB image ``(H, W, 3)``: float32 ``(num_bins, H, W)`` in ``{0, 1}``.
 
     See :func:`oriented_edges`.
+
+    Examples:
+        >>> image = np.zeros((8, 8, 3), np.uint8)
+        >>> image[2:6, 2:6] = 255  # a white square
+        >>> oriented = oriented_edge_map(image, num_bins=2)
+        >>> oriented.shape, torch.equal(oriented.sum(0), edge_map(image)[0])
+        (torch.Size([2, 8, 8]), True)
     """
     _check_bins(num_bins)
     _check_params(low, high, blur)
@@ -224,6 +250,13 @@ def soften(features: Tensor, sigma: float) -> Tensor:
     Soft edges make a filter's response fall off smoothly as a part moves off an edge; on
     synthetic figures (validation images) they raised the edge model's strict PCP from 36.5 % to
     47.3 % at ``sigma = 1`` and gave smoother filters. ``sigma = 0`` returns the input.
+
+    Examples:
+        >>> lines = torch.zeros(1, 15, 15)
+        >>> lines[0, :, 7] = 1.0  # a vertical one-pixel line
+        >>> soft = soften(lines, 1.0)
+        >>> soft.shape, abs(float(soft.max()) - 1.0) < 1e-3, soften(lines, 0.0) is lines
+        (torch.Size([1, 15, 15]), True, True)
     """
     if sigma < 0:
         raise ValueError(f"sigma must be non-negative, got {sigma}")
@@ -245,6 +278,11 @@ class EdgeFeatures:
         blur: sigma of :func:`soften` (0: binary edges).
 
     Calling it on one uint8 RGB image ``(H, W, 3)`` gives float32 ``(C, H, W)``.
+
+    Examples:
+        >>> features = EdgeFeatures("oriented4", blur=1.0)
+        >>> features(np.zeros((8, 6, 3), np.uint8)).shape, EdgeFeatures().channels
+        (torch.Size([4, 8, 6]), 1)
     """
 
     kind: str = "edges"
@@ -258,7 +296,12 @@ class EdgeFeatures:
 
     @property
     def channels(self) -> int:
-        """``C``, the number of feature channels."""
+        """``C``, the number of feature channels.
+
+        Examples:
+            >>> EdgeFeatures("edges").channels, EdgeFeatures("oriented6").channels
+            (1, 6)
+        """
         return 1 if self.kind == "edges" else int(self.kind[8:])
 
     def __call__(self, image: np.ndarray | Tensor) -> Tensor:
@@ -266,5 +309,12 @@ class EdgeFeatures:
         return soften(raw, self.blur)
 
     def to_dict(self) -> dict:
-        """Plain-data form (for checkpoints)."""
+        """Plain-data form (for checkpoints).
+
+        Examples:
+            >>> EdgeFeatures("oriented4", blur=1).to_dict()
+            {'kind': 'oriented4', 'blur': 1.0}
+            >>> EdgeFeatures(**EdgeFeatures("oriented4", 1.0).to_dict()) == EdgeFeatures("oriented4", 1.0)
+            True
+        """
         return {"kind": self.kind, "blur": float(self.blur)}

@@ -98,11 +98,21 @@ class OrientedFilterBank(nn.Module):
         return len(self.filters)
 
     def grid_size(self, height: int, width: int) -> tuple[int, int]:
-        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels."""
+        """State grid ``(H', W')`` for a feature map of ``(H, W)`` pixels.
+
+        Examples:
+            >>> OrientedFilterBank([(3, 1)], in_channels=1, num_orientations=4, stride=3).grid_size(10, 9)
+            (4, 3)
+        """
         return -(-height // self.stride), -(-width // self.stride)
 
     def reach(self, i: int) -> int:
-        """How far (in pixels) filter ``i``'s rotated canvas extends from its anchor in any direction."""
+        """How far (in pixels) filter ``i``'s rotated canvas extends from its anchor in any direction.
+
+        Examples:
+            >>> OrientedFilterBank([(3, 1), (6, 3)], in_channels=1, num_orientations=4).reach(0)  # 3 x 1: 2 pixels
+            2
+        """
         (hc, wc), (ay, ax) = self.rotators[i].canvas_size, self.rotators[i].anchor
         return max(ay, hc - 1 - ay, ax, wc - 1 - ax)
 
@@ -110,13 +120,25 @@ class OrientedFilterBank(nn.Module):
         """Filter ``i`` rotated to every orientation, ``(T, C_i, Hc, Wc)`` (anchor at ``rotators[i].anchor``).
 
         Under ``torch.no_grad`` or ``torch.inference_mode`` it is kept until the filter changes
-        (rotating ten filters cost a quarter of the direct unaries of small parts)."""
+        (rotating ten filters cost a quarter of the direct unaries of small parts).
+
+        Examples:
+            >>> bank = OrientedFilterBank([(3, 1)], in_channels=2, num_orientations=4)
+            >>> bank.bank(0).shape, bank.rotators[0].anchor
+            (torch.Size([4, 2, 5, 5]), (2, 2))
+        """
         return kept_while_unchanged(
             self._kept, ("bank", i), (self.filters[i],), lambda: self.rotators[i](self.filters[i])
         )
 
     def uses_fft(self, i: int, backward: bool = False) -> bool:
-        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken)."""
+        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken).
+
+        Examples:
+            >>> bank = OrientedFilterBank([(3, 1)], in_channels=1, num_orientations=4)  # method "auto"
+            >>> bank.uses_fft(0), bank.uses_fft(0, backward=True)  # a small canvas: conv2d, unless for a gradient
+            (False, True)
+        """
         if self.method != "auto":
             return self.method == "fft"
         if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
@@ -130,6 +152,14 @@ class OrientedFilterBank(nn.Module):
         ``check_values=False`` leaves out the scan for NaN and infinite values (shapes, dtypes and
         devices are still checked): it reads a value back from the device, which callers whose
         inputs are computed, not given, need not pay on a GPU.
+
+        Examples:
+            >>> bank = OrientedFilterBank([(1, 1)], in_channels=1, num_orientations=2)
+            >>> _ = nn.init.constant_(bank.filters[0], 2.0)
+            >>> x = torch.arange(6.0).view(1, 1, 2, 3)
+            >>> phi = bank(x)  # a 1 x 1 filter reads the pixel under its anchor, at every orientation
+            >>> phi.shape, torch.allclose(phi, 2 * x.unsqueeze(2).expand(1, 1, 2, 2, 3))
+            (torch.Size([1, 1, 2, 2, 3]), True)
         """
         self._check_features(features, check_values)
         backward = torch.is_grad_enabled() and (features.requires_grad or any(f.requires_grad for f in self.filters))
@@ -169,7 +199,14 @@ class OrientedFilterBank(nn.Module):
             raise ValueError("features contain NaN or infinite values")
 
     def own_channels(self, i: int, x: Tensor) -> Tensor:
-        """The channels of features ``x`` ``(B, C, H, W)`` that filter ``i`` reads: ``(B, C_i, H, W)``."""
+        """The channels of features ``x`` ``(B, C, H, W)`` that filter ``i`` reads: ``(B, C_i, H, W)``.
+
+        Examples:
+            >>> bank = OrientedFilterBank([(1, 1), (1, 1)], 3, num_orientations=4, part_channels=[[0, 2], [1]])
+            >>> x = torch.arange(3.0).view(1, 3, 1, 1).expand(1, 3, 4, 4)
+            >>> bank.own_channels(0, x)[0, :, 0, 0].tolist(), bank.own_channels(1, x).shape, bank.filters[0].shape
+            ([0.0, 2.0], torch.Size([1, 1, 4, 4]), torch.Size([2, 1, 1]))
+        """
         if self.part_channels[i] == tuple(range(self.in_channels)):
             return x
         return x.index_select(1, getattr(self, f"_channels_{i}"))
@@ -341,8 +378,13 @@ def _phases(x: Tensor, step: int) -> Tensor:
 
 def fast_length(n: int) -> int:
     """Smallest even length >= n whose only prime factors are 2, 3 and 5 (quick for the FFT; real
-    FFTs of odd length, 125 say, ran 1.5-2x slower here than of the next even one, 128)."""
-    n += n % 2
+    FFTs of odd length, 125 say, ran 1.5-2x slower here than of the next even one, 128).
+
+    Examples:
+        >>> fast_length(125), fast_length(11), fast_length(60)
+        (128, 12, 60)
+    """
+    n = max(2, n + n % 2)
     while True:
         m = n
         for p in (2, 3, 5):
@@ -358,7 +400,16 @@ def kept_while_unchanged(store: dict, slot, tensors: Sequence[Tensor], make, ext
     reused while ``tensors`` are unchanged (version counter, storage, dtype, device) and ``extra``
     is the same; one value per slot. With gradients enabled it is made afresh (a kept value may
     be an inference tensor, which autograd cannot save), and so it is for tensors that keep no
-    version counter (made under inference_mode)."""
+    version counter (made under inference_mode).
+
+    Examples:
+        >>> store, w = {}, torch.zeros(3)
+        >>> twice = lambda: kept_while_unchanged(store, "twice", [w], lambda: w * 2)
+        >>> with torch.no_grad():
+        ...     first, again, _, changed = twice(), twice(), w.add_(1.0), twice()
+        >>> first is again, changed is first, changed.tolist()
+        (True, False, [2.0, 2.0, 2.0])
+    """
     if torch.is_grad_enabled():
         return make()
     try:

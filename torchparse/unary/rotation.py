@@ -15,7 +15,13 @@ _SNAP = 1e-6
 
 
 def orientation_angles(num_orientations: int, dtype: torch.dtype = torch.float64) -> Tensor:
-    """Angles in radians of the ``T`` orientations, ``theta_t = 2 pi t / T``, shape ``(T,)``."""
+    """Angles in radians of the ``T`` orientations, ``theta_t = 2 pi t / T``, shape ``(T,)``.
+
+    Examples:
+        >>> theta = orientation_angles(6)
+        >>> theta.shape, theta.dtype, [round(a) for a in torch.rad2deg(theta).tolist()]
+        (torch.Size([6]), torch.float64, [0, 60, 120, 180, 240, 300])
+    """
     return torch.arange(num_orientations, dtype=dtype) * (2 * math.pi / num_orientations)
 
 
@@ -42,6 +48,12 @@ class FilterRotator(nn.Module):
     Args:
         size: ``(h, w)`` of the filter.
         num_orientations: ``T``.
+
+    Examples:
+        >>> rot = FilterRotator((3, 1), num_orientations=4)
+        >>> bank = rot(torch.ones(2, 3, 1))
+        >>> rot.canvas_size, rot.anchor, bank.shape, torch.allclose(bank.sum((1, 2, 3)), torch.full((4,), 6.0))
+        ((5, 5), (2, 2), torch.Size([4, 2, 5, 5]), True)
     """
 
     def __init__(self, size: tuple[int, int], num_orientations: int) -> None:
@@ -61,7 +73,13 @@ class FilterRotator(nn.Module):
         self.register_buffer("_weight", weight, persistent=False)
 
     def forward(self, filt: Tensor) -> Tensor:
-        """Rotate ``filt`` ``(C, h, w)`` to the bank ``(T, C, Hc, Wc)``."""
+        """Rotate ``filt`` ``(C, h, w)`` to the bank ``(T, C, Hc, Wc)``.
+
+        Examples:
+            >>> bank = FilterRotator((3, 1), num_orientations=4)(torch.ones(1, 3, 1))
+            >>> bank[0, 0, :, 2].tolist(), bank[1, 0, 2].tolist()  # down the image from the anchor, then to the right
+            ([0.0, 0.0, 1.0, 1.0, 1.0], [0.0, 0.0, 1.0, 1.0, 1.0])
+        """
         if filt.dim() != 3 or tuple(filt.shape[1:]) != self.size:
             raise ValueError(f"expected a filter of shape (C, {self.size[0]}, {self.size[1]}), got {tuple(filt.shape)}")
         c = filt.shape[0]
