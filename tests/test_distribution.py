@@ -232,3 +232,22 @@ def test_parse_results_are_built_on_the_distribution_and_pickle_their_values():
     torch.testing.assert_close(again.marginals, last.marginals)
     assert torch.equal(again.map_poses, last.map_poses)
     torch.testing.assert_close(again.parse_maps, last.parse_maps)
+
+
+def test_in_place_marginals_equal_the_reference():
+    """The fast path (no gradients: sums, exponential and division in place) against the plain definition."""
+    from torchparse.core.distribution import marginals_of
+    from torchparse.core.fastpaths import marginals
+
+    crf, feats = _setup(seed=12)
+    phi = crf.unaries(feats).detach()
+    phi[1] = float("-inf")  # an image with nothing supported: zeros, not NaN
+    pairwise = crf.pairwise()
+    beliefs, messages = passing.upward(phi, pairwise, LogSemiring)
+    outside = passing.downward(phi, messages, pairwise, LogSemiring)
+    with torch.no_grad():
+        fast, fast_log = marginals(beliefs, outside)
+    want, want_log = marginals_of(beliefs, outside)
+    assert torch.equal(fast, want) and torch.equal(fast_log.isfinite(), want_log.isfinite())
+    torch.testing.assert_close(fast_log[want_log.isfinite()], want_log[want_log.isfinite()], rtol=0, atol=0)
+    assert bool((fast[1] == 0).all())

@@ -18,11 +18,12 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
+from . import fastpaths
 from .pairwise import BinnedPairwise
 from .passing import descend, downward, upward
-from .semiring import DeferredChecks, LogSemiring, MaxSemiring, _exp_normal_, _finite_shift, exp_normal, safe_log
+from .semiring import DeferredChecks, LogSemiring, MaxSemiring, _finite_shift, exp_normal, safe_log
 
-__all__ = ["PoseDistribution"]
+__all__ = ["PoseDistribution", "marginals_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -160,7 +161,7 @@ class PoseDistribution:
         beliefs, outside = self._checked(passes)
         if "log_partition" not in self.__dict__:
             self.log_partition = LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
-        return _normalised(_summed_beliefs(beliefs, outside))
+        return fastpaths.marginals(beliefs, outside)
 
     def _checked(self, run):
         """``run(semiring)`` in the log semiring; with deferred checks (see the class) reading
@@ -360,31 +361,29 @@ class _AutogradAllowed:
             mode.__exit__(*exc)
 
 
-def _summed_beliefs(beliefs: list[Tensor], outside: list[Tensor]) -> Tensor:
-    """Every part's inside plus outside log-beliefs, ``(B, K, T, H', W')``."""
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
-        return torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
-    full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
-    for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
-        torch.add(b, o, out=full[:, k])  # into place: no stacked copy
-    return full
-
-
-def _normalised(full: Tensor) -> tuple[Tensor, Tensor]:
-    """Each part's log-beliefs ``(B, K, T, H', W')`` normalised: ``(marginals, log_marginals)``.
+def marginals_of(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """Every part's normalised inside-plus-outside log-beliefs: ``(marginals, log_marginals)``,
+    each ``(B, K, T, H', W')`` (the plain, differentiable definition; without gradients
+    :func:`torchparse.core.fastpaths.marginals` computes the same in place).
 
     One exponential serves both; probabilities below the float's normal range are 0
     (subnormals would slow every later use). An image without any supported pose (log Z =
-    -inf) gets all-zero marginals, not NaN. Without gradients ``full`` becomes the log-marginals
-    in place.
+    -inf) gets all-zero marginals, not NaN.
+
+    Examples:
+        >>> beliefs, outside = [torch.zeros(1, 2, 1, 1)], [torch.log(torch.tensor([1.0, 3.0])).view(1, 2, 1, 1)]
+        >>> [round(p, 4) for p in marginals_of(beliefs, outside)[0].flatten().tolist()]
+        [0.25, 0.75]
     """
+    full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
     shift = _finite_shift(full, (2, 3, 4))
-    grad = torch.is_grad_enabled() and full.requires_grad
-    weights = exp_normal(full - shift) if grad else _exp_normal_(full - shift)
+    weights = exp_normal(full - shift)
     total = weights.sum((2, 3, 4), keepdim=True)
+    norm = _log_norm(total, shift)
+    return weights / torch.where(total > 0, total, torch.ones_like(total)), full - norm
+
+
+def _log_norm(total: Tensor, shift: Tensor) -> Tensor:
+    """``log(total) + shift``, 0 where nothing is supported (so that log-marginals stay -inf, not NaN)."""
     norm = safe_log(total) + shift
-    norm = torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))
-    divisor = torch.where(total > 0, total, torch.ones_like(total))
-    if grad:
-        return weights / divisor, full - norm
-    return weights.div_(divisor), full.sub_(norm)
+    return torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))

@@ -44,7 +44,7 @@ from .semiring import (
     safe_log,
 )
 
-__all__ = ["message", "stage"]
+__all__ = ["marginals", "message", "stage"]
 
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
@@ -95,6 +95,30 @@ def stage(semiring: type[Semiring], x: Tensor, one: Stage) -> Tensor:
     if semiring is LogSemiring:
         return _log_circulant(x, one) if one.dim == 1 else _log_correlate(x, one)
     return _max_circulant(x, one) if one.dim == 1 else _max_correlate(x, one)
+
+
+def marginals(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """:func:`~torchparse.core.distribution.marginals_of`, without gradients in place: the sums
+    go into one buffer (no stacked copy), which becomes the log-marginals, and the exponential,
+    its flush and the division reuse one more (a fresh buffer is cold in the cache).
+
+    Examples:
+        >>> beliefs, outside = [torch.zeros(1, 2, 1, 1)], [torch.log(torch.tensor([1.0, 3.0])).view(1, 2, 1, 1)]
+        >>> [round(p, 4) for p in marginals(beliefs, outside)[0].flatten().tolist()]
+        [0.25, 0.75]
+    """
+    from .distribution import _log_norm, marginals_of  # the reference beside the fast path
+
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
+        return marginals_of(beliefs, outside)
+    full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
+    for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
+        torch.add(b, o, out=full[:, k])
+    shift = _finite_shift(full, (2, 3, 4))
+    weights = _exp_normal_(full - shift)
+    total = weights.sum((2, 3, 4), keepdim=True)
+    norm = _log_norm(total, shift)
+    return weights.div_(torch.where(total > 0, total, torch.ones_like(total))), full.sub_(norm)
 
 
 def _exact_stages(semiring: type[Semiring], x: Tensor, stages: list[Stage]) -> Tensor:
