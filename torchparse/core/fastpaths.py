@@ -44,7 +44,7 @@ from .semiring import (
     safe_log,
 )
 
-__all__ = ["marginals", "message", "stage"]
+__all__ = ["marginals", "message", "plus_product", "stage"]
 
 # Outputs per block of a log-semiring correlation: the cost is linear in the line's length, and
 # each block is shifted by the maximum of its own window (few outputs need the exact fallback).
@@ -119,6 +119,19 @@ def marginals(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Ten
     total = weights.sum((2, 3, 4), keepdim=True)
     norm = _log_norm(total, shift)
     return weights.div_(torch.where(total > 0, total, torch.ones_like(total))), full.sub_(norm)
+
+
+def plus_product(x: Tensor, weight: Tensor, y: Tensor) -> Tensor:
+    """``x + weight * y`` (broadcast); without gradients into ``x`` in place, no product map
+    written and read back (``x`` must then be a tensor of its own, e.g. freshly computed).
+
+    Examples:
+        >>> plus_product(torch.ones(2), torch.tensor(2.0), torch.tensor([1.0, 3.0])).tolist()
+        [3.0, 7.0]
+    """
+    if _needs_grad(x, weight, y):
+        return x + weight * y
+    return x.addcmul_(weight, y)
 
 
 def _exact_stages(semiring: type[Semiring], x: Tensor, stages: list[Stage]) -> Tensor:

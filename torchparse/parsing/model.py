@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..core import fastpaths
 from ..core.crf import TreeCRF
 from ..core.distribution import PoseDistribution
-from ..core.semiring import _needs_grad
 from ..core.skeleton import Skeleton
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
 from .region import ColourSettings, part_groups
@@ -638,9 +638,7 @@ class RegionModel(PoseModel):
         support = self.with_support(unary, sizes, tuple(features.shape[-2:]))
         phi = self.crf.unaries(labels, support, check_values=check_values)
         weight = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype)
-        if _needs_grad(phi, weight, edge_unaries):
-            return phi + weight * edge_unaries
-        return phi.addcmul_(weight, edge_unaries)  # no product map written and read back
+        return fastpaths.plus_product(phi, weight, edge_unaries)
 
 
 def model_from_config(config: dict) -> PoseModel:
