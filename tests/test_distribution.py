@@ -251,3 +251,14 @@ def test_in_place_marginals_equal_the_reference():
     assert torch.equal(fast, want) and torch.equal(fast_log.isfinite(), want_log.isfinite())
     torch.testing.assert_close(fast_log[want_log.isfinite()], want_log[want_log.isfinite()], rtol=0, atol=0)
     assert bool((fast[1] == 0).all())
+
+
+def test_placed_and_stacked_unary_maps_agree():
+    from torchparse.core.fastpaths import stacked
+
+    g = torch.Generator().manual_seed(13)
+    maps = [torch.randn(2, 3, 4, 5, generator=g) for _ in range(4)]
+    order = [2, 0, 3, 1]
+    want = torch.stack(maps, 1)
+    assert torch.equal(stacked(4, ((i, maps[i]) for i in order), differentiable=False), want)
+    assert torch.equal(stacked(4, ((i, maps[i]) for i in order), differentiable=True), want)

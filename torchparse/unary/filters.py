@@ -13,12 +13,13 @@ grid); ``"auto"`` picks the FFT for large canvases and whenever a gradient will 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..core import fastpaths
 from .rotation import FilterRotator
 
 __all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses"]
@@ -163,24 +164,25 @@ class OrientedFilterBank(nn.Module):
         """
         self._check_features(features, check_values)
         backward = torch.is_grad_enabled() and (features.requires_grad or any(f.requires_grad for f in self.filters))
+        return fastpaths.stacked(len(self), self._responses(features, backward), differentiable=backward)
+
+    def _responses(self, features: Tensor, backward: bool) -> Iterator[tuple[int, Tensor]]:
+        """Each filter's response ``(B, T, H', W')`` with its index, as it is computed."""
         fft = [i for i in range(len(self)) if self.uses_fft(i, backward)]
-        phi = _PlacedMaps(len(self), enabled=not backward)
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}  # shared by filters of one reach and channels
         for i in fft:
             key = (self.reach(i), self.part_channels[i])
             if key not in spectra:
                 spectra[key] = _feature_spectrum(self.own_channels(i, features), self.reach(i), self.stride)
             own, size = spectra[key]
-            phi.put(i, _fft_response(own, self._filter_spectrum(i, size), self.grid_size(*features.shape[2:])))
+            yield i, _fft_response(own, self._filter_spectrum(i, size), self.grid_size(*features.shape[2:]))
         direct: dict[tuple, list[int]] = {}  # filters correlated together, by canvas, anchor and channels
         for i in range(len(self)):
             if i not in fft:
                 rot = self.rotators[i]
                 direct.setdefault((rot.canvas_size, rot.anchor, self.part_channels[i]), []).append(i)
         for members in direct.values():
-            for i, response in zip(members, self._direct(members, features), strict=True):
-                phi.put(i, response)
-        return phi.stacked()
+            yield from zip(members, self._direct(members, features), strict=True)
 
     def _check_features(self, features: Tensor, check_values: bool) -> None:
         if not isinstance(features, Tensor) or features.dim() != 4:
@@ -344,28 +346,6 @@ def _fft_response(own: Tensor, kernel: Tensor, grid: tuple[int, int]) -> Tensor:
         product.addcmul_(own[:, :, c], kernel[:, :, c])
     # rows past the grid are not needed: inverse along y, keep the grid's rows, then along x
     return torch.fft.irfft(torch.fft.ifft(product, dim=-2)[:, :, :height], n=width_full, dim=-1)[..., :width]
-
-
-class _PlacedMaps:
-    """Per-part maps ``(B, T, H', W')`` stacked along dim 1: copied into one buffer as they come
-    when ``enabled`` (no gradients: each response goes in place while it is still in the cache),
-    else kept and stacked at the end."""
-
-    def __init__(self, parts: int, enabled: bool) -> None:
-        self.maps: list[Tensor | None] = [None] * parts
-        self.enabled = enabled
-        self.buffer: Tensor | None = None
-
-    def put(self, i: int, response: Tensor) -> None:
-        if not self.enabled:
-            self.maps[i] = response
-            return
-        if self.buffer is None:
-            self.buffer = response.new_empty(response.shape[0], len(self.maps), *response.shape[1:])
-        self.buffer[:, i] = response
-
-    def stacked(self) -> Tensor:
-        return self.buffer if self.buffer is not None else torch.stack(self.maps, 1)  # type: ignore[arg-type]
 
 
 def _phases(x: Tensor, step: int) -> Tensor:
