@@ -23,11 +23,25 @@ class UsageError(Exception):
     says why. Each command's ``*_main`` ends with it as its exit message (status 1).
 
     Not a ``ValueError``: the commands go on without what a library ``ValueError`` refuses
-    (e.g. a test split this copy of a data set lacks), and a usage error must end the run."""
+    (e.g. a test split this copy of a data set lacks), and a usage error must end the run.
+
+    Examples:
+        >>> from torchparse.cli import UsageError
+        >>> issubclass(UsageError, Exception), issubclass(UsageError, ValueError)
+        (True, False)
+        >>> str(UsageError("--stride must be >= 1, got 0"))
+        '--stride must be >= 1, got 0'
+    """
 
 
 def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False) -> Iterable:
-    """``iterable`` with a tqdm bar on stderr: only when stderr is a terminal, unless ``always``."""
+    """``iterable`` with a tqdm bar on stderr: only when stderr is a terminal, unless ``always``.
+
+    Examples:
+        >>> from torchparse.cli.common import progress_bar
+        >>> list(progress_bar(range(3), 3, "counting"))
+        [0, 1, 2]
+    """
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm is a dependency, but a bare progress bar is not worth a crash
@@ -39,7 +53,12 @@ def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False
 
 def start(verbose: bool) -> None:
     """What every command does first: logging, and the allocator kept from page-faulting on
-    every new map (see :mod:`torchparse.allocator`)."""
+    every new map (see :mod:`torchparse.allocator`).
+
+    Examples:
+        >>> from torchparse.cli.common import start
+        >>> start(verbose=False)  # returns nothing; logging is set up only if nothing set it up before
+    """
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
@@ -47,7 +66,17 @@ def start(verbose: bool) -> None:
 
 
 def require_non_negative(args: argparse.Namespace, *names: str) -> None:
-    """Refuse (:class:`UsageError`, naming each) any of these options that is negative (``None``: not given)."""
+    """Refuse (:class:`UsageError`, naming each) any of these options that is negative (``None``: not given).
+
+    Examples:
+        >>> import argparse
+        >>> from torchparse.cli.common import require_non_negative
+        >>> require_non_negative(argparse.Namespace(samples=4, iterations=None), "samples", "iterations")
+        >>> require_non_negative(argparse.Namespace(samples=-1, workers=-2), "samples", "workers")
+        Traceback (most recent call last):
+        ...
+        torchparse.cli.common.UsageError: --samples must be >= 0, got -1; --workers must be >= 0, got -2
+    """
     bad = [f"--{n} must be >= 0, got {getattr(args, n)}" for n in names if (getattr(args, n) or 0) < 0]
     if bad:
         raise UsageError("; ".join(bad))
@@ -55,7 +84,18 @@ def require_non_negative(args: argparse.Namespace, *names: str) -> None:
 
 def load_model(path: str | Path, device: str) -> tuple[PoseModel, dict]:
     """:func:`~torchparse.parsing.checkpoint.load_checkpoint` for a command: a bad file is a
-    :class:`UsageError` with its reason, not a traceback."""
+    :class:`UsageError` with its reason, not a traceback.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from torchparse.cli.common import UsageError, load_model
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     try:
+        ...         load_model(os.path.join(folder, "model.pt"), "cpu")
+        ...     except UsageError as err:
+        ...         print(str(err).replace(folder, "FOLDER"))
+        error: checkpoint not found: FOLDER/model.pt
+    """
     try:
         return load_checkpoint(path, device)
     except (FileNotFoundError, ValueError) as err:
@@ -65,7 +105,18 @@ def load_model(path: str | Path, device: str) -> tuple[PoseModel, dict]:
 def load_any(
     checkpoint: str | None, pretrained_name: str | None, device: str
 ) -> tuple[PoseModel | IterativeParser, dict]:
-    """A parser (pipeline checkpoint or a shipped model) or an edge model, with its checkpoint dict."""
+    """A parser (pipeline checkpoint or a shipped model) or an edge model, with its checkpoint dict.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from torchparse.cli import UsageError, load_any
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     try:
+        ...         load_any(os.path.join(folder, "model.pt"), None, "cpu")
+        ...     except UsageError as err:
+        ...         print(str(err).replace(folder, "FOLDER"))
+        error: checkpoint not found: FOLDER/model.pt
+    """
     if pretrained_name is not None:
         return pretrained(pretrained_name, device), pretrained_checkpoint(pretrained_name)
     model, saved = load_model(checkpoint, device)

@@ -1,5 +1,13 @@
 """A run's settings (:class:`RunConfig`, saved in every checkpoint so that ``eval.py`` can rebuild
-the data) and what follows from them alone: the part tree and the edge features."""
+the data) and what follows from them alone: the part tree and the edge features.
+
+:data:`DATASETS` names the data sets a run can use (``--dataset``).
+
+Examples:
+    >>> from torchparse.cli import DATASETS
+    >>> DATASETS
+    ('synthetic', 'parse', 'lsp', 'coco')
+"""
 
 from __future__ import annotations
 
@@ -18,7 +26,16 @@ DATASETS = ("synthetic", "parse", "lsp", "coco")
 
 @dataclass
 class RunConfig:
-    """Everything ``train.py`` needs; saved in the checkpoint so that ``eval.py`` can rebuild the data."""
+    """Everything ``train.py`` needs; saved in the checkpoint so that ``eval.py`` can rebuild the data.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig
+        >>> config = RunConfig()
+        >>> config.dataset, config.epochs, config.image_size
+        ('synthetic', 9, (112, 96))
+        >>> RunConfig(dataset="lsp", epochs=3).epochs
+        3
+    """
 
     dataset: str = "synthetic"
     root: str | None = None
@@ -62,7 +79,14 @@ class RunConfig:
 
 def config_from(saved: dict, **overrides) -> RunConfig:
     """The :class:`RunConfig` of plain data ``saved`` (e.g. a checkpoint's ``run_config``) with
-    ``overrides``; names that are not settings are ignored."""
+    ``overrides``; names that are not settings are ignored.
+
+    Examples:
+        >>> from torchparse.cli.config import config_from
+        >>> config = config_from({"epochs": 3, "image_size": [64, 48], "resume": True}, seed=7)
+        >>> config.epochs, config.image_size, config.seed
+        (3, (64, 48), 7)
+    """
     names = {f.name for f in fields(RunConfig)}
     config = RunConfig(**{k: v for k, v in {**saved, **overrides}.items() if k in names})
     config.image_size, config.figure_size = tuple(config.image_size), tuple(config.figure_size)
@@ -71,7 +95,16 @@ def config_from(saved: dict, **overrides) -> RunConfig:
 
 
 def plain_config(config: RunConfig) -> dict:
-    """``config`` as plain data (lists for its tuples), as checkpoints store it."""
+    """``config`` as plain data (lists for its tuples), as checkpoints store it.
+
+    Examples:
+        >>> from torchparse.cli.config import RunConfig, config_from, plain_config
+        >>> data = plain_config(RunConfig())
+        >>> data["image_size"], data["extra"]
+        ([112, 96], [])
+        >>> config_from(data) == RunConfig()
+        True
+    """
     data = asdict(config)
     data["image_size"] = list(config.image_size)
     data["figure_size"] = list(config.figure_size)
@@ -80,7 +113,18 @@ def plain_config(config: RunConfig) -> dict:
 
 
 def part_tree_for(config: RunConfig) -> PartTree:
-    """The part tree of a run: ``--part-tree FILE.json`` or the 10-part human."""
+    """The part tree of a run: ``--part-tree FILE.json`` or the 10-part human.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, UsageError, part_tree_for
+        >>> part_tree_for(RunConfig()).names[:3]
+        ('torso', 'head', 'left_upper_arm')
+        >>> try:
+        ...     part_tree_for(RunConfig(dataset="coco"))
+        ... except UsageError as err:
+        ...     print(err)
+        --dataset coco needs --part-tree FILE.json (parts over the data set's keypoint names)
+    """
     if config.part_tree:
         try:
             return PartTree.from_dict(json.loads(Path(config.part_tree).read_text()))
@@ -92,7 +136,18 @@ def part_tree_for(config: RunConfig) -> PartTree:
 
 
 def featurizer(config: RunConfig) -> EdgeFeatures:
-    """The edge features of a run (``--features``, ``--edge-blur``)."""
+    """The edge features of a run (``--features``, ``--edge-blur``).
+
+    Examples:
+        >>> from torchparse.cli.config import RunConfig, UsageError, featurizer
+        >>> featurizer(RunConfig())
+        EdgeFeatures(kind='edges', blur=1.0)
+        >>> try:
+        ...     featurizer(RunConfig(features="bad"))
+        ... except UsageError as err:
+        ...     print(err)  # doctest: +ELLIPSIS
+        --features / --edge-blur: edge features must be 'edges' or 'orientedN' (...), got 'bad'
+    """
     try:
         return EdgeFeatures(config.features, config.edge_blur)
     except ValueError as err:

@@ -29,7 +29,18 @@ logger = logging.getLogger(__name__)
 
 
 def dataset_split(config: RunConfig, split: str, root: str | None = None) -> JointDataset:
-    """The examples of one split (``train`` or ``test``) of the configured data set."""
+    """The examples of one split (``train`` or ``test``) of the configured data set.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, UsageError, dataset_split
+        >>> len(dataset_split(RunConfig(train_images=3, test_images=2), "test"))
+        2
+        >>> try:
+        ...     dataset_split(RunConfig(dataset="parse"), "train")
+        ... except UsageError as err:
+        ...     print(err)
+        --dataset parse needs --root PATH (the data set's folder)
+    """
     root = root or config.root
     if config.dataset == "synthetic":
         seed = config.seed if split == "train" else config.seed + 1_000_003
@@ -81,6 +92,18 @@ def load_split(
     Raises:
         UsageError: naming the option, for a data set or part tree the run cannot use, or when
             none of the split's images can be read.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, UsageError, load_split
+        >>> config = RunConfig(train_images=3, image_size=(48, 40))
+        >>> data = load_split(config, "train")
+        >>> len(data), data.skipped
+        (3, [])
+        >>> try:
+        ...     load_split(RunConfig(train_images=3, validation=5), "validation")
+        ... except UsageError as err:
+        ...     print(err)
+        --validation 5: the training split has 3 images
     """
     data = dataset_split(config, "train" if split == "validation" else split, root)
     _check_keypoints(data, part_tree_for(config))

@@ -39,7 +39,18 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
-    """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split."""
+    """``eval.py``: the paper's score, strict PCP and PCK of every iteration on a split.
+
+    Examples:
+        A bad option ends the run with its name (exit status 1), before any model is read:
+
+        >>> from torchparse.cli import eval_main
+        >>> try:
+        ...     eval_main(["--pretrained", "parse", "--iterations", "-1"])
+        ... except SystemExit as stop:
+        ...     print(stop)
+        --iterations must be >= 0, got -1
+    """
     args = _parser().parse_args(argv)
     start(args.verbose)
     try:

@@ -32,7 +32,22 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def export_main(argv: Sequence[str] | None = None) -> int:
-    """``python -m torchparse export``: a pipeline checkpoint's weights and settings alone."""
+    """``python -m torchparse export``: a pipeline checkpoint's weights and settings alone.
+
+    Examples:
+        A missing checkpoint ends the run with its name (exit status 1); nothing is written:
+
+        >>> import os, tempfile
+        >>> from torchparse.cli import export_main
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     try:
+        ...         export_main([os.path.join(folder, "model.pt"), os.path.join(folder, "out.pt")])
+        ...     except SystemExit as stop:
+        ...         print(str(stop).replace(folder, "FOLDER"))
+        ...     print(os.listdir(folder))
+        error: checkpoint not found: FOLDER/model.pt
+        []
+    """
     args = _parser().parse_args(argv)
     try:
         return _export_run(args)

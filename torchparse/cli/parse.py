@@ -76,7 +76,20 @@ def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
 
 
 def parse_main(argv: Sequence[str] | None = None) -> int:
-    """``python -m torchparse parse``: a Fig. 4-style picture and a JSON per image."""
+    """``python -m torchparse parse``: a Fig. 4-style picture and a JSON per image.
+
+    Examples:
+        A bad option ends the run with its name (exit status 1), before any image is read:
+
+        >>> import tempfile
+        >>> from torchparse.cli import parse_main
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     try:
+        ...         parse_main([folder, "--out", folder, "--samples", "-1"])
+        ...     except SystemExit as stop:
+        ...         print(stop)
+        --samples must be >= 0, got -1
+    """
     args = _parser().parse_args(argv)
     start(args.verbose)
     try:

@@ -26,7 +26,19 @@ __all__ = ["evaluation_batch", "metrics_json", "metrics_of", "print_report", "re
 
 def metrics_of(tree: PartTree, data: Prepared, joints: np.ndarray, log_prob: np.ndarray) -> dict:
     """The paper's score, strict PCP per stick and PCK@0.1 per joint of predicted ``joints``
-    ``(N, J, 2)`` on ``data``, given ``log_prob`` ``(N,)``: ``log P(L_gt | I)`` of every example."""
+    ``(N, J, 2)`` on ``data``, given ``log_prob`` ``(N,)``: ``log P(L_gt | I)`` of every example.
+
+    Examples:
+        Predicting the ground truth itself, with probability 1:
+
+        >>> import numpy as np
+        >>> from torchparse.cli import RunConfig, load_split, metrics_of, part_tree_for
+        >>> config = RunConfig(train_images=2, image_size=(48, 40))
+        >>> data = load_split(config, "train")
+        >>> metrics = metrics_of(part_tree_for(config), data, data.joints, np.zeros(len(data)))
+        >>> metrics["pcp"]["overall"], metrics["pck"]["overall"], metrics["score"]["num_scored"]
+        (100.0, 100.0, 2)
+    """
     sticks = PARSE_STICKS if tree.keypoints == PartTree.human10().keypoints else sticks_from_part_tree(tree)
     correct, valid = strict_pcp(joints, data.joints, sticks, data.labelled)
     pck_correct, pck_valid = pck(joints, data.joints, data.labelled, alpha=0.1)
@@ -43,12 +55,30 @@ def metrics_of(tree: PartTree, data: Prepared, joints: np.ndarray, log_prob: np.
 def evaluation_batch(device: str | torch.device, given: int | None = None) -> int:
     """Images per evaluation batch: ``given``, else 1 on the CPU (padding a batch to its largest
     image costs more than batching saves there: 0.44 s against 0.87 s per PARSE test image at
-    batch 8) and 8 on a GPU."""
+    batch 8) and 8 on a GPU.
+
+    Examples:
+        >>> from torchparse.cli.reporting import evaluation_batch
+        >>> evaluation_batch("cpu"), evaluation_batch("cuda:0"), evaluation_batch("cpu", given=4)
+        (1, 8, 4)
+    """
     return given if given is not None else (1 if torch.device(device).type == "cpu" else 8)
 
 
 def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) -> list[dict]:
-    """Metrics of every iteration (one entry for an edge model alone)."""
+    """Metrics of every iteration (one entry for an edge model alone).
+
+    Examples:
+        An untrained edge model on two synthetic images:
+
+        >>> from torchparse.cli import RunConfig, load_split, report
+        >>> from torchparse.cli.train import new_edge_model
+        >>> config = RunConfig(train_images=2, image_size=(48, 40))
+        >>> data = load_split(config, "train")
+        >>> metrics = report(new_edge_model(config, data, channels=1), data, batch_size=1)
+        >>> len(metrics), sorted(metrics[0]), metrics[0]["predictions"].shape
+        (1, ['num_latent_poses', 'pck', 'pcp', 'predictions', 'score'], (2, 14, 2))
+    """
     if isinstance(model, IterativeParser):
         results = evaluate_parser(model, data, batch_size)
         tree = model.edge_model.tree
@@ -59,7 +89,24 @@ def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) 
 
 
 def print_report(metrics: list[dict], title: str) -> None:
-    """One column per iteration (Iter 0 = edge model), as the paper's Table 1."""
+    """One column per iteration (Iter 0 = edge model), as the paper's Table 1.
+
+    Examples:
+        >>> from torchparse.cli import print_report
+        >>> score = {"mean_neg_log_prob": 3.5, "num_scored": 2, "num_unsupported": 0}
+        >>> iteration = {"score": score, "num_latent_poses": 0, "pcp": {"overall": 50.0}, "pck": {"overall": 75.0}}
+        >>> print_report([iteration, iteration], "demo")  # doctest: +NORMALIZE_WHITESPACE, +ELLIPSIS
+        <BLANKLINE>
+        == demo ==
+        paper's score (mean -log P(L_gt | I)) over 2 images; 0 ground-truth poses outside ... counted apart
+                                 Iter 0   Iter 1
+          -log P(L_gt | I)         3.50     3.50
+          unsupported                 0        0
+        strict PCP %
+          overall                  50.0     50.0
+        PCK@0.1 %
+          overall                  75.0     75.0
+    """
     columns = [f"Iter {i}" for i in range(len(metrics))]
     first = metrics[0]["score"]
     print(f"\n== {title} ==")
@@ -83,5 +130,11 @@ def print_report(metrics: list[dict], title: str) -> None:
 
 
 def metrics_json(metrics: list[dict]) -> list[dict]:
-    """The report of every iteration as plain data (for ``--metrics`` and ``test_metrics.json``)."""
+    """The report of every iteration as plain data (for ``--metrics`` and ``test_metrics.json``).
+
+    Examples:
+        >>> from torchparse.cli.reporting import metrics_json
+        >>> metrics_json([{"pcp": {"overall": 50.0}, "predictions": None}])
+        [{'iteration': 0, 'pcp': {'overall': 50.0}}]
+    """
     return [{"iteration": i, **{k: v for k, v in m.items() if k != "predictions"}} for i, m in enumerate(metrics)]

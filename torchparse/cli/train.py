@@ -204,7 +204,20 @@ def reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
 
 def train_main(argv: Sequence[str] | None = None) -> int:
     """``train.py``; under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains on its share of
-    each batch with DistributedDataParallel (gloo on CPU, nccl on GPU), rank 0 writes the files."""
+    each batch with DistributedDataParallel (gloo on CPU, nccl on GPU), rank 0 writes the files.
+
+    Examples:
+        Nonsensical options end the run, each named (exit status 1), before any work:
+
+        >>> import tempfile
+        >>> from torchparse.cli import train_main
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     try:
+        ...         train_main(["--out", folder, "--stride", "0", "--folds", "1"])
+        ...     except SystemExit as stop:
+        ...         print(stop)
+        error: --stride must be >= 1, got 0; --folds must be 0 (in-sample parses) or at least 2, got 1
+    """
     args = _parser().parse_args(argv)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
@@ -318,13 +331,29 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
 
 
 def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainConfig:
-    """The optimiser settings of a run, for ``epochs`` epochs (of the region model: ``region``)."""
+    """The optimiser settings of a run, for ``epochs`` epochs (of the region model: ``region``).
+
+    Examples:
+        >>> from torchparse.cli import RunConfig
+        >>> from torchparse.cli.train import train_config
+        >>> train_config(RunConfig(region_weight_decay=0.5), 3, region=True)
+        TrainConfig(epochs=3, batch_size=8, lr=0.02, weight_decay=0.5, optimizer='adam', seed=0)
+    """
     decay = config.region_weight_decay if region and config.region_weight_decay is not None else config.weight_decay
     return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed)
 
 
 def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
-    """An untrained edge model whose part geometry is fitted on the poses of ``data``."""
+    """An untrained edge model whose part geometry is fitted on the poses of ``data``.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, load_split
+        >>> from torchparse.cli.train import new_edge_model
+        >>> config = RunConfig(train_images=2, image_size=(48, 40))
+        >>> model = new_edge_model(config, load_split(config, "train"), channels=1)
+        >>> type(model).__name__, model.num_orientations, model.stride
+        ('PoseModel', 12, 2)
+    """
     tree = part_tree_for(config)
     geometry = fit_geometry(
         tree,
@@ -340,7 +369,17 @@ def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseMode
 
 
 def edge_model_of(config: RunConfig, geometry: PartGeometry, channels: int) -> PoseModel:
-    """An untrained edge model of a run with the given part geometry."""
+    """An untrained edge model of a run with the given part geometry.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, load_split
+        >>> from torchparse.cli.train import edge_model_of, new_edge_model
+        >>> config = RunConfig(train_images=2, image_size=(48, 40))
+        >>> fitted = new_edge_model(config, load_split(config, "train"), channels=1)
+        >>> model = edge_model_of(config, fitted.geometry, channels=3)
+        >>> model.num_orientations, model.tree.names[:2], model.geometry is fitted.geometry
+        (12, ('torso', 'head'), True)
+    """
     return PoseModel(
         part_tree_for(config),
         geometry,

@@ -476,8 +476,8 @@ def encode_poses(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints to discrete part poses on the state grid.
 
-    Orientation: nearest of the ``T`` angles; anchor: nearest grid cell (halves away from zero),
-    clamped into ``grid_size = (H', W')`` when given.
+    Orientation: nearest of the ``T`` angles; anchor: nearest grid cell (halves rounded up,
+    ``floor(x / stride + 0.5)``), clamped into ``grid_size = (H', W')`` when given.
 
     Returns:
         ``poses`` int64 ``(N, K, 3)`` as ``(t, y, x)`` (zeros for unknown parts) and ``known``
