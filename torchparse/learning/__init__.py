@@ -2,40 +2,7 @@
 (:mod:`.stacking`). The training API is re-exported here: ``from torchparse.learning import
 TrainConfig, prepare, train``."""
 
-from .learn import (
-    CHECKPOINT_FORMAT,
-    Prepared,
-    TrainConfig,
-    TrainingInterruptedError,
-    batches,
-    concat_prepared,
-    evaluate,
-    load_checkpoint,
-    pad_batch,
-    prepare,
-    read_checkpoint,
-    save_checkpoint,
-    shard_batch,
-    subset,
-    train,
-    unreachable_poses,
-)
+from . import learn as _learn
+from .learn import *  # noqa: F403 (the training API, as learn.__all__ names it)
 
-__all__ = [
-    "CHECKPOINT_FORMAT",
-    "Prepared",
-    "TrainConfig",
-    "TrainingInterruptedError",
-    "batches",
-    "concat_prepared",
-    "evaluate",
-    "load_checkpoint",
-    "pad_batch",
-    "prepare",
-    "read_checkpoint",
-    "save_checkpoint",
-    "shard_batch",
-    "subset",
-    "train",
-    "unreachable_poses",
-]
+__all__ = list(_learn.__all__)
