@@ -28,6 +28,7 @@ from .parsing.pretrained import pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
 from .unary.features import EdgeFeatures
 from .unary.filters import OrientedFilterBank, oriented_filter_responses
+from .unary.gradients import OrientedGradients
 from .unary.rotation import FilterRotator, orientation_angles
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "LogSemiring",
     "MaxSemiring",
     "OrientedFilterBank",
+    "OrientedGradients",
     "ParseResult",
     "Part",
     "PartGeometry",
