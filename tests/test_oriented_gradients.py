@@ -80,3 +80,41 @@ def test_bad_images_are_named():
         layer(torch.rand(3, 8, 8))
     with pytest.raises(ValueError, match="must be float"):
         layer(torch.zeros(1, 3, 8, 8, dtype=torch.uint8))
+
+
+@pytest.mark.parametrize("method", ["direct", "fft"])
+def test_a_quarter_turn_of_the_image_permutes_the_unaries_exactly(method):
+    """With the filters' channels declared orientation bins (channel_span), turning a filter by
+    theta_t also turns the orientations it holds: the unaries of an image turned a quarter
+    counter-clockwise are the turned unaries at orientation t + T/4."""
+    g = torch.Generator().manual_seed(5)
+    image = torch.rand(1, 3, 13, 13, generator=g, dtype=torch.float64)
+    features = OrientedGradients(bins=8, cell=3, block=1)  # unsigned: span pi, a quarter turn = 4 channels
+    bank = tp.OrientedFilterBank([(5, 3), (4, 1)], 8, 4, method=method, channel_span=torch.pi).double()
+    with torch.no_grad():
+        for f in bank.filters:
+            f.copy_(torch.randn(f.shape, generator=g, dtype=torch.float64))
+    phi = bank(features(image))  # (1, K, T, H, W)
+    turned = bank(features(torch.rot90(image, 1, (2, 3))))
+    want = torch.roll(torch.rot90(phi, 1, (3, 4)), 1, dims=2)  # orientation t -> t + 1 = t + T/4
+    torch.testing.assert_close(turned, want, rtol=1e-9, atol=1e-9)
+    plain = tp.OrientedFilterBank([(5, 3), (4, 1)], 8, 4, method=method).double()
+    plain.load_state_dict(bank.state_dict())
+    assert not torch.allclose(
+        plain(features(torch.rot90(image, 1, (2, 3)))), want, atol=1e-3
+    )  # without: not equivariant
+
+
+def test_changing_channel_span_rebuilds_the_kept_banks():
+    g = torch.Generator().manual_seed(6)
+    bank = tp.OrientedFilterBank([(5, 3)], 4, 4, method="fft").double()
+    with torch.no_grad():
+        bank.filters[0].copy_(torch.randn(bank.filters[0].shape, generator=g, dtype=torch.float64))
+        x = torch.rand(1, 4, 11, 9, generator=g, dtype=torch.float64)
+        before = bank(x)  # banks and spectra kept
+        bank.channel_span = torch.pi
+        after = bank(x)
+    fresh = tp.OrientedFilterBank([(5, 3)], 4, 4, method="fft", channel_span=torch.pi).double()
+    fresh.load_state_dict(bank.state_dict())
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, fresh(x).detach(), rtol=1e-12, atol=1e-12)

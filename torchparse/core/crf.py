@@ -38,6 +38,8 @@ class TreeCRF(nn.Module):
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.
         unary_method: ``"direct"``, ``"fft"`` or ``"auto"``: how the filter bank correlates
             (see :class:`~torchparse.OrientedFilterBank`; they agree to rounding).
+        channel_span: the angle the feature channels span where they are orientation bins (see
+            :class:`~torchparse.OrientedFilterBank`), else ``None``.
 
     Attributes:
         filter_bank: the unary term, an :class:`~torchparse.OrientedFilterBank` of one filter per part.
@@ -71,6 +73,7 @@ class TreeCRF(nn.Module):
         angle_bin_size: int = 1,
         part_channels: Sequence[Sequence[int]] | None = None,
         unary_method: str = "auto",
+        channel_span: float | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(skeleton, Skeleton):
@@ -81,7 +84,7 @@ class TreeCRF(nn.Module):
         self.num_orientations = int(num_orientations)
         self.stride = int(stride)
         self.filter_bank = OrientedFilterBank(
-            skeleton.part_sizes, in_channels, num_orientations, stride, part_channels, unary_method
+            skeleton.part_sizes, in_channels, num_orientations, stride, part_channels, unary_method, channel_span
         )
         bins, cells = _per_part(num_bins, len(skeleton), "num_bins"), _per_part(bin_size, len(skeleton), "bin_size")
         self.parts = nn.ModuleList(

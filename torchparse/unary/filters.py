@@ -13,6 +13,7 @@ grid); ``"auto"`` picks the FFT for large canvases and whenever a gradient will 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 
 import torch
@@ -46,6 +47,12 @@ class OrientedFilterBank(nn.Module):
         part_channels: optionally, for each filter the feature channels it reads (filter ``i``
             then has ``len(part_channels[i])`` channels); by default every filter reads all ``C``.
         method: ``"direct"``, ``"fft"`` or ``"auto"`` (see the module docstring).
+        channel_span: where the features' channels are orientation bins over this angle (``pi``
+            for unsigned gradients, ``2 pi`` for signed ones, e.g. :class:`OrientedGradients`),
+            turning a filter by ``theta_t`` also rolls its channels by ``theta_t`` over the bin
+            width (linearly between two rolls where that is not a whole number of bins), so that
+            a template learned for one orientation is the same template turned; ``None``: the
+            channels are not orientations.
 
     Attributes:
         filters: ``K`` parameters ``(C_i, h_i, w_i)``, initialised to zero.
@@ -71,8 +78,11 @@ class OrientedFilterBank(nn.Module):
         stride: int = 1,
         part_channels: Sequence[Sequence[int]] | None = None,
         method: str = "auto",
+        channel_span: float | None = None,
     ) -> None:
         super().__init__()
+        if channel_span is not None and not channel_span > 0:
+            raise ValueError(f"channel_span must be a positive angle (pi or 2 pi, say), got {channel_span}")
         if method not in _METHODS:
             raise ValueError(f"method must be 'auto', 'direct' or 'fft', got {method!r}")
         if num_orientations < 1:
@@ -85,6 +95,7 @@ class OrientedFilterBank(nn.Module):
         self.num_orientations = int(num_orientations)
         self.stride = int(stride)
         self.method = method
+        self.channel_span = channel_span
         self.part_channels = _check_channels(part_channels, len(sizes), self.in_channels)
         self.rotators = nn.ModuleList(FilterRotator(tuple(size), num_orientations) for size in sizes)
         self.filters = nn.ParameterList(
@@ -129,8 +140,24 @@ class OrientedFilterBank(nn.Module):
             (torch.Size([4, 2, 5, 5]), (2, 2))
         """
         return kept_while_unchanged(
-            self._kept, ("bank", i), (self.filters[i],), lambda: self.rotators[i](self.filters[i])
+            self._kept, ("bank", i), (self.filters[i],), lambda: self._rotated(i), extra=(self.channel_span,)
         )
+
+    def _rotated(self, i: int) -> Tensor:
+        bank = self.rotators[i](self.filters[i])
+        if self.channel_span is None:
+            return bank
+        # the filter's channels are orientation bins over channel_span: turning the filter by
+        # theta_t turns every orientation it holds, so its channels roll by theta_t / bin width
+        channels = bank.shape[1]
+        steps = [2 * math.pi * t / self.num_orientations / (self.channel_span / channels) for t in range(len(bank))]
+        turned = []
+        for t, step in enumerate(steps):
+            low = math.floor(step + 1e-9)
+            frac = step - low if step - low > 1e-9 else 0.0
+            rolled = torch.roll(bank[t], low, 0)
+            turned.append(rolled if frac == 0.0 else (1 - frac) * rolled + frac * torch.roll(bank[t], low + 1, 0))
+        return torch.stack(turned)
 
     def uses_fft(self, i: int, backward: bool = False) -> bool:
         """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken).
@@ -233,7 +260,7 @@ class OrientedFilterBank(nn.Module):
             ("spectrum", i),
             (self.filters[i],),
             lambda: _filter_spectrum(self.bank(i), rot.anchor, self.stride, size),
-            extra=size,
+            extra=(size, self.channel_span),
         )
 
 
