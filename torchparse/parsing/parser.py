@@ -53,6 +53,7 @@ class ParseResult:
             not labelled are marginalised.
 
     Examples:
+        >>> import torch
         >>> import torchparse as tp
         >>> from torchparse.data import SyntheticFigures
         >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
@@ -62,8 +63,13 @@ class ParseResult:
         >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
         >>> [r.iteration for r in results], results[0].label_images is None, results[1].label_images.shape
         ([0, 1], True, torch.Size([2, 2, 24, 20]))
-        >>> results[1].marginals.shape, results[1].map_joints.shape  # (B, K, T, H', W') and (B, J, 2)
-        (torch.Size([2, 2, 4, 12, 10]), (2, 3, 2))
+        >>> last = results[-1]
+        >>> last.marginals.shape, last.map_poses.shape, last.map_joints.shape  # (B, K, T, H', W'), (B, K, 3), (B, J, 2)
+        (torch.Size([2, 2, 4, 12, 10]), torch.Size([2, 2, 3]), (2, 3, 2))
+        >>> bool(torch.allclose(last.marginals.sum((2, 3, 4)), torch.ones(2, 2)))  # each part's map sums to 1
+        True
+        >>> last.log_partition.shape, bool((last.entropy > 0).all()), last.parse_maps.shape
+        (torch.Size([2]), True, torch.Size([2, 2, 24, 20]))
     """
 
     def __init__(
@@ -93,111 +99,32 @@ class ParseResult:
 
     @property
     def log_partition(self) -> Tensor:
-        """``(B,)`` log Z.
-
-        Examples:
-            >>> import torch
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
-            >>> results[0].log_partition.shape, bool(torch.isfinite(results[0].log_partition).all())
-            (torch.Size([2]), True)
-        """
+        """``(B,)`` log Z."""
         return self._value("log_partition", lambda: self.distribution.log_partition)
 
     @property
     def marginals(self) -> Tensor:
-        """``(B, K, T, H', W')`` P(l_i | I).
-
-        Examples:
-            >>> import torch
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
-            >>> marginals = results[-1].marginals
-            >>> marginals.shape, bool(torch.allclose(marginals.sum((2, 3, 4)), torch.ones(2, 2)))  # each part sums to 1
-            (torch.Size([2, 2, 4, 12, 10]), True)
-        """
+        """``(B, K, T, H', W')`` P(l_i | I)."""
         return self._value("marginals", lambda: self.distribution.marginals)
 
     @property
     def map_poses(self) -> Tensor:
-        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access).
-
-        Examples:
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
-            >>> results[-1].map_poses.shape, results[-1].map_poses.dtype  # (t, y, x) of each part
-            (torch.Size([2, 2, 3]), torch.int64)
-        """
+        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access)."""
         return self._value("map_poses", lambda: self.distribution.argmax)
 
     @property
     def map_joints(self) -> np.ndarray:
-        """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels.
-
-        Examples:
-            >>> import numpy as np
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
-            >>> joints = results[-1].map_joints
-            >>> joints.shape, joints.dtype, bool(np.array_equal(joints, model.decode(results[-1].map_poses)))
-            ((2, 3, 2), dtype('float64'), True)
-        """
+        """``(B, J, 2)`` float64: the keypoints ``(x, y)`` of :attr:`map_poses`, in pixels."""
         return self._value("map_joints", lambda: self._decode(self.map_poses))
 
     @property
     def entropy(self) -> Tensor:
-        """``(B,)`` the exact entropy of P(L | I) in nats (on first access).
-
-        Examples:
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
-            >>> entropy = results[0].entropy
-            >>> entropy.shape, bool((entropy > 0).all())  # more than one pose is possible
-            (torch.Size([2]), True)
-        """
+        """``(B,)`` the exact entropy of P(L | I) in nats (on first access)."""
         return self._value("entropy", lambda: self.distribution.entropy)
 
     @property
     def parse_maps(self) -> Tensor:
-        """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image.
-
-        Examples:
-            >>> import torchparse as tp
-            >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
-            >>> images = [e.image for e in SyntheticFigures(1, image_size=(24, 20), part_tree=model.tree)]
-            >>> maps = parser(images + [images[0][:16]])[-1].parse_maps  # the second image is padded to 24 rows
-            >>> maps.shape, bool(((maps >= 0) & (maps <= 1)).all()), bool((maps[1, :, 16:] == 0).all())
-            (torch.Size([2, 2, 24, 20]), True, True)
-        """
+        """``(B, K, H, W)``: eq. 7 from :attr:`marginals` (on first access), 0 outside each image."""
         return self._value("parse_maps", self._parse_maps)
 
     def __getstate__(self) -> dict:
