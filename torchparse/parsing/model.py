@@ -65,8 +65,10 @@ class PoseModel(nn.Module):
         >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
         >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
         >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
-        >>> model.crf.num_parts, model.crf.grid_size(16, 12)
-        (2, (8, 6))
+        >>> model.crf.num_parts, model.num_orientations, model.stride, model.crf.grid_size(16, 12)
+        (2, 4, 2, (8, 6))
+        >>> model.device, model.dtype  # where the weights are
+        (device(type='cpu'), torch.float32)
         >>> model.posterior(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)]).marginals.shape  # (B, K, T, H', W')
         torch.Size([2, 2, 4, 8, 6])
     """
@@ -112,30 +114,12 @@ class PoseModel(nn.Module):
 
     @property
     def num_orientations(self) -> int:
-        """``T``.
-
-        Examples:
-            >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> model.num_orientations
-            4
-        """
+        """``T``."""
         return self.crf.num_orientations
 
     @property
     def stride(self) -> int:
-        """State-grid step in pixels.
-
-        Examples:
-            >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> model.stride, model.crf.grid_size(16, 12)  # a state per 2 x 2 pixels
-            (2, (8, 6))
-        """
+        """State-grid step in pixels."""
         return self.crf.stride
 
     # -- plain-data form ---------------------------------------------------------------------------
@@ -210,30 +194,12 @@ class PoseModel(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        """Where the model's weights are.
-
-        Examples:
-            >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> model.device
-            device(type='cpu')
-        """
+        """Where the model's weights are."""
         return self.crf.filter_bank.filters[0].device
 
     @property
     def dtype(self) -> torch.dtype:
-        """The dtype of the model's weights.
-
-        Examples:
-            >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
-            >>> model.dtype, model.double().dtype
-            (torch.float32, torch.float64)
-        """
+        """The dtype of the model's weights."""
         return self.crf.filter_bank.filters[0].dtype
 
     def encode(
