@@ -41,7 +41,7 @@ from torchparse import (
 from torchparse.core import native
 from torchparse.data import MirroredDataset, ParseDataset, SyntheticFigures
 from torchparse.learning import Prepared, TrainConfig, pad_batch, prepare, subset, train, unreachable_poses
-from torchparse.parsing.pretrained import pretrained_checkpoint
+from torchparse.parsing.pretrained import PRETRAINED, pretrained, pretrained_checkpoint
 
 DEFAULT_PARSE = "../shared/data/PARSE"
 
@@ -280,6 +280,22 @@ class Bench:
         self.add("parse", "counted FLOPs per image (matmul/conv only)", batch, None, note)
 
     @torch.inference_mode()
+    def people(self, images: list[np.ndarray]) -> None:
+        """The shipped ``people`` model (a CNN under the tree CRF): its full parse from RGB, as
+        ``python -m torchparse parse`` runs it, at every batch size in ``--batches``."""
+        if "people" not in PRETRAINED:
+            self.add("people", "no pretrained 'people' model in this checkout", 0, None)
+            return
+        parser = pretrained("people", self.device)
+        label = f"full parse from RGB ({parser.iterations} re-parses)"
+        for batch in self.args.batches:
+            chunk = (images * (-(-batch // len(images))))[:batch]
+            whole = self.time(lambda chunk=chunk: final_parse(parser(chunk)))
+            self.add("people", label, batch, whole, f"{batch / whole['median_s']:.1f} images/s")
+            feats = parser.prepare(chunk)[0].to(self.device)
+            self.add("people", "  CNN features", batch, self.time(lambda x=feats: parser.edge_model.feature_maps(x)))
+
+    @torch.inference_mode()
     def profile(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
         """The full parse under torch.profiler, by stage (the parser's ``torchparse.*`` ranges)."""
         final_parse(parser(images))
@@ -506,6 +522,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-train", dest="train", action="store_false", help="skip the training rows")
     p.add_argument("--no-scaling", dest="scaling", action="store_false", help="skip the scaling rows")
     p.add_argument("--no-methods", dest="methods", action="store_false", help="skip the unary methods' rows")
+    p.add_argument("--no-people", dest="people", action="store_false", help="skip the people model's rows")
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
     p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
@@ -545,6 +562,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = human_parser(args.orientations, bench.device)
     if args.parse:
         bench.per_image(parser, images)
+        save()
+    if args.people:
+        bench.people(images)
         save()
     if args.methods:
         bench.unary_methods(parser, images)

@@ -424,3 +424,33 @@ def test_resized_and_first_images_scale_joints_with_the_image():
         FirstImages(data, 2)[2]
     with pytest.raises(ValueError, match="longest_side"):
         Resized(data, 2)
+
+
+# ---------------------------------------------------------------- LSP-extended
+
+LSPET_DIR = DATA / "lspet"
+
+
+@needs(LSPET_DIR)
+def test_lsp_extended_reads_its_own_layout_and_flags():
+    from torchparse.data import LSPExtendedDataset
+
+    ds = LSPExtendedDataset(LSPET_DIR)
+    assert len(ds) == 5000 and ds.names[0] == "im00001.jpg" and ds.joint_names == PARSE_JOINTS
+    labelled = np.isfinite(ds._joints).all(-1)
+    assert 0.86 < labelled.mean() < 0.90  # the README: 88% annotated (flag 1)
+    ex = ds[0]
+    width = ex.image.shape[1]
+    assert not ex.labelled[0] and np.isnan(ex.joints[0]).all()  # flag 0: junk coordinates, unlabelled
+    assert (ex.joints[ex.labelled] > -2).all() and (ex.joints[ex.labelled, 0] < width + 2).all()
+    assert len(LSPExtendedDataset(LSPET_DIR, limit=7)) == 7
+    with pytest.raises(ValueError, match=r"LSP-extended's layout.*LSPExtendedDataset"):
+        LSPDataset(LSPET_DIR)
+
+
+@needs(LSP_DIR)
+def test_lsp_extended_refuses_lsp_labels():
+    from torchparse.data import LSPExtendedDataset
+
+    with pytest.raises(ValueError, match="LSP's layout: read it with LSPDataset"):
+        LSPExtendedDataset(LSP_DIR)

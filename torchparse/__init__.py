@@ -26,6 +26,7 @@ from .parsing.parser import IterativeParser, ParseResult, load_parser
 from .parsing.pose import PartGeometry, PartSpec, PartTree, fit_geometry
 from .parsing.pretrained import pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
+from .unary.conv import ConvFeatures, feature_module, feature_module_config
 from .unary.features import EdgeFeatures
 from .unary.filters import OrientedFilterBank, oriented_filter_responses
 from .unary.gradients import OrientedGradients
@@ -35,6 +36,7 @@ __all__ = [
     "HUMAN10_NAMES",
     "BinnedPairwise",
     "ColourSettings",
+    "ConvFeatures",
     "EdgeFeatures",
     "FilterRotator",
     "IterativeParser",
@@ -54,6 +56,8 @@ __all__ = [
     "TreeCRF",
     "UnsupportedPoseError",
     "clear_caches",
+    "feature_module",
+    "feature_module_config",
     "fit_geometry",
     "keep_freed_memory",
     "load_parser",

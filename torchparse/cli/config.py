@@ -6,7 +6,7 @@ the data) and what follows from them alone: the part tree and the edge features.
 Examples:
     >>> from torchparse.cli import DATASETS
     >>> DATASETS
-    ('synthetic', 'parse', 'lsp', 'coco')
+    ('synthetic', 'parse', 'lsp', 'lspet', 'coco')
 """
 
 from __future__ import annotations
@@ -15,13 +15,20 @@ import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from torch import nn
+
 from ..parsing.pose import PartTree
+from ..unary.conv import ConvFeatures
 from ..unary.features import EdgeFeatures
+from ..unary.gradients import OrientedGradients
 from .common import UsageError
 
-__all__ = ["DATASETS", "RunConfig", "config_from", "featurizer", "part_tree_for", "plain_config"]
+__all__ = ["DATASETS", "MODULE_FEATURES", "RunConfig", "config_from", "featurizer", "part_tree_for", "plain_config"]
 
-DATASETS = ("synthetic", "parse", "lsp", "coco")
+DATASETS = ("synthetic", "parse", "lsp", "lspet", "coco")
+
+MODULE_FEATURES = ("conv", "gradients")
+"""``--features`` that name a feature module trained with the model (it reads the image itself)."""
 
 
 @dataclass
@@ -75,6 +82,13 @@ class RunConfig:
     folds: int = 0
     stacked_iterations: int | None = None
     validation: int = 0
+    conv_width: int = 16
+    conv_depth: int = 6
+    feature_channels: int = 16
+    feature_stride: int = 4
+    augment_rotation: float = 0.0
+    augment_scale: float = 1.0
+    schedule: str = "constant"
 
 
 def config_from(saved: dict, **overrides) -> RunConfig:
@@ -136,7 +150,8 @@ def part_tree_for(config: RunConfig) -> PartTree:
 
 
 def featurizer(config: RunConfig) -> EdgeFeatures:
-    """The edge features of a run (``--features``, ``--edge-blur``).
+    """The edge features of a run (``--features``, ``--edge-blur``); the image itself (``"rgb"``)
+    for a feature module (``--features conv`` or ``gradients``), which computes its own.
 
     Examples:
         >>> from torchparse.cli.config import RunConfig, UsageError, featurizer
@@ -146,9 +161,30 @@ def featurizer(config: RunConfig) -> EdgeFeatures:
         ...     featurizer(RunConfig(features="bad"))
         ... except UsageError as err:
         ...     print(err)  # doctest: +ELLIPSIS
-        --features / --edge-blur: edge features must be 'edges' or 'orientedN' (...), got 'bad'
+        --features / --edge-blur: edge features must be 'edges', 'orientedN' (...) or 'rgb', got 'bad'
+        >>> featurizer(RunConfig(features="conv"))
+        EdgeFeatures(kind='rgb', blur=0.0)
     """
+    if config.features in MODULE_FEATURES:
+        return EdgeFeatures("rgb")
     try:
         return EdgeFeatures(config.features, config.edge_blur)
     except ValueError as err:
         raise UsageError(f"--features / --edge-blur: {err}") from None
+
+
+def feature_module_for(config: RunConfig) -> nn.Module | None:
+    """The feature module a run's model trains (``--features conv`` or ``gradients``), else ``None``.
+
+    Examples:
+        >>> from torchparse.cli.config import RunConfig, feature_module_for
+        >>> feature_module_for(RunConfig(features="conv", conv_width=8, conv_depth=2)).receptive_field
+        49
+        >>> feature_module_for(RunConfig()) is None
+        True
+    """
+    if config.features == "conv":
+        return ConvFeatures(config.conv_width, config.conv_depth, config.feature_channels, config.feature_stride)
+    if config.features == "gradients":
+        return OrientedGradients(bins=config.feature_channels, stride=config.feature_stride)
+    return None

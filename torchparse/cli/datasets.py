@@ -10,6 +10,7 @@ from ..data import (
     FirstImages,
     ImageRange,
     LSPDataset,
+    LSPExtendedDataset,
     MirroredDataset,
     ParseDataset,
     Resized,
@@ -59,6 +60,10 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
         return ParseDataset(root, split)
     if config.dataset == "lsp":
         return LSPDataset(root, split)
+    if config.dataset == "lspet":
+        if split != "train":
+            raise ValueError("LSP-extended is a training set: it has no test split (use it with --extra)")
+        return LSPExtendedDataset(root)
     if config.dataset == "coco":
         name = config.train_json if split == "train" else config.test_json
         return CocoKeypoints(Path(root) / "images", Path(root) / name)

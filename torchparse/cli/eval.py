@@ -26,7 +26,19 @@ def _parser() -> argparse.ArgumentParser:
     source.add_argument("--pretrained", choices=PRETRAINED, help="a model shipped with torchparse")
     p.add_argument("--dataset", choices=DATASETS, help="default: the one the model was trained on")
     p.add_argument("--root", help="data set folder (default: the training root)")
-    p.add_argument("--split", default="test", choices=("train", "test", "all"))
+    p.add_argument(
+        "--split",
+        default="test",
+        choices=("train", "test", "all", "validation"),
+        help="the split to evaluate; 'validation': the last --validation images of the training split (default: "
+        "%(default)s)",
+    )
+    p.add_argument(
+        "--validation",
+        type=int,
+        help="with --split validation: how many of the training split's last images (default: the run's own "
+        "--validation, when the model was trained on the same data set)",
+    )
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
     p.add_argument("--predictions", help="write the final iteration's MAP joints of every image to this JSON file")
     p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file")
@@ -67,8 +79,12 @@ def _eval_run(args: argparse.Namespace) -> int:
     model, checkpoint = load_any(args.checkpoint, args.pretrained, args.device)
     saved = dict(checkpoint.get("run_config", {}))
     if args.dataset and args.dataset != saved.get("dataset"):
-        saved = {**saved, "dataset": args.dataset, "root": None}
+        saved = {**saved, "dataset": args.dataset, "root": None, "validation": 0}
+    if args.validation is not None:
+        saved = {**saved, "validation": args.validation}
     config = config_from(saved)
+    if args.split == "validation" and not config.validation:
+        raise UsageError("error: --split validation needs --validation N (the run held out no images of this data set)")
     if isinstance(model, IterativeParser):
         if args.iterations is not None:
             model.iterations = args.iterations

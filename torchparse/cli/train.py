@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..data.augment import RandomSimilarity
 from ..data.prepared import Prepared, concat_prepared, subset
 from ..evaluation.viz import save_filter_image
 from ..learning.learn import TrainConfig, TrainingInterruptedError, evaluate, train, unreachable_poses
@@ -25,7 +26,16 @@ from ..parsing.pose import PartGeometry, PartTree, fit_geometry
 from ..parsing.region import ColourSettings
 from ..unary.features import EdgeFeatures
 from .common import UsageError, load_model, progress_bar, start
-from .config import DATASETS, RunConfig, config_from, featurizer, part_tree_for, plain_config
+from .config import (
+    DATASETS,
+    MODULE_FEATURES,
+    RunConfig,
+    config_from,
+    feature_module_for,
+    featurizer,
+    part_tree_for,
+    plain_config,
+)
 from .datasets import load_split
 from .reporting import evaluation_batch, metrics_json, metrics_of, print_report, report
 
@@ -48,7 +58,8 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="DATASET=ROOT",
-        help="more training data, e.g. lsp=../shared/data/lsp-train (repeatable; test stays the main data set)",
+        help="more training data, e.g. lsp=../shared/data/lsp-train, or lsp=../shared/data/lsp-train@900 for its "
+        "first 900 images (repeatable; test stays the main data set)",
     )
     p.add_argument("--longest-side", type=int, help="scale every image to this longer side (pixels)")
     p.add_argument("--extra-images", type=int, help="use only the first N images of each --extra data set")
@@ -68,9 +79,21 @@ def _parser() -> argparse.ArgumentParser:
         "test_images",
         "clutter",
         "colour_bins",
+        "conv_width",
+        "conv_depth",
+        "feature_channels",
+        "feature_stride",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
-    for name in ("lr", "weight_decay", "edge_blur", "colour_prior", "bin_coverage"):
+    for name in (
+        "lr",
+        "weight_decay",
+        "edge_blur",
+        "colour_prior",
+        "bin_coverage",
+        "augment_rotation",
+        "augment_scale",
+    ):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
     p.add_argument(
         "--folds",
@@ -111,7 +134,19 @@ def _parser() -> argparse.ArgumentParser:
         help="label images: the clipped colour log-ratio (soft) or the paper's test P(fg) > P(bg) (binary)",
     )
     p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
-    p.add_argument("--features", default=defaults.features, help="'edges' (paper) or 'orientedN' (N edge channels)")
+    p.add_argument(
+        "--schedule",
+        choices=("constant", "cosine"),
+        default=defaults.schedule,
+        help="learning rate over the run: constant, or falling to 0 along half a cosine (default: %(default)s)",
+    )
+    p.add_argument(
+        "--features",
+        default=defaults.features,
+        help="'edges' (paper), 'orientedN' (N edge channels), or a feature module trained with the model: 'conv' "
+        "(a small CNN: --conv-width, --conv-depth) or 'gradients' (oriented gradients), each with "
+        "--feature-channels and --feature-stride (default: %(default)s)",
+    )
     p.add_argument("--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images")
     p.add_argument("--image-size", type=int, nargs=2, default=defaults.image_size, metavar=("H", "W"))
     p.add_argument(
@@ -145,10 +180,25 @@ def _check_settings(config: RunConfig) -> None:
         problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
     if config.validation < 0:
         problems.append(f"--validation must be >= 0, got {config.validation}")
+    if config.features in MODULE_FEATURES and config.stride % config.feature_stride:
+        problems.append(f"--feature-stride {config.feature_stride} must divide --stride {config.stride}")
+    if config.augment_rotation < 0 or config.augment_scale < 1:
+        problems.append(
+            f"--augment-rotation must be >= 0 and --augment-scale >= 1, got {config.augment_rotation} and "
+            f"{config.augment_scale}"
+        )
     if not 0 < config.bin_coverage <= 1:
         problems.append(f"--bin-coverage must be in (0, 1], got {config.bin_coverage}")
     try:
-        TrainConfig(config.epochs, config.batch_size, config.lr, config.weight_decay, config.optimizer, config.seed)
+        TrainConfig(
+            config.epochs,
+            config.batch_size,
+            config.lr,
+            config.weight_decay,
+            config.optimizer,
+            config.seed,
+            config.schedule,
+        )
     except ValueError as err:
         problems.append(str(err))
     if problems:
@@ -166,15 +216,28 @@ def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
     mirror = _mirrors(config)
     parts = [load_split(config, "train", mirror=mirror, features=features)]
     for item in config.extra:
-        name, _, root = item.partition("=")
-        if name not in DATASETS or not root:
-            raise UsageError(f"--extra must be DATASET=ROOT with DATASET in {DATASETS}, got {item!r}")
+        name, root, count = extra_dataset(item)
         extra_config = config_from(plain_config(config), dataset=name, validation=0)
-        parts.append(load_split(extra_config, "train", root, mirror, features, config.extra_images))
+        parts.append(load_split(extra_config, "train", root, mirror, features, count or config.extra_images))
     data = parts[0] if len(parts) == 1 else concat_prepared(parts)
     data = labelled_poses(data, part_tree_for(config))
     logger.info("%d training images%s", len(data), " (with mirrors)" if mirror else "")
     return data
+
+
+def extra_dataset(item: str) -> tuple[str, str, int | None]:
+    """``(dataset, root, count)`` of an ``--extra DATASET=ROOT[@N]`` (``N``: its first ``N`` images).
+
+    Examples:
+        >>> from torchparse.cli.train import extra_dataset
+        >>> extra_dataset("lsp=../shared/data/lsp-train@900"), extra_dataset("lspet=data/lspet")
+        (('lsp', '../shared/data/lsp-train', 900), ('lspet', 'data/lspet', None))
+    """
+    name, _, root = item.partition("=")
+    root, at, count = root.rpartition("@") if "@" in root else (root, "", "")
+    if name not in DATASETS or not root or (at and not (count.isdigit() and int(count) > 0)):
+        raise UsageError(f"--extra must be DATASET=ROOT or DATASET=ROOT@N with DATASET in {DATASETS}, got {item!r}")
+    return name, root, int(count) if at else None
 
 
 def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
@@ -275,7 +338,14 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     }
 
     history = train(
-        edge_model, train_data, train_config(config, config.epochs), edge_path, edge_resume, progress, payload
+        edge_model,
+        train_data,
+        train_config(config, config.epochs),
+        edge_path,
+        edge_resume,
+        progress,
+        payload,
+        augment=augmentation(config),
     )
     logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in history))
     if rank == 0:
@@ -330,6 +400,23 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     return 0
 
 
+def augmentation(config: RunConfig) -> RandomSimilarity | None:
+    """The random turns and scalings of the edge model's training images (``--augment-rotation``,
+    ``--augment-scale``), or ``None``.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig
+        >>> from torchparse.cli.train import augmentation
+        >>> augmentation(RunConfig(augment_rotation=15, augment_scale=1.2))
+        RandomSimilarity(rotation=15, scale=1.2)
+        >>> augmentation(RunConfig()) is None
+        True
+    """
+    if config.augment_rotation == 0 and config.augment_scale == 1:
+        return None
+    return RandomSimilarity(config.augment_rotation, config.augment_scale)
+
+
 def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainConfig:
     """The optimiser settings of a run, for ``epochs`` epochs (of the region model: ``region``).
 
@@ -337,10 +424,10 @@ def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainC
         >>> from torchparse.cli import RunConfig
         >>> from torchparse.cli.train import train_config
         >>> train_config(RunConfig(region_weight_decay=0.5), 3, region=True)
-        TrainConfig(epochs=3, batch_size=8, lr=0.02, weight_decay=0.5, optimizer='adam', seed=0)
+        TrainConfig(epochs=3, batch_size=8, lr=0.02, weight_decay=0.5, optimizer='adam', seed=0, schedule='constant')
     """
     decay = config.region_weight_decay if region and config.region_weight_decay is not None else config.weight_decay
-    return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed)
+    return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed, config.schedule)
 
 
 def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
@@ -387,6 +474,7 @@ def edge_model_of(config: RunConfig, geometry: PartGeometry, channels: int) -> P
         config.stride,
         channels,
         orientation_prior=config.orientation_prior,
+        features=feature_module_for(config),
     )
 
 

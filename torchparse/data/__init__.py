@@ -3,7 +3,7 @@
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
 from .coco import CocoKeypoints
 from .images import ImageFiles, ImageReadError, image_paths, read_rgb
-from .lsp import LSPDataset
+from .lsp import LSPDataset, LSPExtendedDataset
 from .matfile import load_mat
 from .parse import ParseDataset
 from .synthetic import SyntheticFigures
@@ -28,6 +28,7 @@ __all__ = [
     "ImageReadError",
     "JointDataset",
     "LSPDataset",
+    "LSPExtendedDataset",
     "MirroredDataset",
     "ParseDataset",
     "Resized",

@@ -54,7 +54,7 @@ class TrainConfig:
     Examples:
         >>> from torchparse.learning import TrainConfig
         >>> TrainConfig(epochs=1, batch_size=4)
-        TrainConfig(epochs=1, batch_size=4, lr=0.02, weight_decay=0.001, optimizer='adam', seed=0)
+        TrainConfig(epochs=1, batch_size=4, lr=0.02, weight_decay=0.001, optimizer='adam', seed=0, schedule='constant')
         >>> TrainConfig(optimizer="lbfgs")
         Traceback (most recent call last):
         ...
@@ -67,6 +67,9 @@ class TrainConfig:
     weight_decay: float = 1e-3
     optimizer: str = "adam"
     seed: int = 0
+    schedule: str = "constant"
+    """``"constant"``, or ``"cosine"``: the learning rate falls from ``lr`` to 0 along half a
+    cosine over all the steps of all the epochs."""
 
     def __post_init__(self) -> None:
         problems = []
@@ -80,6 +83,8 @@ class TrainConfig:
             problems.append(f"weight_decay must be >= 0 and finite, got {self.weight_decay!r}")
         if self.optimizer not in ("adam", "sgd"):
             problems.append(f"optimizer must be 'adam' or 'sgd', got {self.optimizer!r}")
+        if self.schedule not in ("constant", "cosine"):
+            problems.append(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -98,6 +103,32 @@ def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[T
     feats = pad_batch([data.features[i] for i in index]).to(model.device, model.dtype)
     poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
     return feats, poses, known, sizes
+
+
+def _augmented_inputs(
+    model: PoseModel, data: Prepared, index: list[int], augment: Callable, seed: int
+) -> tuple[Tensor, Tensor, Tensor, list]:
+    """:func:`_batch_inputs` of randomly transformed examples; those whose transformed labelled
+    parts leave the pairwise support are used as they are."""
+    generator = torch.Generator().manual_seed(seed)
+    feats, joints = zip(*(augment(data.features[i], data.joints[i], generator) for i in index), strict=True)
+    feats = list(feats)
+    sizes = [data.sizes[i] for i in index]
+    poses, known = model.encode(np.stack(joints), data.labelled[index], sizes)
+    plain_poses, plain_known = model.encode(data.joints[index], data.labelled[index], sizes)
+    for b in _outside_support(model, poses, known).nonzero().flatten().tolist():
+        feats[b], poses[b], known[b] = data.features[index[b]], plain_poses[b], plain_known[b]
+    return pad_batch(feats).to(model.device, model.dtype), poses, known, sizes
+
+
+def _outside_support(model: PoseModel, poses: Tensor, known: Tensor) -> Tensor:
+    """``(B,)`` whether some pair of known parts lies outside the pairwise bins."""
+    outside = torch.zeros(len(poses), dtype=torch.bool, device=poses.device)
+    pairwise = model.crf.pairwise()
+    for i, j in enumerate(model.crf.skeleton.parents):
+        if j >= 0:
+            outside |= torch.isinf(pairwise.score(i, poses[:, i], poses[:, j])) & known[:, i] & known[:, j]
+    return outside
 
 
 def _batch_edge_unaries(model: PoseModel, data: Prepared, index: list[int]) -> Tensor | None:
@@ -125,11 +156,7 @@ def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) ->
     bad: list[int] = []
     for index in batches(data, batch_size):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
-        outside = torch.zeros(len(index), dtype=torch.bool, device=poses.device)
-        pairwise = model.crf.pairwise()
-        for i, j in enumerate(model.crf.skeleton.parents):
-            if j >= 0:
-                outside |= torch.isinf(pairwise.score(i, poses[:, i], poses[:, j])) & known[:, i] & known[:, j]
+        outside = _outside_support(model, poses, known)
         bad.extend(index[b] for b in outside.nonzero().flatten().tolist())
         keep = ~outside
         feats, poses, known = feats[keep], poses[keep], known[keep]
@@ -138,8 +165,13 @@ def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) ->
         latent = (~known.all(1)).nonzero().flatten().tolist()
         if not latent:
             continue
+        # Reachability depends on the support and the pairwise bins only, not on the unaries' values:
+        # zero unaries spare the features and filters (a feature module's CNN above all).
+        shape = tuple(feats.shape[-2:])
+        flat = torch.zeros(len(latent), model.crf.num_parts, model.num_orientations, *model.grid_size(*shape))
+        phi = model.with_support(flat.to(model.device, model.dtype), [sizes[b] for b in latent], shape)
         with torch.no_grad():
-            nll = model.nll(feats[latent], poses[latent], [sizes[b] for b in latent], known=known[latent])
+            nll = model.nll_unaries(phi, poses[latent], known=known[latent])
         bad.extend(index[latent[b]] for b in (~torch.isfinite(nll)).nonzero().flatten().tolist())
     return bad
 
@@ -211,6 +243,7 @@ def train(
     resume: dict | None = None,
     progress: Callable | None = None,
     extra_payload: dict | None = None,
+    augment: Callable | None = None,
 ) -> list[float]:
     """Fit the model's CRF parameters by minimising the mean of -log P(L_gt | I).
 
@@ -224,6 +257,12 @@ def train(
         progress: optional wrapper of the batch iterator (e.g. a tqdm factory) taking
             ``(iterable, total, description)`` and returning an iterable with ``set_postfix``.
         extra_payload: plain data stored in every checkpoint (e.g. the data set's name).
+        augment: optionally, a random transform of each example, ``augment(features (C, h, w),
+            joints (J, 2), generator) -> (features, joints)`` (e.g.
+            :class:`~torchparse.data.augment.RandomSimilarity` for a model that reads images),
+            drawn afresh for every batch from a generator seeded by the step (so that a resumed
+            run draws the same); an example whose transformed pose leaves the model's support
+            is used as it is.
 
     Returns:
         The mean training loss of every epoch (including those before a resume).
@@ -259,7 +298,8 @@ def train(
         history = list(resume.get("history", []))
         start_epoch = int(resume["epoch"])
     partial = (resume or {}).get("partial")  # stopped inside an epoch: where, and its loss so far
-    step = start_epoch * math.ceil(len(data) / config.batch_size) + (partial["batches"] if partial else 0)
+    per_epoch = math.ceil(len(data) / config.batch_size)
+    step = start_epoch * per_epoch + (partial["batches"] if partial else 0)
 
     def payload(epoch: int, **more) -> dict:
         return {
@@ -284,8 +324,15 @@ def train(
             iterator = todo if progress is None else progress(todo, len(todo), f"epoch {epoch + 1}/{config.epochs}")
             for index in iterator:
                 shard, weight = shard_batch(index, rank, world)
-                feats, poses, known, sizes = _batch_inputs(model, data, shard)
+                if augment is None:
+                    feats, poses, known, sizes = _batch_inputs(model, data, shard)
+                else:
+                    seed = (config.seed * 1_000_003 + step) * 64 + rank
+                    feats, poses, known, sizes = _augmented_inputs(model, data, shard, augment, seed)
                 shard_sum = net(feats, poses, sizes, known, _batch_edge_unaries(model, data, shard)) * weight
+                if augment is not None and not bool(torch.isfinite(shard_sum)):  # no pose joins the turned labels
+                    feats, poses, known, sizes = _batch_inputs(model, data, shard)
+                    shard_sum = net(feats, poses, sizes, known, _batch_edge_unaries(model, data, shard)) * weight
                 # every process sees the whole batch's loss and anyone's stop request
                 stats = torch.stack([shard_sum.detach().double().cpu(), torch.tensor(float(stop.requested))])
                 if world > 1:
@@ -295,6 +342,7 @@ def train(
                     raise FloatingPointError(
                         f"loss became {loss} at step {step} (epoch {epoch + 1}); the last checkpoint is kept"
                     )
+                _set_learning_rate(optimizer, config, step, config.epochs * per_epoch)
                 optimizer.zero_grad(set_to_none=True)
                 # DistributedDataParallel averages over processes: scale so that the mean is the batch's
                 (shard_sum * (world / len(index))).backward()
@@ -326,6 +374,15 @@ def train(
             if stop_seen and epoch + 1 < config.epochs:
                 raise TrainingInterruptedError(f"stopped at the end of epoch {epoch + 1}", checkpoint)
     return history
+
+
+def _set_learning_rate(optimizer: torch.optim.Optimizer, config: TrainConfig, step: int, total: int) -> None:
+    """The learning rate of ``step`` of ``total`` under the configured schedule."""
+    lr = config.lr
+    if config.schedule == "cosine":
+        lr = 0.5 * config.lr * (1 + math.cos(math.pi * min(step, total) / max(total, 1)))
+    for group in optimizer.param_groups:
+        group["lr"] = lr
 
 
 class _SummedLoss(torch.nn.Module):

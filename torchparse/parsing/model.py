@@ -12,14 +12,16 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core import fastpaths
 from ..core.crf import TreeCRF
 from ..core.distribution import PoseDistribution
 from ..core.skeleton import Skeleton
+from ..unary.conv import feature_channels, feature_module, feature_module_config
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
-from .region import ColourSettings, part_groups
+from .region import ColourSettings, parse_maps, part_groups
 
 __all__ = ["PoseModel", "RegionModel", "UnsupportedPoseError", "clamp_unary", "model_from_config"]
 
@@ -53,11 +55,17 @@ class PoseModel(nn.Module):
             (``orientation_prior``, ``(K, T)``, starting at 0), added to each part's unary: the
             tree's pairwise terms only relate a part to its parent, so without it nothing in the
             model prefers an upright figure to an upside-down one.
+        features: optionally, a feature module (:class:`~torchparse.ConvFeatures` or
+            :class:`~torchparse.OrientedGradients`) that the model applies to its input first, so
+            that it is trained with the CRF; its ``stride`` must divide ``stride``. The input is
+            then float RGB ``(B, 3, H, W)`` in ``[0, 1]``, ``in_channels`` is taken from the
+            module, and the part filters and the CRF work on the module's coarser grid.
 
     Convention:
-        Keypoints are ``(x, y)`` in 0-based pixels of the feature map (= the image). Feature maps
-        of a batch share one size; ``sizes`` gives each image's real ``(h, w)``: states whose anchor
-        falls outside it are forbidden, so each image's distribution is its own.
+        Keypoints are ``(x, y)`` in 0-based pixels of the input (the image; a feature module's
+        coarser output is scaled back by its stride). Inputs of a batch share one size; ``sizes``
+        gives each image's real ``(h, w)``: states whose anchor falls outside it are forbidden, so
+        each image's distribution is its own.
 
     Examples:
         >>> import torch
@@ -83,23 +91,31 @@ class PoseModel(nn.Module):
         angle_bin_size: int = 1,
         part_channels: Sequence[Sequence[int]] | None = None,
         orientation_prior: bool = False,
+        features: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.tree = tree
         self.geometry = geometry
-        skeleton = Skeleton(tree.names, tree.parents, geometry.part_sizes, tree.symmetric_pairs)
+        self.features = features
+        scale = 1 if features is None else features.stride
+        if stride % scale:
+            raise ValueError(f"the feature module's stride ({scale}) must divide the model's stride ({stride})")
+        if features is not None:
+            in_channels = feature_channels(features)
+        sizes = [(max(1, round(length / scale)), max(1, round(width / scale))) for length, width in geometry.part_sizes]
+        skeleton = Skeleton(tree.names, tree.parents, sizes, tree.symmetric_pairs)
         self.crf = TreeCRF(
             skeleton,
             in_channels,
             num_orientations,
-            stride,
+            stride // scale,
             num_bins=geometry.num_bins,
             bin_size=geometry.bin_size,
             angle_bin_size=angle_bin_size,
             part_channels=part_channels,
         )
-        for part, mu in zip(self.crf.parts, geometry.mean_offsets, strict=True):
-            part.set_mean_offset(mu)
+        for part, (dy, dx) in zip(self.crf.parts, geometry.mean_offsets, strict=True):
+            part.set_mean_offset((dy / scale, dx / scale))
         self.settings = {
             "num_orientations": num_orientations,
             "stride": stride,
@@ -107,6 +123,7 @@ class PoseModel(nn.Module):
             "angle_bin_size": angle_bin_size,
             "part_channels": None if part_channels is None else [list(c) for c in part_channels],
             "orientation_prior": bool(orientation_prior),
+            "features": None if features is None else feature_module_config(features),
         }
         self.orientation_prior = (
             nn.Parameter(torch.zeros(len(tree.names), num_orientations)) if orientation_prior else None
@@ -119,8 +136,28 @@ class PoseModel(nn.Module):
 
     @property
     def stride(self) -> int:
-        """State-grid step in pixels."""
-        return self.crf.stride
+        """State-grid step in pixels of the input."""
+        return self.crf.stride * self.feature_stride
+
+    @property
+    def feature_stride(self) -> int:
+        """Input pixels per pixel of the feature map the CRF reads (1 without a feature module)."""
+        return 1 if self.features is None else self.features.stride
+
+    def grid_size(self, height: int, width: int) -> tuple[int, int]:
+        """The state grid ``(H', W')`` of an input of ``height x width`` pixels.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([8.0, 4.0], [3, 3], [(0.0, 0.0), (8.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+            >>> model = tp.PoseModel(tree, geometry, 4, stride=4, features=tp.ConvFeatures(width=4, depth=1, stride=2))
+            >>> model.grid_size(30, 21), model.stride, model.feature_stride, model.crf.stride
+            ((8, 6), 4, 2, 2)
+        """
+        scale = self.feature_stride
+        return self.crf.grid_size(-(-height // scale), -(-width // scale))
 
     # -- plain-data form ---------------------------------------------------------------------------
 
@@ -133,8 +170,8 @@ class PoseModel(nn.Module):
             >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
             >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
             >>> sorted(model.config())  # doctest: +NORMALIZE_WHITESPACE
-            ['angle_bin_size', 'geometry', 'in_channels', 'num_orientations', 'orientation_prior', 'part_channels',
-             'stride', 'tree']
+            ['angle_bin_size', 'features', 'geometry', 'in_channels', 'num_orientations', 'orientation_prior',
+             'part_channels', 'stride', 'tree']
             >>> model.config()["stride"], model.config()["geometry"]["num_bins"]
             (2, [[1, 1], [3, 3]])
         """
@@ -164,6 +201,7 @@ class PoseModel(nn.Module):
             config["angle_bin_size"],
             config.get("part_channels"),
             config.get("orientation_prior", False),
+            None if config.get("features") is None else feature_module(config["features"]),
         )
 
     # -- between keypoints and states --------------------------------------------------------------
@@ -185,7 +223,7 @@ class PoseModel(nn.Module):
         """
         if all(tuple(s) == tuple(shape) for s in sizes):
             return None
-        grid = self.crf.grid_size(*shape)
+        grid = self.grid_size(*shape)
         ys = torch.arange(grid[0], device=self.device) * self.stride
         xs = torch.arange(grid[1], device=self.device) * self.stride
         rows = torch.stack([ys < h for h, _ in sizes])[:, :, None] & torch.stack([xs < w for _, w in sizes])[:, None]
@@ -227,7 +265,7 @@ class PoseModel(nn.Module):
                 None if labelled is None else labelled[b : b + 1],
                 self.num_orientations,
                 self.stride,
-                self.crf.grid_size(h, w),
+                self.grid_size(h, w),
             )
             poses.append(p[0])
             known.append(k[0])
@@ -253,6 +291,29 @@ class PoseModel(nn.Module):
             True
         """
         return decode_poses(self.tree, poses.cpu().numpy(), self.geometry.lengths, self.num_orientations, self.stride)
+
+    def parse_maps(self, marginals: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """The parse maps ``(B, K, H, W)`` of marginals ``(B, K, T, H', W')`` over an input of
+        ``image_size = (H, W)`` (see :func:`~torchparse.parse_maps`); with a feature module they
+        are painted on its grid and resized bilinearly to the input's pixels.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([8.0, 4.0], [3, 3], [(0.0, 0.0), (8.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+            >>> model = tp.PoseModel(tree, geometry, 4, stride=4, features=tp.ConvFeatures(width=4, depth=1, stride=2))
+            >>> marginals = model.posterior(torch.rand(1, 3, 16, 12), [(16, 12)]).marginals
+            >>> model.parse_maps(marginals, (16, 12)).shape
+            torch.Size([1, 2, 16, 12])
+        """
+        scale = self.feature_stride
+        if scale == 1:
+            return parse_maps(marginals, self.crf, image_size)
+        coarse = parse_maps(marginals, self.crf, tuple(-(-n // scale) for n in image_size))
+        fine = F.interpolate(coarse, scale_factor=scale, mode="bilinear", align_corners=False)
+        return fine[..., : image_size[0], : image_size[1]].clamp(0.0, 1.0)
 
     # -- learning and prediction -------------------------------------------------------------------
 
@@ -317,7 +378,43 @@ class PoseModel(nn.Module):
         """
         if edge_unaries is not None:
             raise ValueError("edge_unaries are an input of a region model; an edge model computes its own unaries")
-        return self.crf.unaries(features, self.with_support(unary, sizes, tuple(features.shape[-2:])))
+        support = self.with_support(unary, sizes, tuple(features.shape[-2:]))
+        return self.crf.unaries(self.feature_maps(features), support)
+
+    def responses(self, inputs: Tensor) -> Tensor:
+        """The part filters' responses ``(B, K, T, H', W')`` to an input batch (its feature maps),
+        without each image's support or the orientation prior (see :meth:`unaries`).
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> model.responses(torch.zeros(1, 1, 16, 12)).shape
+            torch.Size([1, 2, 4, 8, 6])
+        """
+        return self.crf.unaries(self.feature_maps(inputs))
+
+    def feature_maps(self, inputs: Tensor) -> Tensor:
+        """What the CRF's filters read: the feature module's output ``(B, C, H / s, W / s)`` for
+        RGB inputs ``(B, 3, H, W)``, or the inputs themselves when the model has no module.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([8.0, 4.0], [3, 3], [(0.0, 0.0), (8.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+            >>> model = tp.PoseModel(tree, geometry, 4, stride=4, features=tp.ConvFeatures(width=4, depth=1, stride=2))
+            >>> model.feature_maps(torch.rand(1, 3, 16, 12)).shape, model.crf.in_channels
+            (torch.Size([1, 32, 8, 6]), 32)
+        """
+        if self.features is None:
+            return inputs
+        if inputs.dim() != 4 or inputs.shape[1] != 3:
+            raise ValueError(f"a model with a feature module reads RGB images (B, 3, H, W), got {tuple(inputs.shape)}")
+        return self.features(inputs)
 
     def nll(
         self,
@@ -431,7 +528,7 @@ class PoseModel(nn.Module):
         """The orientation prior as an additive unary ``(B, K, T, H', W')`` (a broadcast view)."""
         if self.orientation_prior is None:
             return None
-        grid = self.crf.grid_size(*shape)
+        grid = self.grid_size(*shape)
         prior = self.orientation_prior.to(self.dtype)[None, :, :, None, None]
         return prior.expand(batch, -1, -1, *grid)
 
@@ -521,7 +618,7 @@ class RegionModel(PoseModel):
             >>> region.edge_channels, region.crf.in_channels  # edge channels, then one label image per group
             (1, 6)
         """
-        return self.edge_model.settings["in_channels"]
+        return 3 if self.edge_model.features is not None else self.edge_model.settings["in_channels"]
 
     @property
     def num_groups(self) -> int:
@@ -600,7 +697,7 @@ class RegionModel(PoseModel):
         edges, labels = features.split([self.edge_channels, self.num_groups], 1)
         if edge_unaries is None:
             with torch.no_grad():
-                edge_unaries = self.edge_model.crf.unaries(edges)
+                edge_unaries = self.edge_model.responses(edges)
         support = self.with_support(unary, sizes, tuple(features.shape[-2:]))
         phi = self.crf.unaries(labels, support, check_values=check_values)
         weight = self.edge_weight.view(1, -1, 1, 1, 1).to(edge_unaries.dtype)

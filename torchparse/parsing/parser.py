@@ -22,7 +22,7 @@ from ..data.prepared import Prepared, batches, pad_batch
 from ..unary.features import EdgeFeatures
 from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
-from .region import colour_codes, colour_models, label_images, parse_maps
+from .region import colour_codes, colour_models, label_images
 
 __all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data"]
 
@@ -215,7 +215,7 @@ class IterativeParser(nn.Module):
         return feats, pad_batch(rgb), [tuple(im.shape[-2:]) for im in rgb]
 
     def _check_size(self, index: int, size: tuple[int, int]) -> None:
-        lengths, widths = zip(*self.edge_model.crf.skeleton.part_sizes, strict=True)
+        lengths, widths = zip(*self.edge_model.geometry.part_sizes, strict=True)
         if max(size) < max(lengths) or min(size) < max(widths):
             raise ValueError(
                 f"image {index} is {size[0]} x {size[1]} pixels, smaller than the model's parts (the longest is "
@@ -253,7 +253,7 @@ class IterativeParser(nn.Module):
         height, width = edge_features.shape[-2:]
         valid = _valid_mask(sizes, (height, width), edge_features.device)
         if maps is None:
-            maps = parse_maps(marginals, model.crf, (height, width))
+            maps = model.parse_maps(marginals, (height, width))
         codes = colour_codes(rgb.to(edge_features.device), self.region_model.colour.bins)
         colour = self.region_model.colour
         models = colour_models(codes, maps, self.region_model.groups, colour, valid)
@@ -332,7 +332,7 @@ class IterativeParser(nn.Module):
         model: PoseModel = self.edge_model
         # The frozen edge responses serve every iteration: the edge pass and each region pass.
         with record_function("torchparse.unaries"):
-            edge_phi = model.crf.unaries(edge_features)
+            edge_phi = model.responses(edge_features)
             phi = model.with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
@@ -430,7 +430,7 @@ class _ParseMaps:
     def __call__(self) -> Tensor:
         if self.maps is None:
             with record_function("torchparse.parse_maps"):
-                self.maps = parse_maps(self.marginals, self.model.crf, tuple(self.valid.shape[-2:]))
+                self.maps = self.model.parse_maps(self.marginals, tuple(self.valid.shape[-2:]))
         return self.maps
 
     def inside(self) -> Tensor:
@@ -535,9 +535,9 @@ def region_data(
             features[m].extend(region_input[b, :, :h, :w].clone().cpu() for b, (h, w) in enumerate(sizes))
         if with_edge_unaries:
             with torch.no_grad():
-                phi = edge.crf.unaries(feats)
+                phi = edge.responses(feats)
             for b, (h, w) in enumerate(sizes):
-                grid_h, grid_w = edge.crf.grid_size(h, w)
+                grid_h, grid_w = edge.grid_size(h, w)
                 responses.append(phi[b, :, :, :grid_h, :grid_w].clone().cpu())
     return Prepared(
         [f for per_iteration in features for f in per_iteration],

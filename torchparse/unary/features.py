@@ -273,8 +273,9 @@ class EdgeFeatures:
     """The edge features a model was trained on, as plain data, callable on an image.
 
     Attributes:
-        kind: ``"edges"`` (one binary Canny channel, the paper's) or ``"orientedN"`` (``N``
-            orientation channels).
+        kind: ``"edges"`` (one binary Canny channel, the paper's), ``"orientedN"`` (``N``
+            orientation channels) or ``"rgb"``: the image itself as float RGB in ``[0, 1]``, for
+            a model that computes its own features with a module (see :class:`~torchparse.ConvFeatures`).
         blur: sigma of :func:`soften` (0: binary edges).
 
     Calling it on one uint8 RGB image ``(H, W, 3)`` gives float32 ``(C, H, W)``.
@@ -289,8 +290,10 @@ class EdgeFeatures:
     blur: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.kind != "edges" and not (self.kind.startswith("oriented") and self.kind[8:].isdigit()):
-            raise ValueError(f"edge features must be 'edges' or 'orientedN' (e.g. 'oriented4'), got {self.kind!r}")
+        if self.kind not in ("edges", "rgb") and not (self.kind.startswith("oriented") and self.kind[8:].isdigit()):
+            raise ValueError(
+                f"edge features must be 'edges', 'orientedN' (e.g. 'oriented4') or 'rgb', got {self.kind!r}"
+            )
         if self.blur < 0:
             raise ValueError(f"blur must be non-negative, got {self.blur}")
 
@@ -299,12 +302,15 @@ class EdgeFeatures:
         """``C``, the number of feature channels.
 
         Examples:
-            >>> EdgeFeatures("edges").channels, EdgeFeatures("oriented6").channels
-            (1, 6)
+            >>> EdgeFeatures("edges").channels, EdgeFeatures("oriented6").channels, EdgeFeatures("rgb").channels
+            (1, 6, 3)
         """
-        return 1 if self.kind == "edges" else int(self.kind[8:])
+        return {"edges": 1, "rgb": 3}.get(self.kind) or int(self.kind[8:])
 
     def __call__(self, image: np.ndarray | Tensor) -> Tensor:
+        if self.kind == "rgb":
+            pixels = torch.from_numpy(np.ascontiguousarray(_one_image(image, "image"))).permute(2, 0, 1)
+            return soften(pixels.float() / 255, self.blur) if self.blur else pixels.float() / 255
         raw = edge_map(image) if self.kind == "edges" else oriented_edge_map(image, self.channels)
         return soften(raw, self.blur)
 
