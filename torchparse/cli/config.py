@@ -89,6 +89,8 @@ class RunConfig:
     augment_rotation: float = 0.0
     augment_scale: float = 1.0
     schedule: str = "constant"
+    region_images: int | None = None
+    crop_margin: float | None = None
 
 
 def config_from(saved: dict, **overrides) -> RunConfig:

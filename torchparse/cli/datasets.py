@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..data import (
     CocoKeypoints,
+    CroppedToJoints,
     FirstImages,
     ImageRange,
     LSPDataset,
@@ -117,6 +118,8 @@ def load_split(
             raise UsageError(f"--validation {config.validation}: the training split has {len(data)} images")
         cut = len(data) - config.validation
         data = ImageRange(data, 0, cut) if split == "train" else ImageRange(data, cut, len(data))
+    if config.crop_margin is not None and split == "train":
+        data = CroppedToJoints(data, config.crop_margin)
     if config.longest_side:
         data = Resized(data, config.longest_side)
     if limit is not None:

@@ -62,6 +62,12 @@ def _parser() -> argparse.ArgumentParser:
         "first 900 images (repeatable; test stays the main data set)",
     )
     p.add_argument("--longest-side", type=int, help="scale every image to this longer side (pixels)")
+    p.add_argument(
+        "--crop-margin",
+        type=float,
+        help="crop every training image to the box around its labelled joints, widened on each side by this "
+        "fraction of the box's longer side (wide photos then cost what their person does; default: no crop)",
+    )
     p.add_argument("--extra-images", type=int, help="use only the first N images of each --extra data set")
     p.add_argument("--out", default=defaults.out, help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt")
     p.add_argument("--resume", action="store_true", help="continue from OUT/edge.pt and OUT/model.pt")
@@ -113,6 +119,12 @@ def _parser() -> argparse.ArgumentParser:
         "--orientation-prior",
         action="store_true",
         help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
+    )
+    p.add_argument(
+        "--region-images",
+        type=int,
+        help="train the region model on a seeded random N of the training images (its inputs are full-resolution "
+        "label images, kept in memory; default: all)",
     )
     p.add_argument(
         "--stacked-iterations",
@@ -178,6 +190,10 @@ def _check_settings(config: RunConfig) -> None:
         problems.append(f"--region-weight-decay must be >= 0, got {config.region_weight_decay}")
     if config.stacked_iterations is not None and config.stacked_iterations < 1:
         problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
+    if config.crop_margin is not None and config.crop_margin < 0:
+        problems.append(f"--crop-margin must be >= 0, got {config.crop_margin}")
+    if config.region_images is not None and config.region_images < 1:
+        problems.append(f"--region-images must be >= 1, got {config.region_images}")
     if config.validation < 0:
         problems.append(f"--validation must be >= 0, got {config.validation}")
     if config.features in MODULE_FEATURES and config.stride % config.feature_stride:
@@ -238,6 +254,24 @@ def extra_dataset(item: str) -> tuple[str, str, int | None]:
     if name not in DATASETS or not root or (at and not (count.isdigit() and int(count) > 0)):
         raise UsageError(f"--extra must be DATASET=ROOT or DATASET=ROOT@N with DATASET in {DATASETS}, got {item!r}")
     return name, root, int(count) if at else None
+
+
+def region_subset(data: Prepared, count: int | None, seed: int) -> Prepared:
+    """The region model's training images: all of ``data``, or a seeded random ``count`` of them
+    (``--region-images``: its inputs, label images at full resolution, are kept in memory).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared
+        >>> from torchparse.cli.train import region_subset
+        >>> data = Prepared([torch.zeros(1, 4, 6)] * 5, np.zeros((5, 2, 2)), np.ones((5, 2), bool), list("abcde"))
+        >>> len(region_subset(data, None, 0)), len(region_subset(data, 3, 0)), region_subset(data, 3, 0).names
+        (5, 3, ['a', 'b', 'e'])
+    """
+    if count is None or count >= len(data):
+        return data
+    order = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))[:count]
+    return subset(data, sorted(order.tolist()))
 
 
 def labelled_poses(data: Prepared, tree: PartTree) -> Prepared:
@@ -317,7 +351,12 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         if not edge_path.exists():
             raise UsageError(f"--resume: no checkpoint at {edge_path}")
         edge_model, edge_resume = load_model(edge_path, args.device)
-        keep = {"epochs": config.epochs, "region_epochs": config.region_epochs, "out": config.out}
+        keep = {
+            "epochs": config.epochs,
+            "region_epochs": config.region_epochs,
+            "out": config.out,
+            "region_images": config.region_images,
+        }
         config = config_from(edge_resume.get("run_config", {}), **keep)
         logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
         if pipeline_path.exists():
@@ -362,8 +401,9 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
                 config, edge_model.geometry, train_data, features, colour, args, progress, payload
             )
         else:
-            logger.info("label images of the training images from the edge model's parses")
-            region_train = region_data(parser, train_data, evaluation_batch(args.device))
+            chosen = region_subset(train_data, config.region_images, config.seed)
+            logger.info("label images of %d training images from the edge model's parses", len(chosen))
+            region_train = region_data(parser, chosen, evaluation_batch(args.device))
         history = train(
             region_model,
             region_train,

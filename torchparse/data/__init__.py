@@ -8,10 +8,12 @@ from .matfile import load_mat
 from .parse import ParseDataset
 from .synthetic import SyntheticFigures
 from .transforms import (
+    CroppedToJoints,
     FirstImages,
     ImageRange,
     MirroredDataset,
     Resized,
+    crop_to_joints,
     mirror_example,
     mirror_map_from_names,
     resize_example,
@@ -21,6 +23,7 @@ __all__ = [
     "PARSE_JOINTS",
     "PARSE_MIRROR",
     "CocoKeypoints",
+    "CroppedToJoints",
     "Example",
     "FirstImages",
     "ImageFiles",
@@ -33,6 +36,7 @@ __all__ = [
     "ParseDataset",
     "Resized",
     "SyntheticFigures",
+    "crop_to_joints",
     "image_paths",
     "load_mat",
     "mirror_example",

@@ -69,6 +69,17 @@ class Prepared:
         """
         return [tuple(f.shape[-2:]) for f in self.features]
 
+    def size(self, i: int) -> tuple[int, int]:
+        """Example ``i``'s real ``(h, w)`` (without building :attr:`sizes` for all of them).
+
+        Examples:
+            >>> import numpy as np, torch
+            >>> from torchparse.data.prepared import Prepared
+            >>> Prepared([torch.zeros(3, 4, 6)], np.zeros((1, 2, 2)), np.ones((1, 2), bool), ["a"]).size(0)
+            (4, 6)
+        """
+        return tuple(self.features[i].shape[-2:])
+
 
 def prepare(
     examples: Sequence[Example], featurize: Callable[[np.ndarray], Tensor], keep_images: bool = False

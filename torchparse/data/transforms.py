@@ -240,3 +240,62 @@ class Resized(JointDataset):
 
     def __getitem__(self, index: int) -> Example:
         return resize_example(self.dataset[index], self.longest_side)
+
+
+def crop_to_joints(example: Example, margin: float) -> Example:
+    """The example cropped to the box around its labelled joints, widened on every side by
+    ``margin`` times the box's longer side (clipped to the image); joints shifted with it. An
+    example with no labelled joint is returned as it is.
+
+    Training on such crops spends the time on the person and a band of background around it
+    instead of on a wide photo's far background (LSP's images are framed like this).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.data import Example, crop_to_joints
+        >>> joints = np.array([[40.0, 30.0], [60.0, 70.0], [np.nan, np.nan]])
+        >>> flags = np.array([True, True, False])
+        >>> ex = Example(np.zeros((100, 200, 3), np.uint8), joints, flags, flags, "a.png")
+        >>> crop = crop_to_joints(ex, margin=0.25)  # box 20 x 40: widened by 10 on every side
+        >>> crop.image.shape, crop.joints[:2].tolist(), crop.meta["crop_origin"]
+        ((61, 41, 3), [[10.0, 10.0], [30.0, 50.0]], [30, 20])
+    """
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    known = example.labelled & np.isfinite(example.joints).all(-1)
+    if not known.any():
+        return example
+    height, width = example.image.shape[:2]
+    low, high = example.joints[known].min(0), example.joints[known].max(0)
+    pad = margin * float((high - low).max())
+    x0, y0 = (max(0, int(np.floor(v - pad))) for v in low)
+    x1 = min(width, int(np.ceil(high[0] + pad)) + 1)
+    y1 = min(height, int(np.ceil(high[1] + pad)) + 1)
+    image = np.ascontiguousarray(example.image[y0:y1, x0:x1])
+    joints = example.joints - np.array([x0, y0], dtype=example.joints.dtype)
+    return replace(example, image=image, joints=joints, meta={**example.meta, "crop_origin": [x0, y0]})
+
+
+class CroppedToJoints(JointDataset):
+    """Every example cropped around its labelled joints (see :func:`crop_to_joints`).
+
+    Examples:
+        >>> from torchparse.data import CroppedToJoints, SyntheticFigures
+        >>> data = CroppedToJoints(SyntheticFigures(2, image_size=(96, 80), seed=0), margin=0.1)
+        >>> len(data), data[0].image.shape[0] <= 96, data.mirror_map == data.dataset.mirror_map
+        (2, True, True)
+    """
+
+    def __init__(self, dataset: JointDataset, margin: float) -> None:
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.dataset = dataset
+        self.margin = float(margin)
+        self.joint_names = tuple(getattr(dataset, "joint_names", ()))
+        self.mirror_map = tuple(getattr(dataset, "mirror_map", ()))
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Example:
+        return crop_to_joints(self.dataset[index], self.margin)

@@ -99,7 +99,7 @@ def _optimizer(model: PoseModel, config: TrainConfig) -> torch.optim.Optimizer:
 
 
 def _batch_inputs(model: PoseModel, data: Prepared, index: list[int]) -> tuple[Tensor, Tensor, Tensor, list]:
-    sizes = [data.sizes[i] for i in index]
+    sizes = [data.size(i) for i in index]
     feats = pad_batch([data.features[i] for i in index]).to(model.device, model.dtype)
     poses, known = model.encode(data.joints[index], data.labelled[index], sizes)
     return feats, poses, known, sizes
@@ -113,7 +113,7 @@ def _augmented_inputs(
     generator = torch.Generator().manual_seed(seed)
     feats, joints = zip(*(augment(data.features[i], data.joints[i], generator) for i in index), strict=True)
     feats = list(feats)
-    sizes = [data.sizes[i] for i in index]
+    sizes = [data.size(i) for i in index]
     poses, known = model.encode(np.stack(joints), data.labelled[index], sizes)
     plain_poses, plain_known = model.encode(data.joints[index], data.labelled[index], sizes)
     for b in _outside_support(model, poses, known).nonzero().flatten().tolist():
@@ -161,7 +161,7 @@ def unreachable_poses(model: PoseModel, data: Prepared, batch_size: int = 16) ->
         keep = ~outside
         feats, poses, known = feats[keep], poses[keep], known[keep]
         index = [i for i, k in zip(index, keep.tolist(), strict=True) if k]
-        sizes = [data.sizes[i] for i in index]
+        sizes = [data.size(i) for i in index]
         latent = (~known.all(1)).nonzero().flatten().tolist()
         if not latent:
             continue

@@ -477,7 +477,7 @@ def _batch(edge: PoseModel, data: Prepared, images: list[np.ndarray], index: lis
     """Padded edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)`` and sizes of examples ``index``."""
     feats = pad_batch([data.features[i] for i in index]).to(edge.device, edge.dtype)
     rgb = pad_batch([_to_chw(images[i]) for i in index]).to(edge.device)
-    return feats, rgb, [data.sizes[i] for i in index]
+    return feats, rgb, [data.size(i) for i in index]
 
 
 def region_data(
