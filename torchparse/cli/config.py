@@ -90,6 +90,7 @@ class RunConfig:
     augment_scale: float = 1.0
     schedule: str = "constant"
     region_images: int | None = None
+    region_lr: float | None = None
     crop_margin: float | None = None
 
 

@@ -44,6 +44,22 @@ __all__ = ["edge_model_of", "new_edge_model", "train_config", "train_main"]
 logger = logging.getLogger(__name__)
 
 
+_HELP = {
+    "conv_width": "--features conv: channels of the CNN's full-resolution stem, doubled at each halving "
+    "(default: %(default)s)",
+    "conv_depth": "--features conv: residual blocks of dilated convolutions at the output resolution "
+    "(default: %(default)s)",
+    "feature_channels": "--features conv or gradients: channels of the feature map the part filters read "
+    "(default: %(default)s)",
+    "feature_stride": "--features conv or gradients: pixels per feature-map pixel; must divide --stride "
+    "(default: %(default)s)",
+    "augment_rotation": "turn each training image of the edge model by a random angle up to this many degrees, "
+    "drawn afresh every batch (default: %(default)s, none)",
+    "augment_scale": "scale each training image of the edge model by a random factor between 1/S and S "
+    "(default: %(default)s, none)",
+}
+
+
 def _parser() -> argparse.ArgumentParser:
     defaults = RunConfig()
     p = argparse.ArgumentParser(
@@ -90,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
         "feature_channels",
         "feature_stride",
     ):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name), help=_HELP.get(name))
     for name in (
         "lr",
         "weight_decay",
@@ -100,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
         "augment_rotation",
         "augment_scale",
     ):
-        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name), help=_HELP.get(name))
     p.add_argument(
         "--folds",
         type=int,
@@ -120,6 +136,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
     )
+    p.add_argument("--region-lr", type=float, help="learning rate of the region model (default: --lr)")
     p.add_argument(
         "--region-images",
         type=int,
@@ -192,6 +209,8 @@ def _check_settings(config: RunConfig) -> None:
         problems.append(f"--stacked-iterations must be >= 1, got {config.stacked_iterations}")
     if config.crop_margin is not None and config.crop_margin < 0:
         problems.append(f"--crop-margin must be >= 0, got {config.crop_margin}")
+    if config.region_lr is not None and not config.region_lr > 0:
+        problems.append(f"--region-lr must be positive, got {config.region_lr}")
     if config.region_images is not None and config.region_images < 1:
         problems.append(f"--region-images must be >= 1, got {config.region_images}")
     if config.validation < 0:
@@ -356,6 +375,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
             "region_epochs": config.region_epochs,
             "out": config.out,
             "region_images": config.region_images,
+            "region_lr": config.region_lr,
         }
         config = config_from(edge_resume.get("run_config", {}), **keep)
         logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
@@ -467,7 +487,8 @@ def train_config(config: RunConfig, epochs: int, region: bool = False) -> TrainC
         TrainConfig(epochs=3, batch_size=8, lr=0.02, weight_decay=0.5, optimizer='adam', seed=0, schedule='constant')
     """
     decay = config.region_weight_decay if region and config.region_weight_decay is not None else config.weight_decay
-    return TrainConfig(epochs, config.batch_size, config.lr, decay, config.optimizer, config.seed, config.schedule)
+    lr = config.region_lr if region and config.region_lr is not None else config.lr
+    return TrainConfig(epochs, config.batch_size, lr, decay, config.optimizer, config.seed, config.schedule)
 
 
 def new_edge_model(config: RunConfig, data: Prepared, channels: int) -> PoseModel:
