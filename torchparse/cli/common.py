@@ -9,6 +9,8 @@ import sys
 from collections.abc import Iterable
 from pathlib import Path
 
+import torch
+
 from ..allocator import keep_freed_memory
 from ..parsing.checkpoint import load_checkpoint
 from ..parsing.model import PoseModel, RegionModel
@@ -52,8 +54,10 @@ def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False
 
 
 def start(verbose: bool) -> None:
-    """What every command does first: logging, and the allocator kept from page-faulting on
-    every new map (see :mod:`torchparse.allocator`).
+    """What every command does first: logging, the allocator kept from page-faulting on every
+    new map (see :mod:`torchparse.allocator`), and subnormal floats flushed to zero on the CPU
+    (weight decay leaves dead filters of a CNN at subnormal values, and arithmetic on those ran
+    a training step several times slower).
 
     Examples:
         >>> from torchparse.cli.common import start
@@ -63,6 +67,7 @@ def start(verbose: bool) -> None:
         level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
     keep_freed_memory()
+    torch.set_flush_denormal(True)
 
 
 def require_non_negative(args: argparse.Namespace, *names: str) -> None:

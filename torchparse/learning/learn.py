@@ -347,6 +347,7 @@ def train(
                 # DistributedDataParallel averages over processes: scale so that the mean is the batch's
                 (shard_sum * (world / len(index))).backward()
                 optimizer.step()
+                _flush_subnormal_(optimizer)
                 step += 1
                 total += loss * len(index)
                 count += len(index)
@@ -374,6 +375,17 @@ def train(
             if stop_seen and epoch + 1 < config.epochs:
                 raise TrainingInterruptedError(f"stopped at the end of epoch {epoch + 1}", checkpoint)
     return history
+
+
+@torch.no_grad()
+def _flush_subnormal_(optimizer: torch.optim.Optimizer) -> None:
+    """Set parameters that weight decay has shrunk to subnormal values to zero: arithmetic on
+    subnormal floats is many times slower on CPUs (a CNN's dead filters made training steps
+    3x slower) and such values are zero to any precision that matters."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.is_floating_point():
+                p.masked_fill_(p.abs() < torch.finfo(p.dtype).tiny, 0.0)
 
 
 def _set_learning_rate(optimizer: torch.optim.Optimizer, config: TrainConfig, step: int, total: int) -> None:
