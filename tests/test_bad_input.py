@@ -392,3 +392,17 @@ def test_killing_training_at_any_moment_leaves_a_loadable_checkpoint(tmp_path):
         process.wait()
     _, saved = load_checkpoint(out / "edge.pt")
     assert saved["epoch"] >= 1 and saved["epoch"] == len(saved["history"])
+
+
+def test_new_training_options_are_refused_with_their_names(tmp_path):
+    from torchparse.cli import eval_main, train_main
+
+    with pytest.raises(SystemExit, match="needs --validation N"):
+        eval_main(["--pretrained", "parse", "--split", "validation"])
+    with pytest.raises(SystemExit, match=r"--feature-stride 8 must divide --stride 4.*--augment-scale >= 1"):
+        conv = ["--features", "conv", "--stride", "4", "--feature-stride", "8"]
+        train_main(["--out", str(tmp_path), *conv, "--augment-scale", "0.5"])
+    with pytest.raises(SystemExit, match="--extra must be DATASET=ROOT or DATASET=ROOT@N"):
+        train_main(["--out", str(tmp_path), "--extra", "lsp=somewhere@many"])
+    with pytest.raises(SystemExit, match=r"--crop-margin must be >= 0.*--region-lr must be positive"):
+        train_main(["--out", str(tmp_path), "--crop-margin", "-1", "--region-lr", "0"])

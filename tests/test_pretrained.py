@@ -23,9 +23,16 @@ def _image() -> np.ndarray:
     return SyntheticFigures(1, seed=0, image_size=(150, 120))[0].image  # still a valid RGB image
 
 
-@pytest.fixture(scope="module")
-def parser():
-    return tp.pretrained("parse")
+@pytest.fixture(scope="module", params=tp.PRETRAINED)
+def parser(request):
+    return tp.pretrained(request.param)
+
+
+def test_people_is_the_default_and_parse_the_papers_model():
+    assert tp.PRETRAINED == ("people", "parse")
+    people, paper = tp.pretrained(), tp.pretrained("parse")
+    assert isinstance(people.edge_model.features, tp.ConvFeatures) and people.features.kind == "rgb"
+    assert paper.edge_model.features is None and paper.features.kind == "edges"
 
 
 def test_the_pretrained_model_loads_and_parses_an_image(parser):
@@ -39,7 +46,7 @@ def test_the_pretrained_model_loads_and_parses_an_image(parser):
         assert bool(torch.isfinite(r.log_partition).all())
         assert r.parse_maps.shape == (1, 10, *image.shape[:2])
         # every part's anchor lies in the image, so a joint is at most a part's length outside it
-        reach = max(length for length, _ in parser.edge_model.crf.skeleton.part_sizes)
+        reach = max(length for length, _ in parser.edge_model.geometry.part_sizes)
         joints = r.map_joints[0]
         assert ((joints >= -reach) & (joints <= np.array(image.shape[1::-1]) + reach)).all(), joints
     with pytest.raises(ValueError, match="no pretrained model"):

@@ -24,7 +24,7 @@ from .core.skeleton import HUMAN10_NAMES, Skeleton
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
 from .parsing.parser import IterativeParser, ParseResult, load_parser
 from .parsing.pose import PartGeometry, PartSpec, PartTree, fit_geometry
-from .parsing.pretrained import pretrained
+from .parsing.pretrained import PRETRAINED, pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
 from .unary.conv import ConvFeatures, feature_module, feature_module_config
 from .unary.features import EdgeFeatures
@@ -34,6 +34,7 @@ from .unary.rotation import FilterRotator, orientation_angles
 
 __all__ = [
     "HUMAN10_NAMES",
+    "PRETRAINED",
     "BinnedPairwise",
     "ColourSettings",
     "ConvFeatures",

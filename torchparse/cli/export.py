@@ -7,6 +7,8 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
+
 from ..parsing.checkpoint import save_checkpoint
 from ..parsing.model import RegionModel
 from ..parsing.parser import IterativeParser
@@ -18,8 +20,8 @@ __all__ = ["export_main"]
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m torchparse export",
-        description="Write a pipeline checkpoint's weights and settings alone (no optimiser state): "
-        "the file torchparse.parsing.pretrained() ships.",
+        description="Write a pipeline checkpoint's weights and settings alone (no optimiser state; weights "
+        "below the smallest normal float written as 0): the file torchparse.parsing.pretrained() ships.",
     )
     p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
     p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
@@ -62,6 +64,9 @@ def _export_run(args: argparse.Namespace) -> int:
     if not isinstance(model, RegionModel):
         raise UsageError(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
     parser = IterativeParser.from_checkpoint(saved)
+    with torch.no_grad():  # subnormal weights are zero to any precision and slow every CPU product they enter
+        for p in parser.region_model.parameters():
+            p.masked_fill_(p.abs() < torch.finfo(p.dtype).tiny, 0.0)
     if args.iterations is not None:
         parser.iterations = args.iterations
     payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}

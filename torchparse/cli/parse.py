@@ -35,8 +35,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("images", nargs="+", help="image files or folders of them")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--checkpoint", help="a pipeline model.pt from train.py (default: the pretrained PARSE model)")
-    p.add_argument("--pretrained", default="parse", choices=PRETRAINED)
+    p.add_argument("--checkpoint", help="a pipeline model.pt from train.py (default: a pretrained model)")
+    p.add_argument(
+        "--pretrained",
+        default="people",
+        choices=PRETRAINED,
+        help="the shipped model to parse with: 'people' (a CNN under the tree CRF, the most accurate) or 'parse' "
+        "(the paper's edge model) (default: %(default)s)",
+    )
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
     p.add_argument("--samples", type=int, default=4, help="sampled poses drawn in the picture")
     p.add_argument("--seed", type=int, default=0)

@@ -10,19 +10,25 @@ from .parser import IterativeParser
 
 __all__ = ["PRETRAINED", "pretrained", "pretrained_checkpoint"]
 
-PRETRAINED = ("parse",)
-"""Names of the shipped models. ``"parse"``: the 10-part human pipeline trained on PARSE 1..100
-and their mirror images (the command that makes it is in the README)."""
+PRETRAINED = ("people", "parse")
+"""Names of the shipped models (the commands that make them are in the README):
+
+- ``"people"``: the default, the best at finding people: the 10-part human with a small CNN
+  (:class:`~torchparse.ConvFeatures`) under its part filters at stride 4, trained end to end
+  through the CRF's likelihood on PARSE, LSP and LSP-extended, with the colour re-parses on top.
+- ``"parse"``: the paper's model, edge features and colour re-parses, trained on PARSE 1..100
+  and their mirror images.
+"""
 
 
-def pretrained_checkpoint(name: str = "parse") -> dict:
+def pretrained_checkpoint(name: str = "people") -> dict:
     """The shipped checkpoint dict (plain tensors and data, loaded with ``weights_only=True``).
 
     Examples:
         >>> from torchparse.parsing.pretrained import PRETRAINED, pretrained_checkpoint
         >>> checkpoint = pretrained_checkpoint("parse")
         >>> PRETRAINED, {"model_config", "state_dict", "parser"} <= set(checkpoint), checkpoint["model_config"]["kind"]
-        (('parse',), True, 'region')
+        (('people', 'parse'), True, 'region')
     """
     if name not in PRETRAINED:
         raise ValueError(f"no pretrained model {name!r}; available: {', '.join(PRETRAINED)}")
@@ -33,7 +39,7 @@ def pretrained_checkpoint(name: str = "parse") -> dict:
         return torch.load(fh, map_location="cpu", weights_only=True)
 
 
-def pretrained(name: str = "parse", device: str | torch.device = "cpu") -> IterativeParser:
+def pretrained(name: str = "people", device: str | torch.device = "cpu") -> IterativeParser:
     """The shipped :class:`~torchparse.IterativeParser` ``name`` on ``device``, in eval mode.
 
     Examples:
