@@ -3,6 +3,8 @@
 import sys
 
 from torchparse.cli import eval_main
+from torchparse.cli.common import flush_subnormals
 
 if __name__ == "__main__":
+    flush_subnormals()
     sys.exit(eval_main())

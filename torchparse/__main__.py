@@ -3,6 +3,7 @@
 import sys
 
 from .cli import eval_main, export_main, parse_main, train_main
+from .cli.common import flush_subnormals
 
 COMMANDS = {"train": train_main, "eval": eval_main, "parse": parse_main, "export": export_main}
 
@@ -19,4 +20,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    flush_subnormals()
     sys.exit(main())

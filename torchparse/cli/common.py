@@ -17,7 +17,15 @@ from ..parsing.model import PoseModel, RegionModel
 from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import pretrained, pretrained_checkpoint
 
-__all__ = ["UsageError", "load_any", "load_model", "progress_bar", "require_non_negative", "start"]
+__all__ = [
+    "UsageError",
+    "flush_subnormals",
+    "load_any",
+    "load_model",
+    "progress_bar",
+    "require_non_negative",
+    "start",
+]
 
 
 class UsageError(Exception):
@@ -54,10 +62,8 @@ def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False
 
 
 def start(verbose: bool) -> None:
-    """What every command does first: logging, the allocator kept from page-faulting on every
-    new map (see :mod:`torchparse.allocator`), and subnormal floats flushed to zero on the CPU
-    (weight decay leaves dead filters of a CNN at subnormal values, and arithmetic on those ran
-    a training step several times slower).
+    """What every command does first: logging, and the allocator kept from page-faulting on
+    every new map (see :mod:`torchparse.allocator`).
 
     Examples:
         >>> from torchparse.cli.common import start
@@ -67,6 +73,14 @@ def start(verbose: bool) -> None:
         level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
     keep_freed_memory()
+
+
+def flush_subnormals() -> None:
+    """What the command-line entry points (``train.py``, ``eval.py``, ``python -m torchparse``) do
+    for their process: subnormal floats are flushed to zero on the CPU. Weight decay leaves a
+    CNN's dead filters at subnormal values, and arithmetic on those ran a training step several
+    times slower. Process-wide, so it is not done by the ``*_main`` functions a program may call.
+    """
     torch.set_flush_denormal(True)
 
 
