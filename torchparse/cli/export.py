@@ -7,8 +7,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-import torch
-
+from ..learning.learn import zero_subnormal_
 from ..parsing.checkpoint import save_checkpoint
 from ..parsing.model import RegionModel
 from ..parsing.parser import IterativeParser
@@ -64,9 +63,7 @@ def _export_run(args: argparse.Namespace) -> int:
     if not isinstance(model, RegionModel):
         raise UsageError(f"{args.checkpoint} is an edge model only; export needs a pipeline model.pt")
     parser = IterativeParser.from_checkpoint(saved)
-    with torch.no_grad():  # subnormal weights are zero to any precision and slow every CPU product they enter
-        for p in parser.region_model.parameters():
-            p.masked_fill_(p.abs() < torch.finfo(p.dtype).tiny, 0.0)
+    zero_subnormal_(parser.region_model.parameters())  # they slow every CPU product they enter
     if args.iterations is not None:
         parser.iterations = args.iterations
     payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}

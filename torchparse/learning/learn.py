@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -347,7 +347,7 @@ def train(
                 # DistributedDataParallel averages over processes: scale so that the mean is the batch's
                 (shard_sum * (world / len(index))).backward()
                 optimizer.step()
-                _flush_subnormal_(optimizer)
+                zero_subnormal_(p for group in optimizer.param_groups for p in group["params"])
                 step += 1
                 total += loss * len(index)
                 count += len(index)
@@ -378,14 +378,22 @@ def train(
 
 
 @torch.no_grad()
-def _flush_subnormal_(optimizer: torch.optim.Optimizer) -> None:
-    """Set parameters that weight decay has shrunk to subnormal values to zero: arithmetic on
-    subnormal floats is many times slower on CPUs (a CNN's dead filters made training steps
-    3x slower) and such values are zero to any precision that matters."""
-    for group in optimizer.param_groups:
-        for p in group["params"]:
-            if p.is_floating_point():
-                p.masked_fill_(p.abs() < torch.finfo(p.dtype).tiny, 0.0)
+def zero_subnormal_(parameters: Iterable[Tensor]) -> None:
+    """Set parameters that weight decay has shrunk to subnormal values to zero, in place:
+    arithmetic on subnormal floats is many times slower on CPUs (a CNN's dead filters made
+    training steps 3x slower) and such values are zero to any precision that matters.
+
+    Examples:
+        >>> import torch
+        >>> from torchparse.learning.learn import zero_subnormal_
+        >>> w = torch.nn.Parameter(torch.tensor([1e-40, 1e-3, -2e-39]))
+        >>> zero_subnormal_([w])
+        >>> w.tolist()[0], w.tolist()[2], round(w.tolist()[1], 6)
+        (0.0, 0.0, 0.001)
+    """
+    for p in parameters:
+        if p.is_floating_point():
+            p.masked_fill_(p.abs() < torch.finfo(p.dtype).tiny, 0.0)
 
 
 def _set_learning_rate(optimizer: torch.optim.Optimizer, config: TrainConfig, step: int, total: int) -> None:
