@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import torch
@@ -18,12 +18,15 @@ from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import pretrained, pretrained_checkpoint
 
 __all__ = [
+    "HelpFormatter",
     "UsageError",
     "flush_subnormals",
+    "given_options",
     "load_any",
     "load_model",
     "progress_bar",
     "require_non_negative",
+    "run_command",
     "start",
 ]
 
@@ -61,18 +64,119 @@ def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False
     )
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """The commands' help: every option's default is shown, unless its help already says what
+    the default is (or it has none to show: a flag, an empty list).
+
+    Examples:
+        >>> import argparse
+        >>> from torchparse.cli.common import HelpFormatter
+        >>> p = argparse.ArgumentParser(prog="demo", formatter_class=HelpFormatter)
+        >>> _ = p.add_argument("--epochs", type=int, default=9, help="passes over the data")
+        >>> _ = p.add_argument("--out", help="output folder (default: runs/DATASET)")
+        >>> print(p.format_help())  # doctest: +NORMALIZE_WHITESPACE
+        usage: demo [-h] [--epochs EPOCHS] [--out OUT]
+        <BLANKLINE>
+        options:
+          -h, --help       show this help message and exit
+          --epochs EPOCHS  passes over the data (default: 9)
+          --out OUT        output folder (default: runs/DATASET)
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        shown = not (
+            default is None or isinstance(default, bool) or default == argparse.SUPPRESS or default in ([], ())
+        )
+        if text and action.option_strings and shown and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+def given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:
+    """The destinations of the options that ``argv`` sets itself (not left at their defaults).
+
+    Examples:
+        >>> import argparse
+        >>> from torchparse.cli.common import given_options
+        >>> p = argparse.ArgumentParser()
+        >>> _ = p.add_argument("--epochs", type=int, default=9)
+        >>> _ = p.add_argument("--lr", type=float, default=0.1)
+        >>> sorted(given_options(p, ["--epochs", "9"])), sorted(given_options(p, []))
+        (['epochs'], [])
+    """
+    # argparse keeps a value already in the namespace where an option is not given: a fresh empty
+    # list per option (an ``append`` option copies and extends it) tells the two apart by identity
+    markers = {name: [] for name in vars(parser.parse_args(argv))}
+    parsed = vars(parser.parse_args(argv, argparse.Namespace(**markers)))
+    return {name for name, value in parsed.items() if value is not markers[name]}
+
+
+class _ProgressBarHandler(logging.StreamHandler):
+    """Log lines written above the progress bars (through tqdm), each warning only once."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+        self._warned: set[str] = set()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.levelno >= logging.WARNING:
+            message = record.getMessage()
+            if message in self._warned:
+                return
+            self._warned.add(message)
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            super().emit(record)
+            return
+        try:
+            tqdm.write(self.format(record), file=self.stream)
+        except Exception:  # as logging.StreamHandler does: a broken stream must not end the run
+            self.handleError(record)
+
+
 def start(verbose: bool) -> None:
-    """What every command does first: logging, and the allocator kept from page-faulting on
-    every new map (see :mod:`torchparse.allocator`).
+    """What every command does first: logging (through the progress bars, each warning once), and
+    the allocator kept from page-faulting on every new map (see :mod:`torchparse.allocator`).
 
     Examples:
         >>> from torchparse.cli.common import start
         >>> start(verbose=False)  # returns nothing; logging is set up only if nothing set it up before
     """
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
-    )
+    handler = _ProgressBarHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, handlers=[handler])
     keep_freed_memory()
+
+
+def run_command(run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a command's ``run(args)`` as the commands end: a :class:`UsageError` is the exit
+    message (status 1), Ctrl-C one line (status 130), never a traceback.
+
+    Examples:
+        >>> import argparse
+        >>> from torchparse.cli.common import UsageError, run_command
+        >>> def refuse(args):
+        ...     raise UsageError("--samples must be >= 0, got -1")
+        >>> try:
+        ...     run_command(refuse, argparse.Namespace())
+        ... except SystemExit as stop:
+        ...     print(stop)
+        --samples must be >= 0, got -1
+        >>> def interrupted(args):
+        ...     raise KeyboardInterrupt
+        >>> run_command(interrupted, argparse.Namespace())
+        130
+    """
+    try:
+        return run(args)
+    except UsageError as err:
+        raise SystemExit(str(err)) from None
+    except KeyboardInterrupt:
+        print("interrupted (Ctrl-C)", file=sys.stderr)
+        return 130
 
 
 def flush_subnormals() -> None:

@@ -39,15 +39,15 @@ class RunConfig:
         >>> from torchparse.cli import RunConfig
         >>> config = RunConfig()
         >>> config.dataset, config.epochs, config.image_size
-        ('synthetic', 9, (112, 96))
+        ('synthetic', 6, (112, 96))
         >>> RunConfig(dataset="lsp", epochs=3).epochs
         3
     """
 
     dataset: str = "synthetic"
     root: str | None = None
-    out: str = "runs/synthetic"
-    epochs: int = 9
+    out: str | None = None
+    epochs: int = 6
     batch_size: int = 8
     lr: float = 0.02
     weight_decay: float = 1e-3
@@ -61,7 +61,7 @@ class RunConfig:
     longest_side: int | None = None
     features: str = "edges"
     edge_blur: float = 1.0
-    region_epochs: int = 6
+    region_epochs: int = 4
     iterations: int = 2
     colour_bins: int = 8
     colour_prior: float = 20.0

@@ -30,8 +30,10 @@ __all__ = ["dataset_split", "load_split"]
 logger = logging.getLogger(__name__)
 
 
-def dataset_split(config: RunConfig, split: str, root: str | None = None) -> JointDataset:
-    """The examples of one split (``train`` or ``test``) of the configured data set.
+def dataset_split(config: RunConfig, split: str, root: str | None = None, option: str = "--root") -> JointDataset:
+    """The examples of one split (``train`` or ``test``) of the configured data set, read from
+    ``root`` (default: ``config.root``); a folder that is not the data set's is a
+    :class:`UsageError` naming ``option``, the option that gave it.
 
     Examples:
         >>> from torchparse.cli import RunConfig, UsageError, dataset_split
@@ -42,9 +44,17 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
         ... except UsageError as err:
         ...     print(err)
         --dataset parse needs --root PATH (the data set's folder)
+        >>> try:
+        ...     dataset_split(RunConfig(dataset="parse", root="no/such/PARSE"), "train")
+        ... except UsageError as err:
+        ...     print(err)
+        error: --root no/such/PARSE: PARSE folder not found: no/such/PARSE
     """
     root = root or config.root
+    named = f"{option}{root}" if option.endswith("=") else f"{option} {root}"
     if config.dataset == "synthetic":
+        if root is not None:
+            raise UsageError(f"error: {named}: --dataset synthetic draws its images and reads no folder")
         seed = config.seed if split == "train" else config.seed + 1_000_003
         count = config.train_images if split == "train" else config.test_images
         return SyntheticFigures(
@@ -57,13 +67,24 @@ def dataset_split(config: RunConfig, split: str, root: str | None = None) -> Joi
         )
     if root is None:
         raise UsageError(f"--dataset {config.dataset} needs --root PATH (the data set's folder)")
+    if config.dataset == "lspet" and split != "train":
+        raise ValueError("LSP-extended is a training set: it has no test split (use it with --extra)")
+    try:
+        return _read_split(config, split, root)
+    except FileNotFoundError as err:
+        raise UsageError(f"error: {named}: {err}") from None
+    except ValueError as err:
+        if split != "train":  # e.g. a copy of LSP without its test half: the caller decides
+            raise
+        raise UsageError(f"error: {named} is not a {config.dataset} folder: {err}") from None
+
+
+def _read_split(config: RunConfig, split: str, root: str) -> JointDataset:
     if config.dataset == "parse":
         return ParseDataset(root, split)
     if config.dataset == "lsp":
         return LSPDataset(root, split)
     if config.dataset == "lspet":
-        if split != "train":
-            raise ValueError("LSP-extended is a training set: it has no test split (use it with --extra)")
         return LSPExtendedDataset(root)
     if config.dataset == "coco":
         name = config.train_json if split == "train" else config.test_json
@@ -90,6 +111,7 @@ def load_split(
     mirror: bool = False,
     features: EdgeFeatures | None = None,
     limit: int | None = None,
+    option: str = "--root",
 ) -> Prepared:
     """One split's examples with features computed (and images kept); unreadable images are left
     out with the reason in ``skipped``. With ``config.validation = N`` the ``train`` split loses its
@@ -111,7 +133,7 @@ def load_split(
         ...     print(err)
         --validation 5: the training split has 3 images
     """
-    data = dataset_split(config, "train" if split == "validation" else split, root)
+    data = dataset_split(config, "train" if split == "validation" else split, root, option)
     _check_keypoints(data, part_tree_for(config))
     if config.validation and split in ("train", "validation"):
         if not 0 < config.validation < len(data):

@@ -5,27 +5,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
 from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import PRETRAINED
 from ..unary.features import EdgeFeatures
-from .common import UsageError, load_any, require_non_negative, start
-from .config import DATASETS, config_from
+from .common import HelpFormatter, UsageError, load_any, progress_bar, require_non_negative, run_command, start
+from .config import DATASETS, RunConfig, config_from
 from .datasets import load_split
 from .reporting import evaluation_batch, metrics_json, print_report, report
 
 __all__ = ["eval_main"]
 
+logger = logging.getLogger(__name__)
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="eval.py", description="Evaluate a trained model on a data set split.")
+    p = argparse.ArgumentParser(
+        prog="eval.py", description="Evaluate a trained model on a data set split.", formatter_class=HelpFormatter
+    )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="a model.pt (pipeline) or edge.pt written by train.py")
     source.add_argument("--pretrained", choices=PRETRAINED, help="a model shipped with torchparse")
     p.add_argument("--dataset", choices=DATASETS, help="default: the one the model was trained on")
-    p.add_argument("--root", help="data set folder (default: the training root)")
+    p.add_argument("--root", help="data set folder (default: the folder the model was trained on)")
     p.add_argument(
         "--split",
         default="test",
@@ -40,13 +45,15 @@ def _parser() -> argparse.ArgumentParser:
         "--validation, when the model was trained on the same data set)",
     )
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
-    p.add_argument("--predictions", help="write the final iteration's MAP joints of every image to this JSON file")
-    p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file")
+    p.add_argument(
+        "--predictions", help="write the final iteration's MAP joints of every image to this JSON file (default: none)"
+    )
+    p.add_argument("--metrics", help="write the metrics of every iteration to this JSON file (default: none)")
     p.add_argument(
         "--batch-size", type=int, help="images per batch (default: 1 on the CPU, where batching does not pay; 8 on GPU)"
     )
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--verbose", action="store_true")
+    p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
+    p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p
 
 
@@ -65,10 +72,21 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     start(args.verbose)
-    try:
-        return _eval_run(args)
-    except UsageError as err:
-        raise SystemExit(str(err)) from None
+    return run_command(_eval_run, args)
+
+
+def _data_root(args: argparse.Namespace, config: RunConfig) -> str | None:
+    """The data set folder to read: ``--root``, else the one the model was trained on, which must
+    then be found from here."""
+    if args.root is not None or config.dataset == "synthetic":
+        return args.root
+    root = config.root
+    if root is not None and not Path(root).is_dir():
+        raise UsageError(
+            f"error: the {config.dataset} folder this model was trained on, {root}, is not found from {Path.cwd()}: "
+            f"pass --root with the {config.dataset} folder"
+        )
+    return root
 
 
 def _eval_run(args: argparse.Namespace) -> int:
@@ -93,8 +111,15 @@ def _eval_run(args: argparse.Namespace) -> int:
         features = EdgeFeatures(
             **checkpoint.get("parser", {}).get("features", {"kind": config.features, "blur": config.edge_blur})
         )
-    data = load_split(config, args.split, root=args.root, features=features)
-    metrics = report(model, data, evaluation_batch(args.device, args.batch_size))
+    data = load_split(config, args.split, root=_data_root(args, config), features=features)
+    logger.info(
+        "evaluating %s on %d images of the %s %s split",
+        args.checkpoint or args.pretrained,
+        len(data),
+        config.dataset,
+        args.split,
+    )
+    metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar)
     print_report(metrics, f"{config.dataset} {args.split} ({len(data)} images)")
     if args.metrics:
         Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))

@@ -11,7 +11,7 @@ from ..learning.learn import zero_subnormal_
 from ..parsing.checkpoint import save_checkpoint
 from ..parsing.model import RegionModel
 from ..parsing.parser import IterativeParser
-from .common import UsageError, load_model, require_non_negative
+from .common import HelpFormatter, UsageError, load_model, require_non_negative, run_command
 
 __all__ = ["export_main"]
 
@@ -21,6 +21,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m torchparse export",
         description="Write a pipeline checkpoint's weights and settings alone (no optimiser state; weights "
         "below the smallest normal float written as 0): the file torchparse.parsing.pretrained() ships.",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("checkpoint", help="a pipeline model.pt from train.py")
     p.add_argument("out", help="the file to write, e.g. torchparse/weights/parse.pt")
@@ -49,11 +50,7 @@ def export_main(argv: Sequence[str] | None = None) -> int:
         error: checkpoint not found: FOLDER/model.pt
         []
     """
-    args = _parser().parse_args(argv)
-    try:
-        return _export_run(args)
-    except UsageError as err:
-        raise SystemExit(str(err)) from None
+    return run_command(_export_run, _parser().parse_args(argv))
 
 
 def _export_run(args: argparse.Namespace) -> int:

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -65,8 +67,11 @@ def evaluation_batch(device: str | torch.device, given: int | None = None) -> in
     return given if given is not None else (1 if torch.device(device).type == "cpu" else 8)
 
 
-def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) -> list[dict]:
-    """Metrics of every iteration (one entry for an edge model alone).
+def report(
+    model: PoseModel | IterativeParser, data: Prepared, batch_size: int, progress: Callable | None = None
+) -> list[dict]:
+    """Metrics of every iteration (one entry for an edge model alone); ``progress`` wraps the
+    batches (e.g. :func:`~torchparse.cli.common.progress_bar`).
 
     Examples:
         An untrained edge model on two synthetic images:
@@ -80,10 +85,10 @@ def report(model: PoseModel | IterativeParser, data: Prepared, batch_size: int) 
         (1, ['num_latent_poses', 'pck', 'pcp', 'predictions', 'score'], (2, 14, 2))
     """
     if isinstance(model, IterativeParser):
-        results = evaluate_parser(model, data, batch_size)
+        results = evaluate_parser(model, data, batch_size, progress)
         tree = model.edge_model.tree
     else:
-        results = [evaluate(model, data, batch_size)]
+        results = [evaluate(model, data, batch_size, progress)]
         tree = model.tree
     return [metrics_of(tree, data, r["joints"], r["log_prob"]) for r in results]
 

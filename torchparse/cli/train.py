@@ -9,7 +9,9 @@ import json
 import logging
 import math
 import os
+import shutil
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,7 @@ from ..parsing.parser import IterativeParser, evaluate_parser, region_data
 from ..parsing.pose import PartGeometry, PartTree, fit_geometry
 from ..parsing.region import ColourSettings
 from ..unary.features import EdgeFeatures
-from .common import UsageError, load_model, progress_bar, start
+from .common import HelpFormatter, UsageError, given_options, load_model, progress_bar, run_command, start
 from .config import (
     DATASETS,
     MODULE_FEATURES,
@@ -45,18 +47,31 @@ logger = logging.getLogger(__name__)
 
 
 _HELP = {
-    "conv_width": "--features conv: channels of the CNN's full-resolution stem, doubled at each halving "
-    "(default: %(default)s)",
-    "conv_depth": "--features conv: residual blocks of dilated convolutions at the output resolution "
-    "(default: %(default)s)",
-    "feature_channels": "--features conv or gradients: channels of the feature map the part filters read "
-    "(default: %(default)s)",
-    "feature_stride": "--features conv or gradients: pixels per feature-map pixel; must divide --stride "
-    "(default: %(default)s)",
+    "epochs": "passes of the edge model over the training images",
+    "region_epochs": "passes of the region model over its training inputs; 0 stops after the edge model",
+    "iterations": "region re-parses the pipeline runs after the edge model's parse",
+    "batch_size": "training images per optimiser step",
+    "seed": "seed of everything random: initial weights, batch order, augmentation, synthetic images",
+    "orientations": "part orientations T (states every 360/T degrees)",
+    "stride": "pixels between the positions a part may take",
+    "bin_size": "states per bin of the learned offset histograms",
+    "margin_bins": "bins added on each side of the offsets seen in training",
+    "train_images": "--dataset synthetic: training figures",
+    "test_images": "--dataset synthetic: test figures",
+    "clutter": "--dataset synthetic: clutter strokes per image",
+    "colour_bins": "bins per channel of the per-image colour histograms of the region model",
+    "conv_width": "--features conv: channels of the CNN's full-resolution stem, doubled at each halving",
+    "conv_depth": "--features conv: residual blocks of dilated convolutions at the output resolution",
+    "feature_channels": "--features conv or gradients: channels of the feature map the part filters read",
+    "feature_stride": "--features conv or gradients: pixels per feature-map pixel; must divide --stride",
+    "lr": "learning rate (Adam or SGD)",
+    "weight_decay": "weight decay of the edge model (and of the region model unless --region-weight-decay)",
+    "edge_blur": "--features edges / orientedN: Gaussian blur (sigma, pixels) of the edge maps",
+    "colour_prior": "pseudo-counts of the colour histograms' prior (the image's own colours)",
+    "bin_coverage": "fraction of the training offsets the pairwise bins must cover (1: all of them)",
     "augment_rotation": "turn each training image of the edge model by a random angle up to this many degrees, "
-    "drawn afresh every batch (default: %(default)s, none)",
-    "augment_scale": "scale each training image of the edge model by a random factor between 1/S and S "
-    "(default: %(default)s, none)",
+    "drawn afresh every batch (0: none)",
+    "augment_scale": "scale each training image of the edge model by a random factor between 1/S and S (1: none)",
 }
 
 
@@ -66,27 +81,43 @@ def _parser() -> argparse.ArgumentParser:
         prog="train.py",
         description="Train the iterative parser: the edge model Theta^e, then the region model Theta^r on "
         "label images from the edge model's parses of the training images.",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("--dataset", choices=DATASETS, default=defaults.dataset)
-    p.add_argument("--root", help="data set folder (PARSE, lsp-train or a COCO folder with images/ and *.json)")
+    p.add_argument("--dataset", choices=DATASETS, default=defaults.dataset, help="the data set to train and test on")
+    p.add_argument(
+        "--root",
+        help="data set folder (PARSE, lsp-train, lspet or a COCO folder with images/ and *.json; default: none, "
+        "needed by all but --dataset synthetic)",
+    )
     p.add_argument(
         "--extra",
         action="append",
         default=[],
         metavar="DATASET=ROOT",
         help="more training data, e.g. lsp=../shared/data/lsp-train, or lsp=../shared/data/lsp-train@900 for its "
-        "first 900 images (repeatable; test stays the main data set)",
+        "first 900 images (repeatable; test stays the main data set; default: none)",
     )
-    p.add_argument("--longest-side", type=int, help="scale every image to this longer side (pixels)")
+    p.add_argument(
+        "--longest-side", type=int, help="scale every image to this longer side (pixels; default: their own size)"
+    )
     p.add_argument(
         "--crop-margin",
         type=float,
         help="crop every training image to the box around its labelled joints, widened on each side by this "
         "fraction of the box's longer side (wide photos then cost what their person does; default: no crop)",
     )
-    p.add_argument("--extra-images", type=int, help="use only the first N images of each --extra data set")
-    p.add_argument("--out", default=defaults.out, help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/edge.pt and OUT/model.pt")
+    p.add_argument(
+        "--extra-images", type=int, help="use only the first N images of each --extra data set (default: all)"
+    )
+    p.add_argument("--out", help="output folder: OUT/edge.pt, then the pipeline OUT/model.pt (default: runs/DATASET)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in OUT (its unfinished stage, with its own settings; options given must agree)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="start over in an OUT that holds a run, deleting its checkpoints"
+    )
     for name in (
         "epochs",
         "region_epochs",
@@ -162,7 +193,7 @@ def _parser() -> argparse.ArgumentParser:
         default=defaults.labels,
         help="label images: the clipped colour log-ratio (soft) or the paper's test P(fg) > P(bg) (binary)",
     )
-    p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer)
+    p.add_argument("--optimizer", choices=("adam", "sgd"), default=defaults.optimizer, help="the optimiser")
     p.add_argument(
         "--schedule",
         choices=("constant", "cosine"),
@@ -176,21 +207,30 @@ def _parser() -> argparse.ArgumentParser:
         "(a small CNN: --conv-width, --conv-depth) or 'gradients' (oriented gradients), each with "
         "--feature-channels and --feature-stride (default: %(default)s)",
     )
-    p.add_argument("--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images")
-    p.add_argument("--image-size", type=int, nargs=2, default=defaults.image_size, metavar=("H", "W"))
+    p.add_argument(
+        "--no-mirror", dest="mirror", action="store_false", help="do not add mirrored training images (default: add)"
+    )
+    p.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        default=defaults.image_size,
+        metavar=("H", "W"),
+        help="--dataset synthetic: image height and width",
+    )
     p.add_argument(
         "--figure-size",
         type=float,
         nargs=2,
         default=defaults.figure_size,
         metavar=("MIN", "MAX"),
-        help="synthetic figures' height as a fraction of the image",
+        help="--dataset synthetic: the figures' height as a fraction of the image, drawn between MIN and MAX",
     )
-    p.add_argument("--train-json", default=defaults.train_json)
-    p.add_argument("--test-json", default=defaults.test_json)
-    p.add_argument("--part-tree", help="JSON part tree (needed for --dataset coco)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--verbose", action="store_true")
+    p.add_argument("--train-json", default=defaults.train_json, help="--dataset coco: the training annotations")
+    p.add_argument("--test-json", default=defaults.test_json, help="--dataset coco: the test annotations")
+    p.add_argument("--part-tree", help="JSON part tree (default: the 10-part human; needed for --dataset coco)")
+    p.add_argument("--device", default="cpu", help="torch device to train on, e.g. cuda or cuda:1")
+    p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p
 
 
@@ -253,7 +293,8 @@ def _training_data(config: RunConfig, features: EdgeFeatures) -> Prepared:
     for item in config.extra:
         name, root, count = extra_dataset(item)
         extra_config = config_from(plain_config(config), dataset=name, validation=0)
-        parts.append(load_split(extra_config, "train", root, mirror, features, count or config.extra_images))
+        limit = count or config.extra_images
+        parts.append(load_split(extra_config, "train", root, mirror, features, limit, option=f"--extra {name}="))
     data = parts[0] if len(parts) == 1 else concat_prepared(parts)
     data = labelled_poses(data, part_tree_for(config))
     logger.info("%d training images%s", len(data), " (with mirrors)" if mirror else "")
@@ -335,6 +376,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         error: --stride must be >= 1, got 0; --folds must be 0 (in-sample parses) or at least 2, got 1
     """
     args = _parser().parse_args(argv)
+    given = given_options(_parser(), argv)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
         cuda = args.device.startswith("cuda")
@@ -347,9 +389,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     if rank != 0:  # one process speaks for the run
         logging.getLogger().setLevel(logging.WARNING)
     try:
-        return _train_run(args, rank)
-    except UsageError as err:
-        raise SystemExit(str(err)) from None
+        return run_command(lambda a: _train_run(a, rank, given), args)
     except TrainingInterruptedError as stopped:
         print(f"{stopped}; run the same command with --resume to continue")
         return 130
@@ -358,30 +398,80 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             torch.distributed.destroy_process_group()
 
 
-def _train_run(args: argparse.Namespace, rank: int) -> int:
-    """The run of :func:`train_main` in process ``rank`` (0 writes the files and reports)."""
+_RUN_FILES = ("edge.pt", "model.pt", "folds")
+
+
+def _claim_out(out: Path, force: bool, rank: int) -> None:
+    """A new run may not write over another one in ``out`` unless ``--force`` (then it is deleted)."""
+    held = [name for name in _RUN_FILES if (out / name).exists()]
+    if not held:
+        return
+    if not force:
+        raise UsageError(
+            f"error: {out} already holds a run ({', '.join(held)}): --resume continues it, --force deletes it and "
+            "starts over, or pass another --out"
+        )
+    if rank == 0:
+        shutil.rmtree(out / "folds", ignore_errors=True)
+        for path in [out / "edge.pt", out / "model.pt", *out.glob("*_metrics.json"), *out.glob("filters-*.png")]:
+            path.unlink(missing_ok=True)
+        logger.warning("--force: deleted the run in %s", out)
+
+
+def _resumed_config(saved: dict, config: RunConfig, given: set[str]) -> RunConfig:
+    """The settings of the run being resumed; the options given on the command line must agree.
+
+    Examples:
+        >>> from torchparse.cli import RunConfig, UsageError
+        >>> from torchparse.cli.config import plain_config
+        >>> from torchparse.cli.train import _resumed_config
+        >>> saved = plain_config(RunConfig(epochs=4, lr=0.002, out="runs/a"))
+        >>> _resumed_config(saved, RunConfig(out="runs/a"), {"out", "resume"}).epochs  # from the saved run
+        4
+        >>> try:
+        ...     _resumed_config(saved, RunConfig(epochs=6, out="runs/a"), {"epochs", "out", "resume"})
+        ... except UsageError as err:
+        ...     print(err)  # doctest: +ELLIPSIS
+        error: --resume: the run in runs/a was started with --epochs 4, not 6; ...
+    """
+    resumed = config_from(saved, out=config.out)
+    names = {f.name for f in fields(RunConfig)} - {"out"}
+    differ = [
+        f"--{name.replace('_', '-')} {getattr(resumed, name)}, not {getattr(config, name)}"
+        for name in sorted(given & names)
+        if getattr(resumed, name) != getattr(config, name)
+    ]
+    if differ:
+        raise UsageError(
+            f"error: --resume: the run in {config.out} was started with {'; '.join(differ)}; leave these options "
+            "out to continue it as it was, or start another run (another --out, or --force)"
+        )
+    return resumed
+
+
+def _train_run(args: argparse.Namespace, rank: int, given: set[str] = frozenset()) -> int:
+    """The run of :func:`train_main` in process ``rank`` (0 writes the files and reports);
+    ``given``: the options set on the command line."""
     config = config_from(vars(args))
+    config.out = config.out or f"runs/{config.dataset}"
     progress = progress_bar if rank == 0 else None
-    torch.manual_seed(config.seed)
     out = Path(config.out)
     edge_path, pipeline_path = out / "edge.pt", out / "model.pt"
     edge_resume = region_resume = None
+    if args.resume and args.force:
+        raise UsageError("error: --resume continues the run in OUT and --force deletes it: pass one of them")
     if args.resume:
         if not edge_path.exists():
-            raise UsageError(f"--resume: no checkpoint at {edge_path}")
+            raise UsageError(f"error: --resume: no run to continue in {out} (no edge.pt)")
         edge_model, edge_resume = load_model(edge_path, args.device)
-        keep = {
-            "epochs": config.epochs,
-            "region_epochs": config.region_epochs,
-            "out": config.out,
-            "region_images": config.region_images,
-            "region_lr": config.region_lr,
-        }
-        config = config_from(edge_resume.get("run_config", {}), **keep)
+        config = _resumed_config(edge_resume.get("run_config", {}), config, given)
         logger.info("resuming from epoch %d of %s", edge_resume["epoch"], edge_path)
         if pipeline_path.exists():
             region_model, region_resume = load_model(pipeline_path, args.device)
     _check_settings(config)
+    if not args.resume:
+        _claim_out(out, args.force, rank)
+    torch.manual_seed(config.seed)
     features = featurizer(config)
     train_data = _training_data(config, features)
     smallest = min(min(size) for size in train_data.sizes)
@@ -423,7 +513,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
         else:
             chosen = region_subset(train_data, config.region_images, config.seed)
             logger.info("label images of %d training images from the edge model's parses", len(chosen))
-            region_train = region_data(parser, chosen, evaluation_batch(args.device))
+            region_train = region_data(parser, chosen, evaluation_batch(args.device), progress=progress)
         history = train(
             region_model,
             region_train,
@@ -454,7 +544,7 @@ def _train_run(args: argparse.Namespace, rank: int) -> int:
     except ValueError as err:  # e.g. LSP's test half is not in this copy
         print(f"no test metrics: {err}")
         return 0
-    metrics = report(model, test_data, evaluation_batch(args.device))
+    metrics = report(model, test_data, evaluation_batch(args.device), progress)
     print_report(metrics, f"{config.dataset} {split} ({len(test_data)} images)")
     (out / f"{split}_metrics.json").write_text(json.dumps(metrics_json(metrics), indent=1))
     return 0

@@ -8,7 +8,7 @@ lists and ``pad_batch`` stacks a batch's feature maps of different sizes.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -201,3 +201,23 @@ def batches(data: Prepared, batch_size: int, order: Sequence[int] | None = None)
     order = list(range(len(data))) if order is None else list(order)
     for start in range(0, len(order), batch_size):
         yield order[start : start + batch_size]
+
+
+def tracked_batches(
+    data: Prepared, batch_size: int, progress: Callable | None = None, desc: str = "batches"
+) -> Iterable[list[int]]:
+    """:func:`batches` in data order, through ``progress(iterable, total, desc)`` when given
+    (e.g. the commands' progress bars).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from torchparse.data.prepared import Prepared, tracked_batches
+        >>> data = Prepared([torch.zeros(1, 4, 6)] * 5, np.zeros((5, 2, 2)), np.ones((5, 2), bool), list("abcde"))
+        >>> seen = []
+        >>> list(tracked_batches(data, 2, lambda it, total, desc: seen.append((total, desc)) or it, "parsing"))
+        [[0, 1], [2, 3], [4]]
+        >>> seen
+        [(3, 'parsing')]
+    """
+    index = list(batches(data, batch_size))
+    return index if progress is None else progress(index, len(index), desc)

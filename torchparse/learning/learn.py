@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.prepared import Prepared, batches, concat_prepared, pad_batch, prepare, subset
+from ..data.prepared import Prepared, batches, concat_prepared, pad_batch, prepare, subset, tracked_batches
 from ..parsing.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, read_checkpoint, save_checkpoint
 from ..parsing.model import PoseModel, UnsupportedPoseError
 
@@ -467,8 +467,9 @@ def _plain(config: TrainConfig) -> dict:
 
 
 @torch.inference_mode()
-def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
-    """MAP keypoints and ``log P(L_gt | I)`` of every example.
+def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8, progress: Callable | None = None) -> dict:
+    """MAP keypoints and ``log P(L_gt | I)`` of every example (``progress``: an optional wrapper
+    of the batches, as :func:`train` takes).
 
     Returns:
         ``{"joints": (N, J, 2) predicted keypoints, "log_prob": (N,) with -inf for ground-truth
@@ -484,7 +485,7 @@ def evaluate(model: PoseModel, data: Prepared, batch_size: int = 8) -> dict:
         {'joints': (4, 14, 2), 'log_prob': (4,)}
     """
     predicted, log_probs = [], []
-    for index in batches(data, batch_size):
+    for index in tracked_batches(data, batch_size, progress, "evaluating"):
         feats, poses, known, sizes = _batch_inputs(model, data, index)
         best = model.predict(feats, sizes)
         predicted.append(model.decode(best))

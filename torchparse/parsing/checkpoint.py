@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -36,6 +38,7 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private (0600); a checkpoint is an ordinary file
         with os.fdopen(fd, "wb") as fh:
             torch.save({"format": CHECKPOINT_FORMAT, **payload}, fh)
             fh.flush()
@@ -72,7 +75,9 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not Path(path).is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols of files it then refuses anyway
+            warnings.simplefilter("ignore", UserWarning)
+            checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # the weights-only unpickler raises many kinds on a corrupt file
         if isinstance(err, pickle.UnpicklingError) and "global" in str(err).lower():
             raise ValueError(
@@ -91,9 +96,21 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return checkpoint
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _first_line(err: BaseException) -> str:
+    """What a load error says, in one line; PyTorch's advice to load with ``weights_only=False``
+    (which would run whatever code the file carries) is left out, keeping only what it refused."""
     text = str(err).strip()
-    return f"{type(err).__name__}: {text.splitlines()[0] if text else ''}"
+    refused = re.search(r"Unsupported global: GLOBAL [\w.]+", text)
+    if refused:
+        return refused.group(0)
+    line = text.splitlines()[0] if text else ""
+    return type(err).__name__ if "weights_only" in line or "Weights only" in line else f"{type(err).__name__}: {line}"
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[PoseModel, dict]:

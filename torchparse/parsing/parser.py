@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from ..core.distribution import PoseDistribution
-from ..data.prepared import Prepared, batches, pad_batch
+from ..data.prepared import Prepared, pad_batch, tracked_batches
 from ..unary.features import EdgeFeatures
 from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
@@ -486,6 +486,7 @@ def region_data(
     batch_size: int = 8,
     iterations: int = 1,
     with_edge_unaries: bool = False,
+    progress: Callable | None = None,
 ) -> Prepared:
     """Training inputs of the region model: for each example and each re-parse ``m = 1 ..
     iterations``, its edge features followed by the label images that re-parse ``m`` reads,
@@ -501,6 +502,7 @@ def region_data(
             (``Prepared.edge_unaries``, ``(K, T, h', w')``, one tensor shared by an example's
             iterations), so that a region model trained on them reads these responses instead of
             computing its own edge model's (out-of-fold training, :mod:`torchparse.learning.stacking`).
+        progress: an optional wrapper of the batches (``progress(iterable, total, desc)``).
 
     Returns:
         ``iterations * N`` examples, iteration by iteration (all examples' first re-parse, then
@@ -526,7 +528,7 @@ def region_data(
     edge = parser.edge_model
     features: list[list[Tensor]] = [[] for _ in range(iterations)]
     responses: list[Tensor] = []
-    for index in batches(data, batch_size):
+    for index in tracked_batches(data, batch_size, progress, "label images"):
         feats, rgb, sizes = _batch(edge, data, images, index)
         results = parser.parse_features(feats, rgb, sizes, iterations)
         for m, result in enumerate(results[1:]):
@@ -550,8 +552,11 @@ def region_data(
 
 
 @torch.inference_mode()
-def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8) -> list[dict]:
-    """MAP keypoints and ``log P(L_gt | I)`` of every example at every iteration.
+def evaluate_parser(
+    parser: IterativeParser, data: Prepared, batch_size: int = 8, progress: Callable | None = None
+) -> list[dict]:
+    """MAP keypoints and ``log P(L_gt | I)`` of every example at every iteration (``progress``: an
+    optional wrapper of the batches, ``progress(iterable, total, desc)``).
 
     Returns:
         One dict per iteration: ``{"joints": (N, J, 2), "log_prob": (N,)}`` (``-inf`` for a
@@ -574,7 +579,7 @@ def evaluate_parser(parser: IterativeParser, data: Prepared, batch_size: int = 8
     images = _images_of(data)
     per_iteration: list[dict[str, list]] = [{"joints": [], "log_prob": []} for _ in range(parser.iterations + 1)]
     edge = parser.edge_model
-    for index in batches(data, batch_size):
+    for index in tracked_batches(data, batch_size, progress, "parsing"):
         feats, rgb, sizes = _batch(edge, data, images, index)
         results = parser.parse_features(feats, rgb, sizes, joints=data.joints[index], labelled=data.labelled[index])
         for store, result in zip(per_iteration, results, strict=True):
