@@ -206,3 +206,23 @@ def test_ctrl_c_ends_a_command_in_one_line_with_status_130(tmp_path):
         process.kill()
     assert process.returncode == 130, (seen, rest)
     assert "Traceback" not in rest and "interrupted" in rest
+
+
+def test_log_lines_go_above_the_progress_bars_each_message_once(capsys):
+    import logging
+
+    from torchparse.cli.common import _ProgressBarHandler
+
+    logger = logging.getLogger("torchparse.test_cli")
+    handler = _ProgressBarHandler()
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        for _ in range(3):  # as a data set's note comes from every split and iteration reading it
+            logger.warning("2 of 160 images have labelled joints outside the image")
+        logger.warning("another note")
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = True
+    err = capsys.readouterr().err
+    assert err.count("2 of 160 images") == 1 and err.count("another note") == 1

@@ -26,6 +26,7 @@ from .parsing.parser import IterativeParser, ParseResult, load_parser
 from .parsing.pose import PartGeometry, PartSpec, PartTree, fit_geometry
 from .parsing.pretrained import PRETRAINED, pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
+from .parsing.scales import ScaleMixture, ScaleParse, ScaleSearch, figure_height
 from .unary.conv import ConvFeatures, feature_module, feature_module_config
 from .unary.features import EdgeFeatures
 from .unary.filters import OrientedFilterBank, oriented_filter_responses
@@ -53,12 +54,16 @@ __all__ = [
     "PoseDistribution",
     "PoseModel",
     "RegionModel",
+    "ScaleMixture",
+    "ScaleParse",
+    "ScaleSearch",
     "Skeleton",
     "TreeCRF",
     "UnsupportedPoseError",
     "clear_caches",
     "feature_module",
     "feature_module_config",
+    "figure_height",
     "fit_geometry",
     "keep_freed_memory",
     "load_parser",

@@ -114,18 +114,18 @@ def given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -
 
 
 class _ProgressBarHandler(logging.StreamHandler):
-    """Log lines written above the progress bars (through tqdm), each warning only once."""
+    """Log lines written above the progress bars (through tqdm), each message only once (the
+    same note about a data set comes from every split and iteration that reads it)."""
 
     def __init__(self) -> None:
         super().__init__(sys.stderr)
-        self._warned: set[str] = set()
+        self._said: set[tuple[int, str]] = set()
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.levelno >= logging.WARNING:
-            message = record.getMessage()
-            if message in self._warned:
-                return
-            self._warned.add(message)
+        said = (record.levelno, record.getMessage())
+        if said in self._said:
+            return
+        self._said.add(said)
         try:
             from tqdm import tqdm
         except ImportError:
@@ -138,7 +138,7 @@ class _ProgressBarHandler(logging.StreamHandler):
 
 
 def start(verbose: bool) -> None:
-    """What every command does first: logging (through the progress bars, each warning once), and
+    """What every command does first: logging (through the progress bars, each message once), and
     the allocator kept from page-faulting on every new map (see :mod:`torchparse.allocator`).
 
     Examples:

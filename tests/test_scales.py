@@ -1,0 +1,125 @@
+"""The scale as a latent variable: ScaleMixture against brute force over scales and poses, its
+gradient, and ScaleSearch on a PARSE photo resized by 0.5 .. 8."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import brute_force, brute_marginals, make_crf
+
+import torchparse as tp
+
+PARSE_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "PARSE"
+SIZES = [(3, 3), (4, 3), (3, 4)]  # three scales, three grids
+
+
+def _mixture(dtype=torch.float64, seed=0):
+    crf = make_crf("chain", T=2, C=2, seed=seed, dtype=dtype)
+    g = torch.Generator().manual_seed(seed + 1)
+    feats = [torch.randn(1, 2, h, w, generator=g, dtype=dtype) for h, w in SIZES]
+    log_weights = torch.randn(len(SIZES), generator=g, dtype=dtype)
+    return crf, feats, log_weights, tp.ScaleMixture([crf(f) for f in feats], log_weights)
+
+
+def _brute(crf, feats, log_weights):
+    """Every (scale, pose) with its joint score ``log w_s + score_s(L)``."""
+    return [(poses, scores + log_weights[s]) for s, (poses, scores) in enumerate(brute_force(crf, f) for f in feats)]
+
+
+def test_log_partition_scale_posterior_and_map_equal_brute_force():
+    crf, feats, log_weights, mix = _mixture()
+    joint = _brute(crf, feats, log_weights)
+    log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
+    assert torch.allclose(mix.log_partition[0], log_z)
+    posterior = torch.stack([torch.logsumexp(scores, 0) - log_z for _, scores in joint]).exp()
+    assert torch.allclose(mix.scale_posterior[0], posterior)
+    assert torch.allclose(mix.scale_posterior.sum(), torch.tensor(1.0, dtype=torch.float64))
+    best = max(range(len(joint)), key=lambda s: float(joint[s][1].max()))
+    scale, pose = mix.argmax
+    assert int(scale) == best and torch.equal(pose[0], joint[best][0][joint[best][1].argmax()])
+    assert torch.allclose(mix.max_score[0], joint[best][1].max())
+    assert torch.allclose(mix.log_prob(scale, pose), mix.max_score - mix.log_partition)
+
+
+def test_marginals_are_the_scale_weighted_marginals_and_the_entropy_is_exact():
+    crf, feats, log_weights, mix = _mixture(seed=3)
+    joint = _brute(crf, feats, log_weights)
+    log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
+    entropy = 0.0
+    for s, (poses, scores) in enumerate(joint):
+        shape = (3, 2, *SIZES[s])
+        weight = (torch.logsumexp(scores, 0) - log_z).exp()
+        assert torch.allclose(mix.marginals[s][0], brute_marginals(poses, scores, shape) * weight)
+        p = (scores - log_z).exp()
+        entropy -= float((p * torch.where(p > 0, scores - log_z, torch.zeros_like(p))).sum())
+    per_part = sum(m[0].sum((1, 2, 3)) for m in mix.marginals)
+    assert torch.allclose(per_part, torch.ones(3, dtype=torch.float64))
+    assert math.isclose(float(mix.entropy[0].detach()), entropy, rel_tol=1e-9)
+
+
+def test_samples_draw_the_scale_from_its_posterior_and_the_pose_from_that_scale():
+    _, _, _, mix = _mixture(seed=5)
+    scales, poses = mix.sample(4000, torch.Generator().manual_seed(0))
+    assert scales.shape == (4000, 1) and poses.shape == (4000, 1, 3, 3)
+    frequency = torch.bincount(scales[:, 0], minlength=3).double() / 4000
+    assert torch.allclose(frequency, mix.scale_posterior[0], atol=0.03)
+    for s, (h, w) in enumerate(SIZES):  # each pose lies on its own scale's grid
+        mine = poses[scales[:, 0] == s, 0]
+        assert bool((mine[..., 1] < h).all() and (mine[..., 2] < w).all())
+        assert torch.isfinite(mix.members[s].score(mine[:1])).all()
+
+
+def test_log_partition_gradient_over_scales_passes_gradcheck():
+    crf = make_crf("chain", T=2, C=1, seed=2)
+    log_weights = torch.tensor([-0.3, 0.2], dtype=torch.float64)
+
+    def log_z(a, b):
+        return tp.ScaleMixture([crf(a), crf(b)], log_weights).log_partition
+
+    a = torch.randn(1, 1, 3, 2, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, 1, 2, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(log_z, (a, b))
+
+
+def test_bad_mixtures_are_refused():
+    crf = make_crf("chain", T=2, C=2)
+    with pytest.raises(ValueError, match="at least one scale"):
+        tp.ScaleMixture([], torch.zeros(0))
+    with pytest.raises(ValueError, match=r"log_weights must be \(S,\) or \(B, S\) with S = 1"):
+        tp.ScaleMixture([crf(torch.zeros(1, 2, 3, 3, dtype=torch.float64))], torch.zeros(2))
+
+
+def test_the_pyramid_covers_the_asked_heights_and_a_known_height_is_one_scale():
+    search = tp.ScaleSearch(tp.pretrained("people"), heights=(0.25, 1.0), scales_per_octave=1)
+    assert [round(h) for h in search.person_heights((800, 600))] == [800, 400, 200]
+    assert search.person_heights((800, 600), person_height=310) == [310.0]
+    with pytest.raises(ValueError, match="smaller than the 68 px this model can parse"):
+        search.person_heights((60, 40))
+    found = search(np.zeros((200, 150, 3), np.uint8), person_height=140, iterations=0)
+    assert found.scale_posterior.tolist() == [1.0] and found.map_axes.shape == (10, 2, 2)
+
+
+@pytest.mark.skipif(not PARSE_DIR.is_dir(), reason=f"PARSE not found at {PARSE_DIR}")
+def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
+    import cv2
+
+    example = tp.data.ParseDataset(PARSE_DIR, "test")[1]  # im0102
+    photo = example.image
+    height = float(np.ptp(example.joints[:, 1]))
+    search = tp.ScaleSearch(tp.pretrained("people"))
+    original = search(photo, iterations=0)
+    for factor in (0.5, 2, 4, 8):
+        size = (round(photo.shape[1] * factor), round(photo.shape[0] * factor))
+        resized = cv2.resize(photo, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+        found = search(resized, iterations=0)
+        assert math.isclose(float(found.scale_posterior.sum()), 1.0, rel_tol=1e-5)
+        back = (found.map_joints + 0.5) / np.array([size[0] / photo.shape[1], size[1] / photo.shape[0]]) - 0.5
+        # the median joint: resampling may flip one ambiguous limb (im0102's right arm at x2), not the pose
+        error = np.median(np.linalg.norm(back - original.map_joints, axis=1))
+        assert error < 0.05 * height, f"x{factor}: joints {error:.1f} px from the original's ({height:.0f} px person)"
+        picked = float(found.person_heights[found.map_scale]) / factor
+        assert math.isclose(picked, float(original.person_heights[original.map_scale]), rel_tol=0.2)

@@ -1,0 +1,422 @@
+"""The person's scale as a latent variable: a pose model searched over a pyramid of image scales.
+
+A model knows people of one size (those it was trained on, about 140 pixels tall for the shipped
+ones). A photo of any size is resized by a factor ``f_s`` for each scale ``s`` of a pyramid so
+that a person of the searched height ``h_s`` meets the model at its own size; each resized image
+is parsed exactly, and the scale joins the pose as a latent variable of one distribution:
+
+``P(L, s | I) = w_s exp(score_s(L)) / Z``, ``Z = sum_s w_s Z_s``, ``w_s = pi_s / N_s``,
+
+with ``Z_s`` and ``score_s`` the tree CRF's own at scale ``s``, ``pi_s`` the prior over scales
+(uniform over those searched) and ``N_s`` the number of root states at scale ``s``: a location
+prior uniform over each scale's grid, so that a larger image does not win by having more
+positions. Since every scale's CRF is exact, so is the mixture: ``log Z`` is the log-sum-exp of
+``log Z_s + log w_s``, ``P(s | I) = w_s Z_s / Z``, the marginals are each scale's marginals times
+``P(s | I)``, the MAP pose is the best ``(s, L)`` over all scales, samples draw the scale first,
+and the entropy is ``H(s) + sum_s P(s | I) H(L | s)`` (the scales' pose sets are disjoint).
+
+:class:`ScaleMixture` is that distribution over any per-scale distributions (for instance
+:class:`~torchparse.PoseDistribution` objects, as the tests enumerate); :class:`ScaleSearch`
+runs an :class:`~torchparse.IterativeParser` over a photo's pyramid, one scale at a time so that
+memory stays that of the largest scale it parses, and returns a :class:`ScaleParse` in the
+photo's own pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..core.distribution import part_confidence
+from .parser import IterativeParser, ParseResult
+from .pose import PartGeometry, PartTree, part_axes
+
+__all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
+
+
+def figure_height(tree: PartTree, geometry: PartGeometry) -> float:
+    """The model's own figure size in pixels, from its part geometry: for people, from the top of
+    the head to the ankles of a standing figure.
+
+    A part's reach is the farthest its subtree extends from its anchor, laid straight: its own
+    length, or a child's distance (its mean offset) plus the child's reach. The figure is the
+    root's reach plus the longest reach of the parts attached at the root's anchor itself (within
+    a tenth of the root's length: they extend the figure the other way, as the head does from the
+    neck; parts attached further along, as arms and legs, are inside the root's reach already).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+        >>> figure_height(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry)  # 6 + 4 along one chain
+        10.0
+        >>> round(figure_height(tp.PartTree.human10(), tp.pretrained("people").edge_model.geometry), 1)
+        136.5
+    """
+    index = {name: i for i, name in enumerate(tree.names)}
+    children: list[list[int]] = [[] for _ in tree.names]
+    root = 0
+    for i, part in enumerate(tree.parts):
+        if part.parent is None:
+            root = i
+        else:
+            children[index[part.parent]].append(i)
+
+    def distance(i: int) -> float:
+        return math.hypot(*geometry.mean_offsets[i])
+
+    def reach(i: int) -> float:
+        return max([geometry.lengths[i]] + [distance(c) + reach(c) for c in children[i]])
+
+    at_anchor = [reach(c) for c in children[root] if distance(c) <= 0.1 * geometry.lengths[root]]
+    return float(reach(root) + max(at_anchor, default=0.0))
+
+
+class ScaleMixture:
+    """``P(L, s | I)``: per-scale distributions joined with log weights ``log w_s`` (see the module).
+
+    Args:
+        members: ``S`` distributions over the same batch of ``B`` images, one per scale (each with
+            ``log_partition`` ``(B,)``, and for what is asked of the mixture: ``argmax`` and
+            ``max_score``, ``sample``, ``marginals``, ``entropy``, ``score``, as
+            :class:`~torchparse.PoseDistribution` has); their grids may differ.
+        log_weights: ``(S,)`` or ``(B, S)``: ``log w_s`` (prior and location normalisation).
+
+    Convention:
+        Scales are indices ``0 .. S-1`` into ``members``; a pose is the ``(B, K, 3)`` states
+        ``(t, y, x)`` on its scale's grid, always given with its scale ``(B,)``.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+        >>> crf = tp.TreeCRF(sk, in_channels=1, num_orientations=4, stride=2)
+        >>> small, large = crf(torch.randn(1, 1, 8, 8)), crf(torch.randn(1, 1, 12, 12))
+        >>> mix = ScaleMixture([small, large], torch.tensor([-math.log(64.0), -math.log(144.0)]))
+        >>> mix.scale_posterior.sum(-1).tolist(), mix.log_partition.shape
+        ([1.0], torch.Size([1]))
+        >>> scale, pose = mix.argmax
+        >>> bool(torch.allclose(mix.log_prob(scale, pose), mix.max_score - mix.log_partition))
+        True
+    """
+
+    def __init__(self, members: Sequence, log_weights: Tensor) -> None:
+        if len(members) == 0:
+            raise ValueError("a scale mixture needs at least one scale")
+        log_weights = torch.as_tensor(log_weights)
+        if log_weights.shape[-1] != len(members) or log_weights.dim() > 2:
+            raise ValueError(
+                f"log_weights must be (S,) or (B, S) with S = {len(members)}, got {tuple(log_weights.shape)}"
+            )
+        self.members = list(members)
+        first = self.members[0].log_partition
+        self.log_weights = log_weights.to(first.device, first.dtype).expand(first.shape[0], len(self.members))
+
+    def _stacked(self, name: str) -> Tensor:
+        return torch.stack([getattr(m, name) for m in self.members], -1)  # (B, S)
+
+    @property
+    def log_partition(self) -> Tensor:
+        """``(B,)`` log Z over every scale and pose."""
+        return torch.logsumexp(self._stacked("log_partition") + self.log_weights, -1)
+
+    @property
+    def scale_posterior(self) -> Tensor:
+        """``(B, S)`` P(s | I), each row summing to 1."""
+        return torch.softmax(self._stacked("log_partition") + self.log_weights, -1)
+
+    @property
+    def max_score(self) -> Tensor:
+        """``(B,)`` the largest ``log w_s + score_s(L)`` of any scale and pose."""
+        return (self._stacked("max_score") + self.log_weights).amax(-1)
+
+    @property
+    def argmax(self) -> tuple[Tensor, Tensor]:
+        """``(scale (B,), pose (B, K, 3))``: the most likely scale and pose together."""
+        best = (self._stacked("max_score") + self.log_weights).argmax(-1)
+        poses = torch.stack([m.argmax for m in self.members])  # (S, B, K, 3)
+        return best, poses[best, torch.arange(best.shape[0], device=best.device)]
+
+    @property
+    def marginals(self) -> list[Tensor]:
+        """``S`` tensors ``(B, K, T, H'_s, W'_s)``: P(l_i, s | I); for each part they sum to 1 over all scales."""
+        weights = self.scale_posterior
+        return [m.marginals * weights[:, s, None, None, None, None] for s, m in enumerate(self.members)]
+
+    @property
+    def entropy(self) -> Tensor:
+        """``(B,)`` the exact entropy ``H(s) + sum_s P(s | I) H(L | s)`` in nats."""
+        p = self.scale_posterior
+        scale_entropy = -(p * torch.where(p > 0, p.log(), torch.zeros_like(p))).sum(-1)
+        conditional = torch.where(p > 0, p * self._stacked("entropy"), torch.zeros_like(p)).sum(-1)
+        return scale_entropy + conditional
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """``n`` exact samples: ``(scales (n, B), poses (n, B, K, 3))``, the scale drawn first."""
+        scales = torch.multinomial(self.scale_posterior, n, replacement=True, generator=generator).T  # (n, B)
+        per_scale = torch.stack([m.sample(n, generator) for m in self.members])  # (S, n, B, K, 3)
+        draw, image = torch.meshgrid(torch.arange(n), torch.arange(scales.shape[1]), indexing="ij")
+        return scales, per_scale[scales.cpu(), draw, image]
+
+    def log_prob(self, scales: Tensor, poses: Tensor) -> Tensor:
+        """``(B,)`` log P(L, s | I) of poses ``(B, K, 3)`` at scales ``(B,)``."""
+        scores = torch.stack([m.score(poses) for m in self.members], -1)  # (B, S); a pose off a grid is not read
+        picked = scores.gather(-1, scales.view(-1, 1)).squeeze(-1)
+        return picked + self.log_weights.gather(-1, scales.view(-1, 1)).squeeze(-1) - self.log_partition
+
+
+class _ScaleSummary:
+    """What the mixture needs of one scale's final parse, kept after the parse itself is dropped
+    (its maps are the memory of a whole scale): log Z, the MAP pose and score, the samples drawn."""
+
+    def __init__(self, result: ParseResult, samples: Tensor | None) -> None:
+        distribution = result.distribution
+        self.log_partition = result.log_partition.detach()
+        self.argmax = result.map_poses
+        self.max_score = distribution.score(self.argmax).detach()
+        self._samples = samples
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        if self._samples is None or self._samples.shape[0] < n:
+            raise ValueError(
+                f"this scale kept {0 if self._samples is None else self._samples.shape[0]} samples, not {n}"
+            )
+        return self._samples[:n]
+
+
+class ScaleParse:
+    """One photo parsed over a pyramid of scales (:class:`ScaleSearch`); everything in the photo's
+    own pixels.
+
+    Attributes:
+        factors: ``(S,)`` the resize factor of each scale (resized size / photo size).
+        person_heights: ``(S,)`` the person height in photo pixels each scale searches.
+        mixture: the :class:`ScaleMixture` of the scales' final parses (batch of one image).
+        scale_posterior: ``(S,)`` P(s | I).
+        log_partition: log Z over every scale and pose (a 0-dim tensor).
+        map_scale: the scale of the most likely ``(s, L)``.
+        map_joints: ``(J, 2)`` float64 its keypoints ``(x, y)``.
+        map_axes: ``(K, 2, 2)`` each part's anchor and far end ``(x, y)``.
+        confidence: ``(K,)`` each part's posterior mass near its MAP state at the MAP scale
+            (:func:`~torchparse.core.distribution.part_confidence`), times P(map_scale | I).
+        results: the MAP scale's :class:`~torchparse.ParseResult` list (edge parse first), in
+            the resized image's pixels.
+        parse_maps: ``(K, h, w)`` P(part covers pixel | I) over every scale, at the photo's size
+            (or its longest side capped by ``maps_side``).
+        sample_scales, sample_joints: ``(n,)`` and ``(n, J, 2)`` poses drawn from P(L, s | I)
+            (``None`` unless asked for).
+    """
+
+    def __init__(self, **values) -> None:
+        self.__dict__.update(values)
+
+    @property
+    def scale_posterior(self) -> Tensor:
+        return self.mixture.scale_posterior[0]
+
+    @property
+    def log_partition(self) -> Tensor:
+        return self.mixture.log_partition[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"ScaleParse(scales={len(self.factors)}, map_scale={self.map_scale}, "
+            f"person_height={self.person_heights[self.map_scale]:.0f} px)"
+        )
+
+
+class ScaleSearch(nn.Module):
+    """An :class:`~torchparse.IterativeParser` searched over a pyramid of image scales, the
+    person's scale a latent variable (see the module).
+
+    Args:
+        parser: the pipeline, trained on people of about ``reference_height`` pixels.
+        heights: ``(low, high)``: the person heights searched, as fractions of the photo's height.
+        scales_per_octave: scales per halving of the person height (their spacing).
+        max_upsampling: the largest resize factor (people smaller than ``reference_height /
+            max_upsampling`` pixels are not searched: the model's grid cannot resolve them).
+        reference_height: the model's person height in pixels (default: :func:`figure_height`).
+        maps_side: the longest side of the parse maps returned (the photo's own size if smaller).
+
+    Convention:
+        Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
+        pixel centres at integers (a resize maps ``x`` to ``(x + 0.5) f - 0.5``).
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> search = tp.ScaleSearch(tp.pretrained("people"))
+        >>> [round(h) for h in search.person_heights((600, 400))]  # a 600 x 400 photo: 60 .. 600 px people
+        [600, 424, 300, 212, 150, 106, 75]
+        >>> found = search(np.zeros((300, 200, 3), np.uint8), iterations=0)
+        >>> found.map_joints.shape, round(float(found.scale_posterior.sum()), 4), found.parse_maps.shape
+        ((14, 2), 1.0, torch.Size([10, 300, 200]))
+    """
+
+    def __init__(
+        self,
+        parser: IterativeParser,
+        heights: tuple[float, float] = (0.1, 1.0),
+        scales_per_octave: int = 2,
+        max_upsampling: float = 2.0,
+        reference_height: float | None = None,
+        maps_side: int = 1024,
+    ) -> None:
+        super().__init__()
+        low, high = heights
+        if not 0 < low <= high:
+            raise ValueError(f"heights must be 0 < low <= high (fractions of the photo's height), got {heights}")
+        if scales_per_octave < 1 or not max_upsampling > 0 or maps_side < 1:
+            raise ValueError(
+                "scales_per_octave must be >= 1, max_upsampling > 0 and maps_side >= 1, got "
+                f"{scales_per_octave}, {max_upsampling}, {maps_side}"
+            )
+        self.parser = parser
+        self.heights = (float(low), float(high))
+        self.scales_per_octave = scales_per_octave
+        self.max_upsampling = float(max_upsampling)
+        edge = parser.edge_model
+        self.reference_height = float(reference_height or figure_height(edge.tree, edge.geometry))
+        self.maps_side = maps_side
+
+    def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
+        """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
+        first: ``person_height`` alone when it is known."""
+        if person_height is not None:
+            if not person_height > 0:
+                raise ValueError(f"person_height must be positive (pixels), got {person_height}")
+            return [float(person_height)]
+        low = max(self.heights[0] * size[0], self.reference_height / self.max_upsampling)
+        high = self.heights[1] * size[0]
+        if high < low:
+            raise ValueError(
+                f"the photo is {size[0]} pixels tall: people up to {high:.0f} px are smaller than the "
+                f"{low:.0f} px this model can parse (max_upsampling={self.max_upsampling})"
+            )
+        step = 2 ** (-1 / self.scales_per_octave)
+        count = 1 + math.floor(math.log(low / high) / math.log(step) + 1e-9)
+        return [high * step**k for k in range(count)]
+
+    @torch.inference_mode()
+    def forward(
+        self,
+        image: np.ndarray,
+        person_height: float | None = None,
+        iterations: int | None = None,
+        num_samples: int = 0,
+        generator: torch.Generator | None = None,
+    ) -> ScaleParse:
+        """Parse one photo ``(H, W, 3)`` over the pyramid (or at ``person_height`` pixels)."""
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
+        size = image.shape[:2]
+        heights = self.person_heights(size, person_height)
+        maps_scale = min(1.0, self.maps_side / max(size))
+        maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
+        edge = self.parser.edge_model
+        summaries, log_weights, factors, joints, axes = [], [], [], [], []
+        sample_joints = []
+        maps = _RunningMixture()
+        best = None
+        for height in heights:
+            factor = self.reference_height / height
+            resized = _resized(image, factor)
+            scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
+            results = self.parser([resized], iterations, num_samples=num_samples, generator=generator)
+            final = results[-1]
+            model = self.parser.region_model if len(results) > 1 else edge
+            grid = model.grid_size(*resized.shape[:2])
+            log_weight = -math.log(len(heights)) - math.log(model.num_orientations * grid[0] * grid[1])
+            summary = _ScaleSummary(final, None if final.samples is None else final.samples)
+            score = float(summary.max_score[0]) + log_weight
+            maps.add(float(final.log_partition[0]) + log_weight, _resized_maps(final.parse_maps[0], maps_size))
+            if best is None or score > best[0]:
+                best = (score, len(summaries), results)
+            summaries.append(summary)
+            log_weights.append(log_weight)
+            factors.append(scale)
+            joints.append(_to_photo(final.map_joints[0], scale))
+            axes.append(_to_photo(_axes(final.map_poses[0], model), scale))
+            if final.samples is not None:
+                sample_joints.append(_to_photo(model.decode(final.samples[:, 0]), scale))
+        mixture = ScaleMixture(summaries, torch.tensor(log_weights, dtype=torch.float64))
+        _, map_scale, map_results = best
+        final = map_results[-1]
+        posterior = mixture.scale_posterior[0]
+        confidence = part_confidence(final.marginals, final.map_poses)[0] * posterior[map_scale].to(final.marginals)
+        sampled = None if not sample_joints else _mixture_samples(mixture, sample_joints, num_samples, generator)
+        return ScaleParse(
+            factors=torch.tensor([f[0] for f in factors]),
+            person_heights=torch.tensor(heights),
+            mixture=mixture,
+            map_scale=map_scale,
+            map_joints=joints[map_scale],
+            map_axes=axes[map_scale],
+            confidence=confidence,
+            results=map_results,
+            parse_maps=maps.value(),
+            sample_scales=None if sampled is None else sampled[0],
+            sample_joints=None if sampled is None else sampled[1],
+        )
+
+
+def _resized(image: np.ndarray, factor: float) -> np.ndarray:
+    height, width = image.shape[:2]
+    size = (max(1, round(width * factor)), max(1, round(height * factor)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+
+
+def _resized_maps(maps: Tensor, size: tuple[int, int]) -> Tensor:
+    return F.interpolate(maps[None].float(), size=size, mode="bilinear", align_corners=False)[0].cpu()
+
+
+def _axes(pose: Tensor, model) -> np.ndarray:
+    return part_axes(pose.cpu().numpy(), model.geometry.lengths, model.num_orientations, model.stride)
+
+
+def _to_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """Points ``(..., 2)`` ``(x, y)`` of a resized image back in the photo's pixels."""
+    points = np.asarray(points, dtype=np.float64)
+    return (points + 0.5) / np.array([scale[1], scale[0]]) - 0.5
+
+
+def _mixture_samples(mixture: ScaleMixture, joints: list[np.ndarray], n: int, generator) -> tuple[Tensor, np.ndarray]:
+    """``n`` draws of ``(s, L)`` from the mixture, as keypoints ``(n, J, 2)`` in the photo's pixels
+    (``joints``: each scale's samples, decoded)."""
+    scales = mixture.sample(n, generator)[0][:, 0]
+    return scales, np.stack([joints[int(s)][j] for j, s in enumerate(scales.tolist())])
+
+
+class _RunningMixture:
+    """``sum_s P(s | I) maps_s`` accumulated one scale at a time, exactly: the running sum is kept
+    relative to the largest log weight seen so far."""
+
+    def __init__(self) -> None:
+        self.top = -math.inf
+        self.total: Tensor | None = None
+        self.norm = 0.0
+
+    def add(self, log_weight: float, maps: Tensor) -> None:
+        if not math.isfinite(log_weight):
+            if self.total is None:
+                self.total = torch.zeros_like(maps)
+            return
+        if log_weight > self.top:
+            shrink = math.exp(self.top - log_weight) if math.isfinite(self.top) else 0.0
+            self.total = maps.clone() if self.total is None else self.total * shrink + maps
+            self.norm = self.norm * shrink + 1.0
+            self.top = log_weight
+        else:
+            weight = math.exp(log_weight - self.top)
+            self.total = self.total + weight * maps
+            self.norm += weight
+
+    def value(self) -> Tensor:
+        return self.total / self.norm if self.norm > 0 else self.total
