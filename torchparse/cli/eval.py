@@ -11,11 +11,12 @@ from pathlib import Path
 
 from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import PRETRAINED
+from ..parsing.scales import ScaleSearch, evaluate_scale_search
 from ..unary.features import EdgeFeatures
 from .common import HelpFormatter, UsageError, load_any, progress_bar, require_non_negative, run_command, start
 from .config import DATASETS, RunConfig, config_from
 from .datasets import load_split
-from .reporting import evaluation_batch, metrics_json, print_report, report
+from .reporting import evaluation_batch, metrics_json, metrics_of, print_report, report
 
 __all__ = ["eval_main"]
 
@@ -52,6 +53,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--batch-size", type=int, help="images per batch (default: 1 on the CPU, where batching does not pay; 8 on GPU)"
     )
+    p.add_argument(
+        "--scale-search",
+        action="store_true",
+        help="parse every image over a pyramid of scales, the person's height a latent variable (as the parse "
+        "command does; default: at the image's own scale, as the model was trained)",
+    )
+    p.add_argument(
+        "--heights",
+        type=float,
+        nargs=2,
+        default=(0.1, 1.0),
+        metavar=("LOW", "HIGH"),
+        help="with --scale-search: the person heights searched, as fractions of the image's height",
+    )
     p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
     p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p
@@ -73,6 +88,18 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     start(args.verbose)
     return run_command(_eval_run, args)
+
+
+def _scale_search_report(model, data, args: argparse.Namespace) -> list[dict]:
+    """The metrics of the parser's final iteration searched over scales (one column)."""
+    if not isinstance(model, IterativeParser):
+        raise UsageError("error: --scale-search needs a pipeline model.pt (an edge model alone is not a parser)")
+    try:
+        search = ScaleSearch(model, tuple(args.heights))
+    except ValueError as err:
+        raise UsageError(f"error: --heights: {err}") from None
+    found = evaluate_scale_search(search, data, progress_bar)
+    return [metrics_of(model.edge_model.tree, data, found["joints"], found["log_prob"])]
 
 
 def _data_root(args: argparse.Namespace, config: RunConfig) -> str | None:
@@ -119,8 +146,13 @@ def _eval_run(args: argparse.Namespace) -> int:
         config.dataset,
         args.split,
     )
-    metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar)
-    print_report(metrics, f"{config.dataset} {args.split} ({len(data)} images)")
+    if args.scale_search:
+        metrics = _scale_search_report(model, data, args)
+        title = f"{config.dataset} {args.split} ({len(data)} images), over scales {args.heights[0]}..{args.heights[1]}"
+    else:
+        metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar)
+        title = f"{config.dataset} {args.split} ({len(data)} images)"
+    print_report(metrics, title)
     if args.metrics:
         Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
     if args.predictions:

@@ -211,6 +211,9 @@ class ScaleParse:
             (or its longest side capped by ``maps_side``).
         sample_scales, sample_joints: ``(n,)`` and ``(n, J, 2)`` poses drawn from P(L, s | I)
             (``None`` unless asked for).
+        log_prob: log P(L_gt | I) of given ground-truth joints, ``logsumexp_s (log P(s | I) +
+            log P(L_gt at scale s | I, s))``: the pose in photo pixels at any scale (``None``
+            unless given; ``-inf`` where no scale supports it).
     """
 
     def __init__(self, **values) -> None:
@@ -311,8 +314,12 @@ class ScaleSearch(nn.Module):
         iterations: int | None = None,
         num_samples: int = 0,
         generator: torch.Generator | None = None,
+        joints: np.ndarray | None = None,
+        labelled: np.ndarray | None = None,
     ) -> ScaleParse:
-        """Parse one photo ``(H, W, 3)`` over the pyramid (or at ``person_height`` pixels)."""
+        """Parse one photo ``(H, W, 3)`` over the pyramid (or at ``person_height`` pixels);
+        ``joints`` ``(J, 2)`` (and ``labelled`` ``(J,)``): ground truth in photo pixels, for
+        ``log_prob``."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
@@ -321,16 +328,20 @@ class ScaleSearch(nn.Module):
         maps_scale = min(1.0, self.maps_side / max(size))
         maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
         edge = self.parser.edge_model
-        summaries, log_weights, factors, joints, axes = [], [], [], [], []
-        sample_joints = []
+        summaries, log_weights, factors, map_joints, axes = [], [], [], [], []
+        sample_joints, truth_log_probs = [], []
         maps = _RunningMixture()
         best = None
         for height in heights:
             factor = self.reference_height / height
             resized = _resized(image, factor)
             scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
-            results = self.parser([resized], iterations, num_samples=num_samples, generator=generator)
+            truth = None if joints is None else _from_photo(joints, scale)[None]
+            truth_labelled = None if labelled is None else np.asarray(labelled)[None]
+            results = self.parser([resized], iterations, num_samples, truth, truth_labelled, generator)
             final = results[-1]
+            if final.log_prob is not None:
+                truth_log_probs.append(float(final.log_prob[0]))
             model = self.parser.region_model if len(results) > 1 else edge
             grid = model.grid_size(*resized.shape[:2])
             log_weight = -math.log(len(heights)) - math.log(model.num_orientations * grid[0] * grid[1])
@@ -342,7 +353,7 @@ class ScaleSearch(nn.Module):
             summaries.append(summary)
             log_weights.append(log_weight)
             factors.append(scale)
-            joints.append(_to_photo(final.map_joints[0], scale))
+            map_joints.append(_to_photo(final.map_joints[0], scale))
             axes.append(_to_photo(_axes(final.map_poses[0], model), scale))
             if final.samples is not None:
                 sample_joints.append(_to_photo(model.decode(final.samples[:, 0]), scale))
@@ -357,13 +368,14 @@ class ScaleSearch(nn.Module):
             person_heights=torch.tensor(heights),
             mixture=mixture,
             map_scale=map_scale,
-            map_joints=joints[map_scale],
+            map_joints=map_joints[map_scale],
             map_axes=axes[map_scale],
             confidence=confidence,
             results=map_results,
             parse_maps=maps.value(),
             sample_scales=None if sampled is None else sampled[0],
             sample_joints=None if sampled is None else sampled[1],
+            log_prob=_truth_log_prob(truth_log_probs, posterior) if joints is not None else None,
         )
 
 
@@ -385,6 +397,17 @@ def _to_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
     """Points ``(..., 2)`` ``(x, y)`` of a resized image back in the photo's pixels."""
     points = np.asarray(points, dtype=np.float64)
     return (points + 0.5) / np.array([scale[1], scale[0]]) - 0.5
+
+
+def _from_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """Points ``(..., 2)`` ``(x, y)`` of the photo in a resized image's pixels."""
+    points = np.asarray(points, dtype=np.float64)
+    return (points + 0.5) * np.array([scale[1], scale[0]]) - 0.5
+
+
+def _truth_log_prob(per_scale: list[float], posterior: Tensor) -> float:
+    log_posterior = torch.log(posterior.double())
+    return float(torch.logsumexp(torch.tensor(per_scale, dtype=torch.float64) + log_posterior, 0))
 
 
 def _mixture_samples(mixture: ScaleMixture, joints: list[np.ndarray], n: int, generator) -> tuple[Tensor, np.ndarray]:
@@ -420,3 +443,31 @@ class _RunningMixture:
 
     def value(self) -> Tensor:
         return self.total / self.norm if self.norm > 0 else self.total
+
+
+def evaluate_scale_search(search: ScaleSearch, data, progress=None) -> dict:
+    """MAP keypoints and ``log P(L_gt | I)`` of every example of ``data`` (prepared with its
+    images) found by ``search``, in each image's own pixels.
+
+    Returns:
+        ``{"joints": (N, J, 2), "log_prob": (N,)}``, as :func:`~torchparse.learning.evaluate`.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> from torchparse.data.prepared import prepare
+        >>> from torchparse.parsing.scales import evaluate_scale_search
+        >>> data = prepare(list(SyntheticFigures(2, image_size=(150, 120))), tp.EdgeFeatures(), keep_images=True)
+        >>> found = evaluate_scale_search(tp.ScaleSearch(tp.pretrained("parse"), heights=(0.8, 1.0)), data)
+        >>> found["joints"].shape, found["log_prob"].shape
+        ((2, 14, 2), (2,))
+    """
+    if data.images is None:
+        raise ValueError("these prepared examples carry no images (prepare them with keep_images=True)")
+    order = range(len(data))
+    joints, log_probs = [], []
+    for i in order if progress is None else progress(order, len(data), "parsing over scales"):
+        found = search(data.images[i], joints=data.joints[i], labelled=data.labelled[i])
+        joints.append(found.map_joints)
+        log_probs.append(found.log_prob)
+    return {"joints": np.stack(joints), "log_prob": np.array(log_probs)}
