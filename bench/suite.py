@@ -17,6 +17,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -295,6 +296,38 @@ class Bench:
             feats = parser.prepare(chunk)[0].to(self.device)
             self.add("people", "  CNN features", batch, self.time(lambda x=feats: parser.edge_model.feature_maps(x)))
 
+    def command(self) -> None:
+        """``python -m torchparse parse`` as a user runs it, every run a fresh process: on one
+        photo and on ``--command-images`` photos (PARSE test images at their own sizes, or
+        synthetic figures written to files), timed in turns. Its per-image cost is the
+        difference of the two over the extra photos, its start-up (interpreter, imports, the
+        model, the first parse's warm-up) the one-photo run less one per-image cost."""
+        count = max(2, self.args.command_images)
+        with tempfile.TemporaryDirectory() as folder:
+            paths = _photo_files(self.args.parse_root, count, Path(folder))
+            out = Path(folder) / "out"
+
+            def run(files: list[str]) -> float:
+                command = [sys.executable, "-m", "torchparse", "parse", *files, "--out", str(out)]
+                start = time.perf_counter()
+                subprocess.run([*command, "--device", self.args.device], check=True, capture_output=True)
+                return time.perf_counter() - start
+
+            one, many = [], []
+            for _ in range(self.args.command_repeat):
+                one.append(run(paths[:1]))
+                many.append(run(paths))
+        whole, single = _stats(many), _stats(one)
+        per_image = (whole["median_s"] - single["median_s"]) / (count - 1)
+        self.extra["command_per_image_s"] = per_image
+        self.extra["command_startup_s"] = single["median_s"] - per_image
+        self.add("command", f"python -m torchparse parse, {count} photos", count, whole, "a fresh process, all in")
+        self.add("command", "  the same, 1 photo", 1, single)
+        runs = {"runs": len(one)}
+        self.add("command", "  per photo (the difference)", 1, {"median_s": per_image, **runs}, "picture + JSON in")
+        startup = {"median_s": single["median_s"] - per_image, **runs}
+        self.add("command", "  start-up (imports, model, warm-up)", 1, startup)
+
     @torch.inference_mode()
     def profile(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
         """The full parse under torch.profiler, by stage (the parser's ``torchparse.*`` ranges)."""
@@ -437,6 +470,20 @@ def every_parse(results: list[ParseResult]) -> list[ParseResult]:
     return results
 
 
+def _photo_files(root: str | None, count: int, folder: Path) -> list[str]:
+    """``count`` image files: the first PARSE test photos as they are, or synthetic figures
+    written as PNG into ``folder`` when the PARSE folder is absent."""
+    if root and Path(root).is_dir():
+        data = ParseDataset(root, "test")
+        return [str(Path(root) / f"im{i + 1:04d}.jpg") for i in data.indices[:count]]
+    files = []
+    for i, example in enumerate(SyntheticFigures(count, image_size=(200, 170), seed=0)):
+        path = folder / f"figure{i}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(example.image, cv2.COLOR_RGB2BGR))
+        files.append(str(path))
+    return files
+
+
 def training_step(model: PoseModel, data: Prepared, batch: int) -> Callable[[], None]:
     """One forward + backward of the training loss on the first ``batch`` examples, as a call."""
     index = list(range(min(batch, len(data))))
@@ -524,6 +571,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-methods", dest="methods", action="store_false", help="skip the unary methods' rows")
     p.add_argument("--no-people", dest="people", action="store_false", help="skip the people model's rows")
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the memory probes")
+    p.add_argument("--no-command", dest="command", action="store_false", help="skip the parse command's rows")
+    p.add_argument("--command-images", type=int, default=10, help="photos of the parse command's whole run")
+    p.add_argument("--command-repeat", type=int, default=5, help="timed runs of each parse command row")
     p.add_argument("--json", default="bench-results.json", help="where to write the figures")
     p.add_argument("--profile", action="store_true", help="also show where the full parse spends its time")
     p.add_argument(
@@ -568,6 +618,9 @@ def main(argv: list[str] | None = None) -> int:
         save()
     if args.methods:
         bench.unary_methods(parser, images)
+        save()
+    if args.command:
+        bench.command()
         save()
     if args.profile:
         bench.profile(parser, images[:1])

@@ -32,13 +32,16 @@ def test_random_trees_have_the_asked_number_of_parts():
 def test_the_benchmark_writes_its_table_as_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     args = ["--orientations", "6", "--repeat", "1", "--batches", "1", "--no-epoch", "--no-scaling", "--no-memory"]
+    args += ["--command-images", "2", "--command-repeat", "1"]
     assert main([*args, "--parse-root", str(tmp_path / "absent"), "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["header"]["orientations"] == 6 and "synthetic" in figures["header"]["images"]
     timed = {row["what"]: row for row in figures["rows"] if "median_s" in row}
     assert "sum-product (upward + downward)" in timed and "forward + backward, edge model" in timed
-    assert all(row["median_s"] > 0 for row in timed.values())
+    # the parse command's per-photo row is a difference of two noisy runs: not asserted
+    assert all(row["median_s"] > 0 for row in timed.values() if "per photo" not in row["what"])
     assert figures["matmul_gflops"] > 0
+    assert "python -m torchparse parse, 2 photos" in timed and figures["command_startup_s"] > 0
     assert "full iterative parse from RGB" in capsys.readouterr().out
     # every exact unary method, on every case, gives the FFT's responses
     methods = [row for row in figures["rows"] if row["section"] == "unary"]

@@ -123,3 +123,23 @@ def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
         assert error < 0.05 * height, f"x{factor}: joints {error:.1f} px from the original's ({height:.0f} px person)"
         picked = float(found.person_heights[found.map_scale]) / factor
         assert math.isclose(picked, float(original.person_heights[original.map_scale]), rel_tol=0.2)
+
+
+def test_the_parse_command_searches_scales_of_a_large_photo_and_says_their_posterior(tmp_path):
+    import json
+
+    from torchparse.cli import parse_main
+
+    photo = np.zeros((400, 260, 3), np.uint8)  # taller than 2.5 figure heights: searched by default
+    photo[60:340, 100:160] = 200
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "tall.png"), photo)
+    assert parse_main([str(tmp_path / "tall.png"), "--out", str(tmp_path / "out"), "--heights", "0.5", "1.0"]) == 0
+    record = json.loads((tmp_path / "out" / "tall.json").read_text())
+    heights = [s["person_height"] for s in record["scales"]]
+    assert heights == sorted(heights, reverse=True) and heights[0] == 400.0 and len(heights) == 3
+    assert math.isclose(sum(s["posterior"] for s in record["scales"]), 1.0, rel_tol=1e-5)
+    assert record["person_height"] in heights and len(record["parts"]) == 10
+    assert all(0 <= c["confidence"] <= 1 for c in record["parts"]) and record["entropy"] > 0
+    assert (tmp_path / "out" / "tall_parse.png").exists()

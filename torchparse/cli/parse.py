@@ -1,6 +1,6 @@
 """``python -m torchparse parse``: parse image files with a pipeline model, and write for each a
-Fig. 4-style picture (input, parse map, best pose, samples) and a JSON of its MAP joints and
-part poses."""
+Fig. 4-style picture (input, parse map, best pose, samples, a legend) and a JSON of its MAP joints
+and part poses, with the model's own uncertainty: each part's confidence and the entropy."""
 
 from __future__ import annotations
 
@@ -11,20 +11,34 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from ..core.distribution import part_confidence
 from ..data.images import ImageFiles, image_paths
-from ..evaluation.viz import parse_figure, save_rgb
+from ..evaluation.viz import figure_scale, parse_figure, save_rgb
 from ..parsing.parser import IterativeParser
-from ..parsing.pose import part_axes
+from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained
-from .common import UsageError, load_any, progress_bar, require_non_negative, start
+from ..parsing.scales import ScaleParse, ScaleSearch
+from .common import HelpFormatter, UsageError, load_any, progress_bar, require_non_negative, run_command, start
 
 __all__ = ["parse_main"]
 
 logger = logging.getLogger(__name__)
+
+# The window of a part's confidence (see part_confidence): its anchor within this many pixels of
+# the MAP pose's (rounded to grid cells), its orientation within this many degrees.
+CONFIDENCE_PIXELS = 8.0
+CONFIDENCE_DEGREES = 30.0
+# Below this mean part confidence a parse is flagged. With the people model, PARSE 101..130 parse
+# at 0.14-0.73 (median 0.45; 2 of 30 below it), Animal-Pose horses ho101..110 at 0.05-0.42
+# (median 0.10; 8 of 10 below it).
+LOW_CONFIDENCE = 0.2
+# --scale-search auto searches photos taller than this many times the model's figure height.
+AUTO_SEARCH = 2.5
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -32,6 +46,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m torchparse parse",
         description="Parse images: for each, a picture (input, parse map, best pose, samples) and a JSON of the "
         "MAP joints and part poses, named after the image.",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("images", nargs="+", help="image files or folders of them")
     p.add_argument("--out", required=True, help="output folder")
@@ -44,25 +59,75 @@ def _parser() -> argparse.ArgumentParser:
         "(the paper's edge model) (default: %(default)s)",
     )
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
-    p.add_argument("--samples", type=int, default=4, help="sampled poses drawn in the picture")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--workers", type=int, default=2, help="processes that read the images ahead (0: none)")
-    p.add_argument("--verbose", action="store_true")
+    p.add_argument("--samples", type=int, default=3, help="sampled poses drawn (thin, translucent) in the picture")
+    p.add_argument(
+        "--scale",
+        type=float,
+        help="enlargement of the photo in the picture (default: a photo under 400 pixels tall is enlarged to 400, "
+        "a taller one kept at its own size)",
+    )
+    p.add_argument(
+        "--scale-search",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="search the person's height over a pyramid of scales (a latent variable of the pose): 'auto' does "
+        f"for photos taller than {AUTO_SEARCH:g} times the model's own figure height (a person filling such a photo "
+        "is larger than any the model was trained on), 'off' parses at the photo's own scale",
+    )
+    p.add_argument(
+        "--heights",
+        type=float,
+        nargs=2,
+        default=(0.1, 1.0),
+        metavar=("LOW", "HIGH"),
+        help="with the scale search: the person heights searched, as fractions of the photo's height",
+    )
+    p.add_argument(
+        "--person-height",
+        type=float,
+        help="the person's height in the photo in pixels, when known: one scale, no search (default: searched)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed of the samples")
+    p.add_argument("--device", default="cpu", help="torch device of the models, e.g. cuda")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (0: torch's choice). One photo gains little from more (about 15 %% from 2 on a quiet "
+        "machine), and on cores that other work keeps busy more threads wait for each other, many times slower",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="processes that read the images ahead (0: none; reading a photo costs about 1 %% of its parse)",
+    )
+    p.add_argument("--verbose", action="store_true", help="debug messages too")
     return p
 
 
-def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
-    """The JSON record of one image's ``results`` (one per iteration): the final MAP joints and parts."""
-    model = parser.region_model if len(results) > 1 else parser.edge_model
+def _window(model) -> tuple[int, int | None]:
+    """The confidence window of ``model``: a radius in grid cells and one in orientation steps."""
+    cells = round(CONFIDENCE_PIXELS / model.stride)
+    steps = math.floor(CONFIDENCE_DEGREES / (360.0 / model.num_orientations) + 1e-9)
+    return cells, steps
+
+
+def _parse_record(model, name: str, results: list, confidence: np.ndarray, entropy: float) -> dict:
+    """The JSON record of one image's ``results`` (one per iteration): the final MAP joints and
+    parts, each part's confidence ``(K,)`` and the final posterior's entropy."""
     final = results[-1]
     pose = final.map_poses[0].cpu().numpy()
     axes = part_axes(pose, model.geometry.lengths, model.num_orientations, model.stride)
     step = 2 * math.pi / model.num_orientations
+    cells, steps = _window(model)
     return {
         "image": name,
         "iterations": len(results) - 1,
         "log_partition": [float(r.log_partition[0]) for r in results],
+        "entropy": entropy,
+        "mean_confidence": float(confidence.mean()),
+        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
         "joints": {
             k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
             for k, xy in zip(model.tree.keypoints, final.map_joints[0], strict=True)
@@ -74,10 +139,16 @@ def _parse_record(parser: IterativeParser, name: str, results: list) -> dict:
                 "end": [float(a[1][0]), float(a[1][1])],
                 "angle": float(t * step),
                 "state": [int(t), int(y), int(x)],
+                "confidence": float(c),
             }
-            for part_name, a, (t, y, x) in zip(model.tree.names, axes, pose, strict=True)
+            for part_name, a, (t, y, x), c in zip(model.tree.names, axes, pose, confidence, strict=True)
         ],
         "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
+        "uncertainty": (
+            "entropy: of the final P(L | I), in nats; a part's confidence: its marginal probability of lying "
+            f"within {cells} grid cells ({cells * model.stride} pixels) in x and y and {steps} orientation steps "
+            f"({steps * 360 / model.num_orientations:g} degrees) of its MAP state"
+        ),
     }
 
 
@@ -98,15 +169,16 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     start(args.verbose)
-    try:
-        return _parse_run(args)
-    except UsageError as err:
-        raise SystemExit(str(err)) from None
+    return run_command(_parse_run, args)
 
 
 def _parse_run(args: argparse.Namespace) -> int:
     """The run of :func:`parse_main`; 1 when some images were skipped."""
-    require_non_negative(args, "samples", "iterations", "workers")
+    require_non_negative(args, "samples", "iterations", "workers", "threads")
+    if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
+        raise UsageError(f"--scale must be a positive number, got {args.scale}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.checkpoint:
         parser, _ = load_any(args.checkpoint, None, args.device)
         if not isinstance(parser, IterativeParser):
@@ -119,15 +191,25 @@ def _parse_run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        final_model = parser.region_model if parser.iterations else parser.edge_model
+        search = ScaleSearch(parser, tuple(args.heights), confidence_window=_window(final_model))
+        if args.person_height is not None:
+            search.person_heights((1, 1), args.person_height)
+    except ValueError as err:
+        raise UsageError(f"--heights / --person-height: {err}") from None
     generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed)
-    # images are read (and bad files found) in worker processes while the models parse
+    # with workers, images are read (and bad files found) in other processes while the models parse
     loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
     skipped = []
     for path, image, error in progress_bar(loader, len(paths), "parsing", always=True):
         try:
             if error is not None:
                 raise ValueError(error)
-            _parse_and_write(parser, path, image, out, args, generator)
+            if _searches(args, image, search):
+                _search_and_write(search, path, image, out, args, generator)
+            else:
+                _parse_and_write(parser, path, image, out, args, generator)
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
@@ -136,18 +218,114 @@ def _parse_run(args: argparse.Namespace) -> int:
     return 1 if skipped else 0
 
 
+def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) -> bool:
+    """Whether ``image`` is parsed over scales (``--scale-search``, ``--person-height``)."""
+    if args.person_height is not None or args.scale_search == "on":
+        return True
+    return args.scale_search == "auto" and image.shape[0] > AUTO_SEARCH * search.reference_height
+
+
+def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+    """Parse one photo over scales and write its picture and JSON (all in the photo's pixels)."""
+    model = search.parser.region_model if (args.iterations or search.parser.iterations) else search.parser.edge_model
+    found = search(image, args.person_height, args.iterations, args.samples, generator, entropy=True)
+    confidence = found.confidence.numpy()
+    # the picture at the parse maps' resolution (a large photo at a readable size)
+    shown = found.parse_maps.shape[-2] / image.shape[0]
+    small = cv2.resize(image, found.parse_maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
+    samples = None if found.sample_axes is None else (found.sample_axes + 0.5) * shown - 0.5
+    note = (
+        f"person {float(found.person_heights[found.map_scale]):.0f} px tall (P = "
+        f"{float(found.scale_posterior[found.map_scale]):.2f} over {len(found.factors)} scales); entropy "
+        f"{float(found.entropy):.1f} nats; mean part confidence {100 * confidence.mean():.0f}%"
+    )
+    if confidence.mean() < LOW_CONFIDENCE:
+        note += " - LOW: the model may not fit this image"
+        logger.warning(
+            "%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * confidence.mean()
+        )
+    scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
+    figure = parse_figure(
+        small,
+        found.parse_maps,
+        (found.map_axes + 0.5) * shown - 0.5,
+        samples,
+        names=model.tree.names,
+        confidence=confidence,
+        scale=scale,
+        note=note,
+    )
+    stem = Path(path).stem
+    save_rgb(figure, out / f"{stem}_parse.png")
+    (out / f"{stem}.json").write_text(json.dumps(_search_record(model, Path(path).name, found), indent=1))
+
+
+def _search_record(model, name: str, found: ScaleParse) -> dict:
+    """The JSON record of a photo parsed over scales."""
+    angles = angle_of(found.map_axes[:, 1] - found.map_axes[:, 0])
+    confidence = found.confidence.numpy()
+    return {
+        "image": name,
+        "log_partition": float(found.log_partition),
+        "entropy": float(found.entropy),
+        "mean_confidence": float(confidence.mean()),
+        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
+        "person_height": float(found.person_heights[found.map_scale]),
+        "scales": [
+            {"person_height": float(h), "posterior": float(p)}
+            for h, p in zip(found.person_heights, found.scale_posterior, strict=True)
+        ],
+        "joints": {
+            k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
+            for k, xy in zip(model.tree.keypoints, found.map_joints, strict=True)
+        },
+        "parts": [
+            {
+                "name": part_name,
+                "anchor": [float(a[0][0]), float(a[0][1])],
+                "end": [float(a[1][0]), float(a[1][1])],
+                "angle": float(angle),
+                "confidence": float(c),
+            }
+            for part_name, a, angle, c in zip(model.tree.names, found.map_axes, angles, confidence, strict=True)
+        ],
+        "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "
+        "counter-clockwise",
+        "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
+        "a part's confidence: its posterior probability of lying at the MAP scale and within "
+        f"{CONFIDENCE_PIXELS:g} pixels of the resized image and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
+    }
+
+
 def _as_read(item: tuple) -> tuple:
     return item  # (DataLoader would turn the NumPy image into a tensor)
 
 
 def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
     """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``."""
-    results = parser([image], args.iterations, num_samples=args.samples, generator=generator)
+    results = parser([image], args.iterations)
     model = parser.region_model if len(results) > 1 else parser.edge_model
     final = results[-1]
     lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
     best = part_axes(final.map_poses[0].cpu().numpy(), lengths, t, s)
-    samples = None if final.samples is None else part_axes(final.samples[:, 0].cpu().numpy(), lengths, t, s)
+    samples = None
+    if args.samples:
+        # drawn from the final posterior alone, from the upward beliefs its marginals computed
+        drawn = final.distribution.sample(args.samples, generator)
+        samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
+    with torch.inference_mode():
+        confidence = part_confidence(final.marginals, final.map_poses, *_window(model))[0].cpu().numpy()
+    entropy = float(final.entropy[0])
     stem = Path(path).stem
-    save_rgb(parse_figure(image, final.parse_maps[0], best, samples), out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_parse_record(parser, Path(path).name, results), indent=1))
+    scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
+    mean = float(confidence.mean())
+    note = f"entropy {entropy:.1f} nats; mean part confidence {100 * mean:.0f}%"
+    if mean < LOW_CONFIDENCE:
+        note += " - LOW: the model may not fit this image"
+        logger.warning("%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * mean)
+    figure = parse_figure(
+        image, final.parse_maps[0], best, samples, names=model.tree.names, confidence=confidence, scale=scale, note=note
+    )
+    save_rgb(figure, out / f"{stem}_parse.png")
+    record = _parse_record(model, Path(path).name, results, confidence, entropy)
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))

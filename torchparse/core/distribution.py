@@ -23,7 +23,7 @@ from .pairwise import BinnedPairwise
 from .passing import descend, downward, upward
 from .semiring import DeferredChecks, LogSemiring, MaxSemiring, _finite_shift, exp_normal, safe_log
 
-__all__ = ["PoseDistribution", "marginals_of"]
+__all__ = ["PoseDistribution", "marginals_of", "part_confidence"]
 
 logger = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ class PoseDistribution:
 
     @cached_property
     def log_partition(self) -> Tensor:
-        """``(B,)`` log Z (the upward pass alone, unless the marginals were computed first).
+        """``(B,)`` log Z (the upward pass alone, unless the marginals or samples ran it first).
 
         Examples:
             >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
@@ -125,8 +125,24 @@ class PoseDistribution:
             >>> d.log_partition.shape, torch.allclose(d.log_partition, torch.tensor(24.0).log())
             (torch.Size([1]), True)
         """
+        return LogSemiring.sum(self._inside()[self.pairwise.root], _STATE_DIMS)
+
+    def _inside(self) -> list[Tensor]:
+        """The upward beliefs ``a_i`` ``(B, T, H', W')`` per part, from whichever pass made them
+        first (log Z, the marginals or sampling): the samples then descend from the very beliefs
+        whose root sum is log Z, and no upward pass is run twice for them."""
+        kept = self.__dict__.get("_beliefs")
+        # beliefs made without a graph cannot serve a call that records one
+        if kept is not None and (kept[self.pairwise.root].requires_grad or not self._records_grad()):
+            return kept
         beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
-        return LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
+        self._beliefs = beliefs
+        return beliefs
+
+    def _records_grad(self) -> bool:
+        """Whether a pass run now records a graph (a gradient is on and some input requires one)."""
+        tracked = self.unaries.requires_grad or any(w.requires_grad for w in self.pairwise.weights())
+        return torch.is_grad_enabled() and tracked
 
     @property
     def marginals(self) -> Tensor:
@@ -159,6 +175,7 @@ class PoseDistribution:
             return beliefs, downward(self.unaries, messages, self.pairwise, log)
 
         beliefs, outside = self._checked(passes)
+        self.__dict__.setdefault("_beliefs", beliefs)
         if "log_partition" not in self.__dict__:
             self.log_partition = LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
         return fastpaths.marginals(beliefs, outside)
@@ -211,6 +228,9 @@ class PoseDistribution:
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """``n`` exact samples by ancestral sampling: long ``(n, B, K, 3)`` (no gradient).
 
+        The samples descend from the upward beliefs that log Z or the marginals computed, when
+        either was asked for first (no upward pass of its own then).
+
         Examples:
             >>> import torchparse as tp
             >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
@@ -222,7 +242,7 @@ class PoseDistribution:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"the number of samples must be a positive int, got {n!r}")
         with torch.no_grad():
-            beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
+            beliefs = self._inside()
             root = beliefs[self.pairwise.root]
             impossible = ~torch.isfinite(root.flatten(1).amax(1))
             if bool(impossible.any()):
@@ -231,6 +251,22 @@ class PoseDistribution:
                     "(log Z = -inf); check the mean offsets, bins and any -inf unary"
                 )
             return descend(beliefs, self.pairwise, LogSemiring, n, generator)
+
+    def confidence(self, poses: Tensor | None = None, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+        """``(B, K)`` each part's confidence in its state in ``poses`` (default: :attr:`argmax`),
+        :func:`part_confidence` of :attr:`marginals`: the posterior mass of the part within
+        ``radius`` grid cells and ``orientation_radius`` orientation steps of that state.
+
+        Examples:
+            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
+            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
+            >>> c = d.confidence(torch.tensor([[[0, 0, 0]]]), radius=1, orientation_radius=None)
+            >>> round(c.item(), 4)  # a corner: 2 x 2 cells, both orientations, 8 of 24 states
+            0.3333
+        """
+        poses = self.argmax if poses is None else poses
+        self._check_poses(poses)
+        return part_confidence(self.marginals, poses, radius, orientation_radius)
 
     def score(self, poses: Tensor) -> Tensor:
         """Unnormalised log-potential ``sum phi + sum psi`` of ``poses`` ``(B, K, 3)``: ``(B,)``,
@@ -293,7 +329,8 @@ class PoseDistribution:
         ``H = log Z - E[score]``, the expectation from the gradient of log Z: the marginals for
         the unaries, the expected bin counts for the pairwise weights. Differentiable when a
         gradient is being recorded (then a second-order graph); otherwise computed on detached
-        copies, under ``torch.inference_mode`` too.
+        copies, under ``torch.inference_mode`` too. It costs an upward pass recorded for autograd
+        and its backward pass, about three times the marginals.
 
         Examples:
             >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
@@ -359,6 +396,74 @@ class _AutogradAllowed:
     def __exit__(self, *exc):
         for mode in reversed(self._modes):
             mode.__exit__(*exc)
+
+
+def part_confidence(marginals: Tensor, poses: Tensor, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+    """How sure the posterior is of each part's state in a pose: the marginal mass near it.
+
+    For part ``i`` of image ``b`` at state ``(t_i, y_i, x_i)`` (typically the MAP pose),
+
+    ``c_bi = sum P(l_i = (t, y, x) | I)`` over ``|y - y_i| <= radius``, ``|x - x_i| <= radius``
+    (grid cells; cells off the grid simply count nothing) and ``d(t, t_i) <= orientation_radius``,
+    ``d`` the circular distance between orientation indices (``None``, or a radius reaching every
+    orientation: all of them).
+
+    So ``c`` is the probability, under the model's own marginal, that the part lies within that
+    window of the pose's placement: near 1 when the posterior agrees with the pose, small when
+    the mass is spread over other placements (an image the model does not fit). A part with a
+    marginal that is all zero (nothing supported) gets 0.
+
+    Args:
+        marginals: ``(B, K, T, H', W')`` P(l_i | I), e.g. :attr:`PoseDistribution.marginals`.
+        poses: long ``(B, K, 3)`` states ``(t, y, x)`` on the same grid.
+        radius: the window's half-width in grid cells, ``>= 0`` (0: the state's own cell).
+        orientation_radius: the window's half-width in orientation steps, ``>= 0``, or ``None``.
+
+    Returns:
+        ``(B, K)`` in ``[0, 1]``, the marginals' dtype.
+
+    Raises:
+        ValueError: for shapes that do not match or a negative radius.
+
+    Examples:
+        >>> marginals = torch.zeros(1, 2, 4, 5, 5)  # B = 1, K = 2, T = 4 on a 5 x 5 grid
+        >>> marginals[0, 0, 1, 2, 2] = 0.7  # part 0: 0.7 at its pose's state, 0.3 one cell to the right
+        >>> marginals[0, 0, 1, 2, 3] = 0.3
+        >>> marginals[0, 1, 0, 0, 0] = marginals[0, 1, 2, 4, 4] = 0.5  # part 1: split between two far states
+        >>> poses = torch.tensor([[[1, 2, 2], [0, 0, 0]]])
+        >>> [[round(c, 4) for c in row] for row in part_confidence(marginals, poses, radius=0).tolist()]
+        [[0.7, 0.5]]
+        >>> part_confidence(marginals, poses, radius=1).tolist()
+        [[1.0, 0.5]]
+    """
+    if marginals.dim() != 5:
+        raise ValueError(f"marginals must be (B, K, T, H', W'), got {tuple(marginals.shape)}")
+    batch, k, num_t, height, width = marginals.shape
+    if not isinstance(poses, Tensor) or poses.dtype != torch.long or tuple(poses.shape) != (batch, k, 3):
+        shape = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
+        raise ValueError(f"poses must be a long tensor (B, K, 3) = {(batch, k, 3)}, got {shape}")
+    for name, value in (("radius", radius), ("orientation_radius", orientation_radius)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+    if orientation_radius is None or 2 * orientation_radius + 1 >= num_t:
+        # every orientation: a wider window would count some twice around the circle
+        mass, steps = marginals.sum(2, keepdim=True), torch.zeros(1, dtype=torch.long, device=poses.device)
+        t = torch.zeros_like(poses[..., :1])
+        num_t = 1
+    else:
+        mass = marginals
+        steps = torch.arange(-orientation_radius, orientation_radius + 1, device=poses.device)
+        t = poses[..., :1]
+    offsets = torch.arange(-radius, radius + 1, device=poses.device)
+    ts = ((t + steps) % num_t)[..., :, None, None]  # (B, K, nt, 1, 1)
+    ys = (poses[..., 1:2] + offsets)[..., None, :, None]  # (B, K, 1, ny, 1)
+    xs = (poses[..., 2:3] + offsets)[..., None, None, :]  # (B, K, 1, 1, nx)
+    inside = (ys >= 0) & (ys < height) & (xs >= 0) & (xs < width)
+    index = (ts * height + ys.clamp(0, height - 1)) * width + xs.clamp(0, width - 1)
+    index = index.expand(-1, -1, len(steps), len(offsets), len(offsets))
+    values = mass.flatten(2).gather(2, index.flatten(2)).view(index.shape)
+    total = torch.where(inside, values, torch.zeros_like(values)).sum((2, 3, 4))
+    return total.clamp(0, 1)
 
 
 def marginals_of(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Tensor]:

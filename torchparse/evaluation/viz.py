@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -11,7 +13,16 @@ from torch import Tensor
 
 from ..core.crf import TreeCRF
 
-__all__ = ["filter_image", "parse_colour_image", "parse_figure", "part_colours", "save_filter_image", "save_rgb"]
+__all__ = [
+    "figure_scale",
+    "filter_image",
+    "parse_colour_image",
+    "parse_figure",
+    "parse_overlay",
+    "part_colours",
+    "save_filter_image",
+    "save_rgb",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -199,11 +210,85 @@ def parse_colour_image(maps: Tensor | np.ndarray, colours: np.ndarray | None = N
     return np.clip(np.rint(blend), 0, 255).astype(np.uint8)
 
 
-def _draw_sticks(canvas: np.ndarray, segments: np.ndarray, colours: np.ndarray, thickness: int) -> None:
-    for (a, b), colour in zip(segments, colours, strict=True):
-        p = (round(float(a[0])), round(float(a[1])))
-        q = (round(float(b[0])), round(float(b[1])))
-        cv2.line(canvas, p, q, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
+def parse_overlay(
+    image: np.ndarray, maps: Tensor | np.ndarray, colours: np.ndarray | None = None, opacity: float = 0.7
+) -> np.ndarray:
+    """The parse map blended over the photo: RGB uint8 ``(H, W, 3)``.
+
+    The photo is turned grey (so that the parts' colours are the only colours) and each pixel is
+    mixed with the coverage-weighted mean colour of the parts over it, ``opacity`` times its
+    total coverage (clipped to 1): where no part is, the grey photo shows unchanged.
+
+    Args:
+        image: RGB uint8 ``(H, W, 3)``.
+        maps: parse maps ``(K, H, W)`` in ``[0, 1]``.
+        colours: ``(K, 3)`` RGB (default :func:`part_colours`).
+        opacity: the colour's weight at full coverage, in ``[0, 1]``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.viz import parse_overlay
+        >>> image, maps = np.full((4, 5, 3), 100, np.uint8), np.zeros((2, 4, 5))
+        >>> maps[1, :2] = 1.0  # part 1 covers the top two rows
+        >>> out = parse_overlay(image, maps, opacity=0.5)
+        >>> out[0, 0].tolist(), out[3, 0].tolist()  # half part 1's (60, 180, 75), half grey; the grey photo
+        ([80, 140, 88], [100, 100, 100])
+    """
+    maps = maps.detach().cpu().numpy() if isinstance(maps, Tensor) else np.asarray(maps)
+    if maps.ndim != 3 or maps.shape[1:] != image.shape[:2]:
+        raise ValueError(f"parse maps must be (K, H, W) with the image's H, W {image.shape[:2]}, got {maps.shape}")
+    colours = part_colours(maps.shape[0]) if colours is None else colours
+    return _blend(_grey(image), *_parse_layer(maps, colours, opacity))
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+
+
+def _parse_layer(maps: np.ndarray, colours: np.ndarray, opacity: float) -> tuple[np.ndarray, np.ndarray]:
+    """The parse map as a colour layer: ``alpha * hue`` ``(H, W, 3)`` and ``alpha`` ``(H, W, 1)``, float32."""
+    maps = maps.astype(np.float32)
+    coverage = maps.sum(0)
+    mixed = np.einsum("khw,kc->hwc", maps, colours.astype(np.float32))  # = coverage * mean colour
+    alpha = opacity * np.clip(coverage, 0.0, 1.0)
+    return mixed * (alpha / np.maximum(coverage, 1e-6))[..., None], alpha[..., None]
+
+
+def _blend(base: np.ndarray, layer: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(base.astype(np.float32) * (1 - alpha) + layer), 0, 255).astype(np.uint8)
+
+
+def _stick(canvas: np.ndarray, axis: np.ndarray, colour, thickness: int, opacity: float, outline: bool) -> None:
+    """Draw one part's axis ``(2, 2)`` (pixel ``(x, y)``, sub-pixel accurate) into ``canvas`` at
+    ``opacity``, blending only the stick's own box."""
+    if not np.isfinite(axis).all() or opacity <= 0:
+        return
+    height, width = canvas.shape[:2]
+    pad = thickness + 3
+    x0, y0 = (max(0, int(np.floor(v)) - pad) for v in axis.min(0))
+    x1, y1 = (min(side, int(np.ceil(v)) + pad + 1) for v, side in zip(axis.max(0), (width, height), strict=True))
+    if x1 <= x0 or y1 <= y0:
+        return  # outside the picture
+    box = canvas[y0:y1, x0:x1]
+    drawn = box.copy()
+    # 4 fractional bits: the stick is placed to a sixteenth of a pixel
+    p, q = ((round((x - x0) * 16), round((y - y0) * 16)) for x, y in axis)
+    if outline:  # a dark rim keeps a stick visible on a light or same-coloured background
+        cv2.line(drawn, p, q, (20, 20, 20), thickness + 2, cv2.LINE_AA, 4)
+    cv2.line(drawn, p, q, tuple(int(c) for c in colour), thickness, cv2.LINE_AA, 4)
+    cv2.addWeighted(drawn, float(opacity), box, 1.0 - float(opacity), 0.0, dst=box)
+
+
+def figure_scale(height: int, panel_height: int = 400) -> float:
+    """The default enlargement of a photo ``height`` pixels tall in :func:`parse_figure`: up to
+    ``panel_height`` pixels, a larger photo kept at its own size (never shrunk or blown up).
+
+    Examples:
+        >>> from torchparse.evaluation.viz import figure_scale
+        >>> figure_scale(200), figure_scale(224), figure_scale(1200)
+        (2.0, 1.7857142857142858, 1.0)
+    """
+    return max(1.0, panel_height / max(1, height))
 
 
 def parse_figure(
@@ -211,43 +296,155 @@ def parse_figure(
     maps: Tensor | np.ndarray,
     best: np.ndarray,
     samples: np.ndarray | None = None,
-    titles: tuple[str, str, str, str] = ("input", "parse", "best pose", "samples"),
+    titles: Sequence[str] | None = None,
+    *,
+    names: Sequence[str] | None = None,
+    confidence: Sequence[float] | np.ndarray | None = None,
+    scale: float = 1.0,
+    sample_opacity: float = 0.45,
+    note: str | None = None,
 ) -> np.ndarray:
-    """The paper's Fig. 4 for one image: input, parse map, MAP pose, sampled poses, side by side.
+    """The paper's Fig. 4 for one image, as a report figure: the photo, the parse map over it, the
+    MAP pose over it and (when given) sampled poses over it, side by side, with a legend.
+
+    Every panel is the photo enlarged ``scale`` times (bicubic); the sticks are drawn at that
+    size, not enlarged. The parse panel is :func:`parse_overlay`. In the pose panel each part's
+    stick is drawn with opacity ``0.2 + 0.8 * confidence`` (so an unsure part is visibly
+    fainter; all opaque without ``confidence``); the samples are thin and translucent
+    (``sample_opacity`` each). The legend under the panels names each part in its colour, with
+    its confidence as a percentage when given, and ``note`` (if any) on a line of its own.
 
     Args:
         image: RGB uint8 ``(H, W, 3)``.
         maps: parse maps ``(K, H, W)``.
         best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.parsing.pose.part_axes`).
-        samples: optional sampled poses' axes ``(n, K, 2, 2)``.
+        samples: optional sampled poses' axes ``(n, K, 2, 2)`` (``None`` or ``n = 0``: no panel).
+        titles: the panels' titles, one per panel (4 may be given without samples: the last is unused).
+        names: the ``K`` part names for the legend (default ``part 0``, ``part 1``, ...).
+        confidence: ``(K,)`` each part's confidence in ``[0, 1]`` (e.g.
+            :func:`~torchparse.core.distribution.part_confidence`).
+        scale: enlargement of the photo, ``>= 1`` for a small one (see :func:`figure_scale`).
+        sample_opacity: the opacity of each sampled pose's sticks, in ``(0, 1]``.
+        note: a line of text under the legend (e.g. the entropy).
 
     Returns:
-        RGB uint8 ``(H + title, 4 W + gaps, 3)``.
+        RGB uint8 ``(title + H s + legend, P W s + gaps, 3)`` on white, ``P`` the panels (3 or 4).
+
+    Raises:
+        ValueError: for a ``scale`` or ``sample_opacity`` out of range, or sizes that do not match.
 
     Examples:
         >>> import numpy as np
         >>> from torchparse.evaluation.viz import parse_figure
         >>> image, maps = np.zeros((40, 30, 3), np.uint8), np.zeros((2, 40, 30))
         >>> best = np.array([[[15.0, 5.0], [15.0, 20.0]], [[15.0, 20.0], [25.0, 30.0]]])  # K = 2 axes (x, y)
-        >>> figure = parse_figure(image, maps, best, samples=best[None].repeat(3, 0))
-        >>> figure.shape, figure.dtype  # 16 rows of titles, 4 panels and 3 gaps of 4 pixels
-        ((56, 132, 3), dtype('uint8'))
+        >>> figure = parse_figure(image, maps, best, samples=best[None].repeat(3, 0), names=["body", "tail"])
+        >>> figure.dtype, figure.shape[1]  # 4 panels 30 pixels wide, 3 gaps of 4
+        (dtype('uint8'), 132)
+        >>> larger = parse_figure(image, maps, best, confidence=[0.9, 0.2], scale=2.0)
+        >>> larger.shape[1]  # 3 panels (no samples) 60 pixels wide, 2 gaps of 8
+        196
     """
-    colours = part_colours(len(best))
+    best = np.asarray(best, dtype=np.float64)
+    num_parts = len(best)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a positive number, got {scale!r}")
+    if not 0 < sample_opacity <= 1:
+        raise ValueError(f"sample_opacity must be in (0, 1], got {sample_opacity!r}")
+    names = [f"part {i}" for i in range(num_parts)] if names is None else list(names)
+    if len(names) != num_parts:
+        raise ValueError(f"{len(names)} names for {num_parts} parts")
+    if confidence is not None:
+        confidence = np.clip(np.asarray(confidence, dtype=np.float64).reshape(-1), 0.0, 1.0)
+        if len(confidence) != num_parts:
+            raise ValueError(f"{len(confidence)} confidences for {num_parts} parts")
+    colours = part_colours(num_parts)
     height, width = image.shape[:2]
-    thickness = max(1, round(min(height, width) / 80))
-    pose = image.copy()
-    _draw_sticks(pose, best, colours, thickness + 1)
-    drawn = (image.astype(np.float64) * 0.5).astype(np.uint8)
-    for sample in [] if samples is None else samples:
-        _draw_sticks(drawn, sample, colours, thickness)
-    panels = [image, parse_colour_image(maps, colours), pose, drawn]
-    title_height, gap = 16, 4
-    out = np.full((height + title_height, 4 * width + 3 * gap, 3), 255, np.uint8)
-    for k, (panel, title) in enumerate(zip(panels, titles, strict=True)):
-        x0 = k * (width + gap)
-        out[title_height:, x0 : x0 + width] = panel
-        cv2.putText(out, title, (x0 + 2, title_height - 4), _FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    out_h, out_w = max(1, round(height * scale)), max(1, round(width * scale))
+    big = image if scale == 1 else cv2.resize(image, (out_w, out_h), interpolation=cv2.INTER_CUBIC)
+
+    def placed(axes: np.ndarray) -> np.ndarray:  # pixel centres stay centres: x' = (x + 0.5) s - 0.5
+        return (axes + 0.5) * np.array([out_w / width, out_h / height]) - 0.5
+
+    maps = maps.detach().cpu().numpy() if isinstance(maps, Tensor) else np.asarray(maps)
+    if maps.shape != (num_parts, height, width):
+        raise ValueError(f"parse maps must be (K, H, W) = {(num_parts, height, width)}, got {maps.shape}")
+    layer, alpha = _parse_layer(maps, colours, 0.7)
+    if scale != 1:  # the colour layer enlarged smoothly, over the bicubic photo's detail
+        layer = cv2.resize(layer, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+        alpha = cv2.resize(alpha, (out_w, out_h), interpolation=cv2.INTER_LINEAR)[..., None]
+    overlay = _blend(_grey(big), layer, alpha)
+    thickness = max(2, round(min(out_h, out_w) / 90))
+    pose = big.copy()
+    opacity = np.ones(num_parts) if confidence is None else 0.2 + 0.8 * confidence
+    for axis, colour, alpha in zip(placed(best), colours, opacity, strict=True):
+        _stick(pose, axis, colour, thickness, alpha, outline=True)
+    panels = [big, overlay, pose]
+    if samples is not None and len(samples):
+        drawn = (big.astype(np.float32) * 0.75).astype(np.uint8)  # dimmed: the thin sticks stand out
+        for sample in np.asarray(samples, dtype=np.float64):
+            for axis, colour in zip(placed(sample), colours, strict=True):
+                _stick(drawn, axis, colour, max(1, thickness // 2), sample_opacity, outline=False)
+        panels.append(drawn)
+    count = len(samples) if samples is not None else 0
+    if titles is None:
+        unsure = " (faint: unsure)" if confidence is not None else ""
+        titles = ["input", "parse map", f"MAP pose{unsure}", f"{count} sample{'s' * (count != 1)}"]
+    titles = list(titles)
+    if len(titles) < len(panels):
+        raise ValueError(f"{len(titles)} titles for {len(panels)} panels")
+
+    font = max(0.4, min(1.2, out_h / 650))
+    (_, text_h), baseline = cv2.getTextSize("Ag", _FONT, font, 1)
+    line_h = text_h + baseline + max(4, round(text_h * 0.6))
+    gap = max(4, round(4 * scale))
+    total_w = len(panels) * out_w + (len(panels) - 1) * gap
+    legend = _legend(names, colours, confidence, note, total_w, font, line_h, text_h)
+    out = np.full((line_h + out_h + legend.shape[0], total_w, 3), 255, np.uint8)
+    for k, (panel, title) in enumerate(zip(panels, titles, strict=False)):
+        x0 = k * (out_w + gap)
+        out[line_h : line_h + out_h, x0 : x0 + out_w] = panel
+        cv2.putText(out, title, (x0 + 2, line_h - baseline - 2), _FONT, font, (0, 0, 0), 1, cv2.LINE_AA)
+    out[line_h + out_h :] = legend
+    return out
+
+
+def _legend(
+    names: list[str],
+    colours: np.ndarray,
+    confidence: np.ndarray | None,
+    note: str | None,
+    width: int,
+    font: float,
+    line_h: int,
+    text_h: int,
+) -> np.ndarray:
+    """Rows of ``[swatch] name (confidence %)`` wrapped to ``width``, then ``note``: RGB on white."""
+    labels = [name.replace("_", " ") for name in names]
+    if confidence is not None:
+        labels = [f"{label} {100 * c:.0f}%" for label, c in zip(labels, confidence, strict=True)]
+    swatch, space = text_h + 2, max(8, text_h)
+    entries = [(label, swatch + 4 + cv2.getTextSize(label, _FONT, font, 1)[0][0]) for label in labels]
+    rows: list[list[tuple[int, str, int]]] = [[]]
+    x = 4
+    for k, (label, w) in enumerate(entries):
+        if rows[-1] and x + w > width - 4:
+            rows.append([])
+            x = 4
+        rows[-1].append((k, label, x))
+        x += w + space
+    lines = len(rows) + (1 if note else 0)
+    out = np.full((lines * line_h + 4, width, 3), 255, np.uint8)
+    for r, row in enumerate(rows):
+        base = (r + 1) * line_h - (line_h - text_h) // 2
+        for k, label, x in row:
+            top = base - text_h - 1
+            cv2.rectangle(out, (x, top), (x + swatch, top + swatch), tuple(int(c) for c in colours[k]), -1)
+            cv2.rectangle(out, (x, top), (x + swatch, top + swatch), (90, 90, 90), 1)
+            cv2.putText(out, label, (x + swatch + 4, base), _FONT, font, (0, 0, 0), 1, cv2.LINE_AA)
+    if note:
+        base = lines * line_h - (line_h - text_h) // 2
+        cv2.putText(out, note, (4, base), _FONT, font, (60, 60, 60), 1, cv2.LINE_AA)
     return out
 
 

@@ -175,8 +175,9 @@ class _ScaleSummary:
     """What the mixture needs of one scale's final parse, kept after the parse itself is dropped
     (its maps are the memory of a whole scale): log Z, the MAP pose and score, the samples drawn."""
 
-    def __init__(self, result: ParseResult, samples: Tensor | None) -> None:
+    def __init__(self, result: ParseResult, samples: Tensor | None, entropy: bool = False) -> None:
         distribution = result.distribution
+        self.entropy = result.entropy.detach() if entropy else None
         self.log_partition = result.log_partition.detach()
         self.argmax = result.map_poses
         self.max_score = distribution.score(self.argmax).detach()
@@ -204,13 +205,13 @@ class ScaleParse:
         map_joints: ``(J, 2)`` float64 its keypoints ``(x, y)``.
         map_axes: ``(K, 2, 2)`` each part's anchor and far end ``(x, y)``.
         confidence: ``(K,)`` each part's posterior mass near its MAP state at the MAP scale
-            (:func:`~torchparse.core.distribution.part_confidence`), times P(map_scale | I).
-        results: the MAP scale's :class:`~torchparse.ParseResult` list (edge parse first), in
-            the resized image's pixels.
+            (:func:`~torchparse.core.distribution.part_confidence`), times P(map_scale | I): the
+            probability that the part lies there and at that scale.
         parse_maps: ``(K, h, w)`` P(part covers pixel | I) over every scale, at the photo's size
             (or its longest side capped by ``maps_side``).
-        sample_scales, sample_joints: ``(n,)`` and ``(n, J, 2)`` poses drawn from P(L, s | I)
-            (``None`` unless asked for).
+        sample_scales, sample_joints, sample_axes: ``(n,)``, ``(n, J, 2)`` and ``(n, K, 2, 2)``:
+            poses drawn from P(L, s | I) (``None`` unless asked for).
+        entropy: the exact entropy of P(L, s | I) in nats (``None`` unless asked for).
         log_prob: log P(L_gt | I) of given ground-truth joints, ``logsumexp_s (log P(s | I) +
             log P(L_gt at scale s | I, s))``: the pose in photo pixels at any scale (``None``
             unless given; ``-inf`` where no scale supports it).
@@ -246,6 +247,9 @@ class ScaleSearch(nn.Module):
             max_upsampling`` pixels are not searched: the model's grid cannot resolve them).
         reference_height: the model's person height in pixels (default: :func:`figure_height`).
         maps_side: the longest side of the parse maps returned (the photo's own size if smaller).
+        confidence_window: ``(radius, orientation_radius)`` of the parts' confidence, in grid cells
+            and orientation steps of the scale's grid (see
+            :func:`~torchparse.core.distribution.part_confidence`).
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -270,6 +274,7 @@ class ScaleSearch(nn.Module):
         max_upsampling: float = 2.0,
         reference_height: float | None = None,
         maps_side: int = 1024,
+        confidence_window: tuple[int, int | None] = (1, 1),
     ) -> None:
         super().__init__()
         low, high = heights
@@ -287,6 +292,7 @@ class ScaleSearch(nn.Module):
         edge = parser.edge_model
         self.reference_height = float(reference_height or figure_height(edge.tree, edge.geometry))
         self.maps_side = maps_side
+        self.confidence_window = confidence_window
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
         """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
@@ -316,10 +322,12 @@ class ScaleSearch(nn.Module):
         generator: torch.Generator | None = None,
         joints: np.ndarray | None = None,
         labelled: np.ndarray | None = None,
+        entropy: bool = False,
     ) -> ScaleParse:
         """Parse one photo ``(H, W, 3)`` over the pyramid (or at ``person_height`` pixels);
         ``joints`` ``(J, 2)`` (and ``labelled`` ``(J,)``): ground truth in photo pixels, for
-        ``log_prob``."""
+        ``log_prob``; ``entropy``: also the exact entropy of P(L, s | I) (each scale's costs about
+        three times its marginals)."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
@@ -327,56 +335,64 @@ class ScaleSearch(nn.Module):
         heights = self.person_heights(size, person_height)
         maps_scale = min(1.0, self.maps_side / max(size))
         maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
-        edge = self.parser.edge_model
-        summaries, log_weights, factors, map_joints, axes = [], [], [], [], []
-        sample_joints, truth_log_probs = [], []
-        maps = _RunningMixture()
-        best = None
-        for height in heights:
-            factor = self.reference_height / height
-            resized = _resized(image, factor)
-            scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
-            truth = None if joints is None else _from_photo(joints, scale)[None]
-            truth_labelled = None if labelled is None else np.asarray(labelled)[None]
-            results = self.parser([resized], iterations, num_samples, truth, truth_labelled, generator)
-            final = results[-1]
-            if final.log_prob is not None:
-                truth_log_probs.append(float(final.log_prob[0]))
-            model = self.parser.region_model if len(results) > 1 else edge
-            grid = model.grid_size(*resized.shape[:2])
-            log_weight = -math.log(len(heights)) - math.log(model.num_orientations * grid[0] * grid[1])
-            summary = _ScaleSummary(final, None if final.samples is None else final.samples)
-            score = float(summary.max_score[0]) + log_weight
-            maps.add(float(final.log_partition[0]) + log_weight, _resized_maps(final.parse_maps[0], maps_size))
-            if best is None or score > best[0]:
-                best = (score, len(summaries), results)
-            summaries.append(summary)
-            log_weights.append(log_weight)
-            factors.append(scale)
-            map_joints.append(_to_photo(final.map_joints[0], scale))
-            axes.append(_to_photo(_axes(final.map_poses[0], model), scale))
-            if final.samples is not None:
-                sample_joints.append(_to_photo(model.decode(final.samples[:, 0]), scale))
-        mixture = ScaleMixture(summaries, torch.tensor(log_weights, dtype=torch.float64))
-        _, map_scale, map_results = best
-        final = map_results[-1]
+        scales, maps = [], _RunningMixture()  # the maps summed as they come: one scale's maps in memory
+        for h in heights:
+            scales.append(
+                self._parse_scale(
+                    image, h, len(heights), maps_size, iterations, num_samples, generator, joints, labelled, entropy
+                )
+            )
+            maps.add(
+                scales[-1]["log_weight"] + float(scales[-1]["summary"].log_partition[0]), scales[-1].pop("parse_maps")
+            )
+        mixture = ScaleMixture([s["summary"] for s in scales], torch.tensor([s["log_weight"] for s in scales]))
         posterior = mixture.scale_posterior[0]
-        confidence = part_confidence(final.marginals, final.map_poses)[0] * posterior[map_scale].to(final.marginals)
-        sampled = None if not sample_joints else _mixture_samples(mixture, sample_joints, num_samples, generator)
+        map_scale = int(mixture.argmax[0][0])
+        best = scales[map_scale]
+        sampled = _mixture_samples(mixture, scales, num_samples, generator) if num_samples else (None, None, None)
         return ScaleParse(
-            factors=torch.tensor([f[0] for f in factors]),
+            factors=torch.tensor([s["factor"][0] for s in scales]),
             person_heights=torch.tensor(heights),
             mixture=mixture,
             map_scale=map_scale,
-            map_joints=map_joints[map_scale],
-            map_axes=axes[map_scale],
-            confidence=confidence,
-            results=map_results,
+            map_joints=best["joints"],
+            map_axes=best["axes"],
+            confidence=best["confidence"] * float(posterior[map_scale]),
             parse_maps=maps.value(),
-            sample_scales=None if sampled is None else sampled[0],
-            sample_joints=None if sampled is None else sampled[1],
-            log_prob=_truth_log_prob(truth_log_probs, posterior) if joints is not None else None,
+            sample_scales=sampled[0],
+            sample_joints=sampled[1],
+            sample_axes=sampled[2],
+            log_prob=None if joints is None else _truth_log_prob([s["truth"] for s in scales], posterior),
+            entropy=mixture.entropy[0] if entropy else None,
         )
+
+    def _parse_scale(
+        self, image, height, count, maps_size, iterations, num_samples, generator, joints, labelled, entropy
+    ) -> dict:
+        """One scale's parse, reduced to what the mixture and the outputs need (in photo pixels):
+        the parse itself, with its maps at the scale's resolution, is dropped on return."""
+        size = image.shape[:2]
+        resized = _resized(image, self.reference_height / height)
+        scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
+        truth = None if joints is None else _from_photo(joints, scale)[None]
+        truth_labelled = None if labelled is None else np.asarray(labelled)[None]
+        results = self.parser([resized], iterations, num_samples, truth, truth_labelled, generator)
+        final = results[-1]
+        model = self.parser.region_model if len(results) > 1 else self.parser.edge_model
+        grid = model.grid_size(*resized.shape[:2])
+        samples = None if final.samples is None else final.samples[:, 0]
+        return {
+            "factor": scale,
+            "summary": _ScaleSummary(final, final.samples, entropy),
+            "log_weight": -math.log(count) - math.log(model.num_orientations * grid[0] * grid[1]),
+            "joints": _to_photo(final.map_joints[0], scale),
+            "axes": _to_photo(_axes(final.map_poses[0], model), scale),
+            "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
+            "parse_maps": _resized_maps(final.parse_maps[0], maps_size),
+            "sample_joints": None if samples is None else _to_photo(model.decode(samples), scale),
+            "sample_axes": None if samples is None else _to_photo(_axes(samples, model), scale),
+            "truth": None if final.log_prob is None else float(final.log_prob[0]),
+        }
 
 
 def _resized(image: np.ndarray, factor: float) -> np.ndarray:
@@ -410,11 +426,13 @@ def _truth_log_prob(per_scale: list[float], posterior: Tensor) -> float:
     return float(torch.logsumexp(torch.tensor(per_scale, dtype=torch.float64) + log_posterior, 0))
 
 
-def _mixture_samples(mixture: ScaleMixture, joints: list[np.ndarray], n: int, generator) -> tuple[Tensor, np.ndarray]:
-    """``n`` draws of ``(s, L)`` from the mixture, as keypoints ``(n, J, 2)`` in the photo's pixels
-    (``joints``: each scale's samples, decoded)."""
-    scales = mixture.sample(n, generator)[0][:, 0]
-    return scales, np.stack([joints[int(s)][j] for j, s in enumerate(scales.tolist())])
+def _mixture_samples(mixture: ScaleMixture, scales: list[dict], n: int, generator) -> tuple:
+    """``n`` draws of ``(s, L)`` from the mixture: their scales ``(n,)``, keypoints ``(n, J, 2)``
+    and part axes ``(n, K, 2, 2)`` in the photo's pixels."""
+    drawn = mixture.sample(n, generator)[0][:, 0]
+    picks = list(enumerate(drawn.tolist()))
+    joints = np.stack([scales[s]["sample_joints"][j] for j, s in picks])
+    return drawn, joints, np.stack([scales[s]["sample_axes"][j] for j, s in picks])
 
 
 class _RunningMixture:
