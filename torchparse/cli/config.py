@@ -39,7 +39,7 @@ class RunConfig:
         >>> from torchparse.cli import RunConfig
         >>> config = RunConfig()
         >>> config.dataset, config.epochs, config.image_size
-        ('synthetic', 6, (112, 96))
+        ('synthetic', 9, (112, 96))
         >>> RunConfig(dataset="lsp", epochs=3).epochs
         3
     """
@@ -47,7 +47,7 @@ class RunConfig:
     dataset: str = "synthetic"
     root: str | None = None
     out: str | None = None
-    epochs: int = 6
+    epochs: int = 9
     batch_size: int = 8
     lr: float = 0.02
     weight_decay: float = 1e-3
@@ -61,7 +61,7 @@ class RunConfig:
     longest_side: int | None = None
     features: str = "edges"
     edge_blur: float = 1.0
-    region_epochs: int = 4
+    region_epochs: int = 6
     iterations: int = 2
     colour_bins: int = 8
     colour_prior: float = 20.0
