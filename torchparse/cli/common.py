@@ -20,6 +20,7 @@ from ..parsing.pretrained import pretrained, pretrained_checkpoint
 __all__ = [
     "HelpFormatter",
     "UsageError",
+    "add_heights_option",
     "flush_subnormals",
     "given_options",
     "load_any",
@@ -92,6 +93,27 @@ class HelpFormatter(argparse.HelpFormatter):
         if text and action.option_strings and shown and "default" not in text:
             text += " (default: %(default)s)"
         return text
+
+
+def add_heights_option(parser: argparse.ArgumentParser) -> None:
+    """``--heights LOW HIGH``, the person heights a scale search covers (``eval.py``, ``parse``).
+
+    Examples:
+        >>> import argparse
+        >>> from torchparse.cli.common import add_heights_option
+        >>> p = argparse.ArgumentParser()
+        >>> add_heights_option(p)
+        >>> p.parse_args([]).heights, p.parse_args(["--heights", "0.2", "0.9"]).heights
+        ((0.1, 1.0), [0.2, 0.9])
+    """
+    parser.add_argument(
+        "--heights",
+        type=float,
+        nargs=2,
+        default=(0.1, 1.0),
+        metavar=("LOW", "HIGH"),
+        help="with the scale search: the person heights searched, as fractions of the image's height",
+    )
 
 
 def given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:

@@ -13,7 +13,16 @@ from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import PRETRAINED
 from ..parsing.scales import ScaleSearch, evaluate_scale_search
 from ..unary.features import EdgeFeatures
-from .common import HelpFormatter, UsageError, load_any, progress_bar, require_non_negative, run_command, start
+from .common import (
+    HelpFormatter,
+    UsageError,
+    add_heights_option,
+    load_any,
+    progress_bar,
+    require_non_negative,
+    run_command,
+    start,
+)
 from .config import DATASETS, RunConfig, config_from
 from .datasets import load_split
 from .reporting import evaluation_batch, metrics_json, metrics_of, print_report, report
@@ -59,14 +68,7 @@ def _parser() -> argparse.ArgumentParser:
         help="parse every image over a pyramid of scales, the person's height a latent variable (as the parse "
         "command does; default: at the image's own scale, as the model was trained)",
     )
-    p.add_argument(
-        "--heights",
-        type=float,
-        nargs=2,
-        default=(0.1, 1.0),
-        metavar=("LOW", "HIGH"),
-        help="with --scale-search: the person heights searched, as fractions of the image's height",
-    )
+    add_heights_option(p)
     p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
     p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p

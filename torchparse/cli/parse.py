@@ -23,7 +23,16 @@ from ..parsing.parser import IterativeParser
 from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained
 from ..parsing.scales import ScaleParse, ScaleSearch
-from .common import HelpFormatter, UsageError, load_any, progress_bar, require_non_negative, run_command, start
+from .common import (
+    HelpFormatter,
+    UsageError,
+    add_heights_option,
+    load_any,
+    progress_bar,
+    require_non_negative,
+    run_command,
+    start,
+)
 
 __all__ = ["parse_main"]
 
@@ -74,14 +83,7 @@ def _parser() -> argparse.ArgumentParser:
         f"for photos taller than {AUTO_SEARCH:g} times the model's own figure height (a person filling such a photo "
         "is larger than any the model was trained on), 'off' parses at the photo's own scale",
     )
-    p.add_argument(
-        "--heights",
-        type=float,
-        nargs=2,
-        default=(0.1, 1.0),
-        metavar=("LOW", "HIGH"),
-        help="with the scale search: the person heights searched, as fractions of the photo's height",
-    )
+    add_heights_option(p)
     p.add_argument(
         "--person-height",
         type=float,
