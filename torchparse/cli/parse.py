@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 from ..core.distribution import part_confidence
 from ..data.images import ImageFiles, image_paths
 from ..evaluation.viz import figure_scale, parse_figure, save_rgb
-from ..parsing.parser import IterativeParser
+from ..parsing.parser import IterativeParser, shown_parse_maps
 from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained
 from ..parsing.scales import ScaleParse, ScaleSearch
@@ -326,7 +326,14 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         note += " - LOW: the model may not fit this image"
         logger.warning("%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * mean)
     figure = parse_figure(
-        image, final.parse_maps[0], best, samples, names=model.tree.names, confidence=confidence, scale=scale, note=note
+        image,
+        shown_parse_maps(parser, final, image.shape[:2])[0],
+        best,
+        samples,
+        names=model.tree.names,
+        confidence=confidence,
+        scale=scale,
+        note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
     record = _parse_record(model, Path(path).name, results, confidence, entropy)

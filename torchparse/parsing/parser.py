@@ -24,7 +24,7 @@ from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images
 
-__all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data"]
+__all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data", "shown_parse_maps"]
 
 logger = logging.getLogger(__name__)
 
@@ -465,6 +465,35 @@ def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> I
     if not isinstance(model, RegionModel):
         raise ValueError(f"{path} holds an edge model only, not the iterative pipeline (train it with region epochs)")
     return IterativeParser._around(model, checkpoint)  # the model is built once
+
+
+def shown_parse_maps(parser: IterativeParser, result: ParseResult, image_size: tuple[int, int]) -> Tensor:
+    """Parse maps ``(B, K, H, W)`` of ``result`` for a picture: painted on the edge model's coarse
+    grid and resized when it has a feature module and the result's marginals share that grid (a
+    region model's exact full-resolution painting, eq. 7, costs more than its whole parse on a
+    large image and differs by a blur of the feature stride), else :attr:`ParseResult.parse_maps`.
+
+    Examples:
+        >>> import torch
+        >>> import torchparse as tp
+        >>> from torchparse.data import SyntheticFigures
+        >>> from torchparse.parsing.parser import shown_parse_maps
+        >>> parser = tp.pretrained("people")
+        >>> image = SyntheticFigures(1, image_size=(160, 120))[0].image
+        >>> final = parser([image])[-1]
+        >>> maps = shown_parse_maps(parser, final, (160, 120))
+        >>> maps.shape, round(float((maps - final.parse_maps).abs().mean()), 2)  # close to the exact maps
+        (torch.Size([1, 10, 160, 120]), 0.0)
+    """
+    edge = parser.edge_model
+    if (
+        result.iteration > 0
+        and edge.feature_stride > 1
+        and tuple(result.marginals.shape[-2:]) == edge.grid_size(*image_size)
+    ):
+        with torch.inference_mode():
+            return edge.parse_maps(result.marginals, image_size)
+    return result.parse_maps
 
 
 def _images_of(data: Prepared) -> list[np.ndarray]:

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core.distribution import part_confidence
-from .parser import IterativeParser, ParseResult
+from .parser import IterativeParser, ParseResult, shown_parse_maps
 from .pose import PartGeometry, PartTree, part_axes
 
 __all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
@@ -312,16 +312,6 @@ class ScaleSearch(nn.Module):
         count = 1 + math.floor(math.log(low / high) / math.log(step) + 1e-9)
         return [high * step**k for k in range(count)]
 
-    def _output_maps(self, final: ParseResult, model, size: tuple[int, int]) -> Tensor:
-        """The final parse maps ``(1, K, H, W)`` that are only shown: painted on the edge model's
-        coarse grid when it has a feature module and the final marginals share that grid (the
-        region model's own full-resolution painting costs the memory of a whole scale; the maps
-        are shrunk to at most ``maps_side`` pixels anyway), else the result's own."""
-        edge = self.parser.edge_model
-        if model is not edge and edge.feature_stride > 1 and tuple(final.marginals.shape[-2:]) == edge.grid_size(*size):
-            return edge.parse_maps(final.marginals, size)
-        return final.parse_maps
-
     @torch.inference_mode()
     def forward(
         self,
@@ -398,7 +388,8 @@ class ScaleSearch(nn.Module):
             "joints": _to_photo(final.map_joints[0], scale),
             "axes": _to_photo(_axes(final.map_poses[0], model), scale),
             "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
-            "parse_maps": _resized_maps(self._output_maps(final, model, resized.shape[:2])[0], maps_size),
+            # the final maps are only shown: painted on the coarse grid where there is one
+            "parse_maps": _resized_maps(shown_parse_maps(self.parser, final, resized.shape[:2])[0], maps_size),
             "sample_joints": None if samples is None else _to_photo(model.decode(samples), scale),
             "sample_axes": None if samples is None else _to_photo(_axes(samples, model), scale),
             "truth": None if final.log_prob is None else float(final.log_prob[0]),
