@@ -101,8 +101,9 @@ def _find_ninja() -> None:
 
 
 def _build_key() -> str:
-    """What a build depends on besides its source (which the extension cache checks itself): the
-    processor, as ``-march=native`` builds for this one."""
+    """What a build depends on besides its source's contents (which the extension cache checks
+    itself): the processor, as ``-march=native`` builds for this one, and the source's place, so
+    that two copies of torchparse (two checkouts, two environments) do not rebuild each other's."""
     flags = platform.processor()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -111,7 +112,8 @@ def _build_key() -> str:
                 break
     except OSError:
         pass
-    return hashlib.sha256(f"{platform.machine()} {flags} {torch.__version__}".encode()).hexdigest()[:12]
+    key = f"{platform.machine()} {flags} {torch.__version__} {_SOURCE.resolve()}"
+    return hashlib.sha256(key.encode()).hexdigest()[:12]
 
 
 def window_max(ext: Tensor, taps: Tensor, n: int, offsets: Sequence[int]) -> Tensor:
