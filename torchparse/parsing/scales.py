@@ -250,6 +250,10 @@ class ScaleSearch(nn.Module):
         confidence_window: ``(radius, orientation_radius)`` of the parts' confidence, in grid cells
             and orientation steps of the scale's grid (see
             :func:`~torchparse.core.distribution.part_confidence`).
+        scale_bias: ``beta`` of a prior ``f_s ** beta`` over the resize factors, a calibration: a
+            model's scores grow with the enlargement of an image beyond what its extra positions
+            explain, so that without it the search prefers people smaller than they are
+            (``beta < 0`` corrects that; 0: none).
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -275,6 +279,7 @@ class ScaleSearch(nn.Module):
         reference_height: float | None = None,
         maps_side: int = 1024,
         confidence_window: tuple[int, int | None] = (1, 1),
+        scale_bias: float = 0.0,
     ) -> None:
         super().__init__()
         low, high = heights
@@ -293,6 +298,7 @@ class ScaleSearch(nn.Module):
         self.reference_height = float(reference_height or figure_height(edge.tree, edge.geometry))
         self.maps_side = maps_side
         self.confidence_window = confidence_window
+        self.scale_bias = float(scale_bias)
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
         """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
@@ -384,7 +390,10 @@ class ScaleSearch(nn.Module):
         return {
             "factor": scale,
             "summary": _ScaleSummary(final, final.samples, entropy),
-            "log_weight": -math.log(count) - math.log(model.num_orientations * grid[0] * grid[1]),
+            "log_weight": -math.log(count)
+            - math.log(model.num_orientations * grid[0] * grid[1])
+            + self.scale_bias * math.log(scale[0]),
+            "log_evidence": float(final.log_partition[0]),
             "joints": _to_photo(final.map_joints[0], scale),
             "axes": _to_photo(_axes(final.map_poses[0], model), scale),
             "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
