@@ -253,7 +253,9 @@ class ScaleSearch(nn.Module):
         scale_bias: ``beta`` of a prior ``f_s ** beta`` over the resize factors, a calibration: a
             model's scores grow with the enlargement of an image beyond what its extra positions
             explain, so that without it the search prefers people smaller than they are
-            (``beta < 0`` corrects that; 0: none).
+            (``beta < 0`` corrects that; 0: none). The default, -6, was chosen on PARSE and LSP
+            validation images set into canvases 1, 2 and 3 times their size (people filling a
+            third of the photo to all of it); see the README.
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -279,7 +281,7 @@ class ScaleSearch(nn.Module):
         reference_height: float | None = None,
         maps_side: int = 1024,
         confidence_window: tuple[int, int | None] = (1, 1),
-        scale_bias: float = 0.0,
+        scale_bias: float = -6.0,
     ) -> None:
         super().__init__()
         low, high = heights
