@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -23,6 +24,9 @@ from ..unary.features import EdgeFeatures
 from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images
+
+if TYPE_CHECKING:
+    from .scales import ScaleParse
 
 __all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data", "shown_parse_maps"]
 
@@ -354,6 +358,29 @@ class IterativeParser(nn.Module):
                 # computed from checked inputs: no scan for NaN (a device read-back on a GPU)
                 phi = model.unaries(region_input, sizes, edge_unaries=shared, check_values=False)
         return results
+
+    def search_scales(
+        self,
+        image: np.ndarray,
+        person_height: float | None = None,
+        heights: tuple[float, float] = (0.1, 1.0),
+        **options,
+    ) -> ScaleParse:
+        """Parse one photo of any size with the person's height a latent variable:
+        ``ScaleSearch(self, heights)(image, person_height, **options)`` (see
+        :class:`~torchparse.ScaleSearch`; ``options``: ``iterations``, ``num_samples``,
+        ``generator``, ``joints``, ``labelled``, ``entropy``); everything in the photo's pixels.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> found = tp.pretrained("people").search_scales(np.zeros((300, 200, 3), np.uint8), iterations=0)
+            >>> found.map_joints.shape, len(found.person_heights) == len(found.scale_posterior)
+            ((14, 2), True)
+        """
+        from .scales import ScaleSearch  # (scales builds on this module)
+
+        return ScaleSearch(self, heights)(image, person_height, **options)
 
     def _result(self, iteration, model, posterior, maps, labels, num_samples, truth, generator) -> ParseResult:
         samples = None
