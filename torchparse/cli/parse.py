@@ -115,6 +115,38 @@ def _window(model) -> tuple[int, int | None]:
     return cells, steps
 
 
+def _pose_record(tree, joints: np.ndarray, axes: np.ndarray, angles, confidence: np.ndarray) -> dict:
+    """The ``joints`` (by keypoint name) and ``parts`` (axis, angle, confidence) of a JSON record."""
+    return {
+        "mean_confidence": float(confidence.mean()),
+        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
+        "joints": {
+            k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
+            for k, xy in zip(tree.keypoints, joints, strict=True)
+        },
+        "parts": [
+            {
+                "name": part_name,
+                "anchor": [float(a[0][0]), float(a[0][1])],
+                "end": [float(a[1][0]), float(a[1][1])],
+                "angle": float(angle),
+                "confidence": float(c),
+            }
+            for part_name, a, angle, c in zip(tree.names, axes, angles, confidence, strict=True)
+        ],
+    }
+
+
+def _confidence_note(path: str, note: str, confidence: np.ndarray) -> str:
+    """``note`` with the mean part confidence, flagged (and a warning logged) when it is low."""
+    mean = float(confidence.mean())
+    note += f"; mean part confidence {100 * mean:.0f}%"
+    if mean < LOW_CONFIDENCE:
+        logger.warning("%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * mean)
+        note += " - LOW: the model may not fit this image"
+    return note
+
+
 def _parse_record(model, name: str, results: list, confidence: np.ndarray, entropy: float) -> dict:
     """The JSON record of one image's ``results`` (one per iteration): the final MAP joints and
     parts, each part's confidence ``(K,)`` and the final posterior's entropy."""
@@ -123,28 +155,15 @@ def _parse_record(model, name: str, results: list, confidence: np.ndarray, entro
     axes = part_axes(pose, model.geometry.lengths, model.num_orientations, model.stride)
     step = 2 * math.pi / model.num_orientations
     cells, steps = _window(model)
+    pose_record = _pose_record(model.tree, final.map_joints[0], axes, pose[:, 0] * step, confidence)
+    for part, (t, y, x) in zip(pose_record["parts"], pose, strict=True):
+        part["state"] = [int(t), int(y), int(x)]
     return {
         "image": name,
         "iterations": len(results) - 1,
         "log_partition": [float(r.log_partition[0]) for r in results],
         "entropy": entropy,
-        "mean_confidence": float(confidence.mean()),
-        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
-        "joints": {
-            k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
-            for k, xy in zip(model.tree.keypoints, final.map_joints[0], strict=True)
-        },
-        "parts": [
-            {
-                "name": part_name,
-                "anchor": [float(a[0][0]), float(a[0][1])],
-                "end": [float(a[1][0]), float(a[1][1])],
-                "angle": float(t * step),
-                "state": [int(t), int(y), int(x)],
-                "confidence": float(c),
-            }
-            for part_name, a, (t, y, x), c in zip(model.tree.names, axes, pose, confidence, strict=True)
-        ],
+        **pose_record,
         "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
         "uncertainty": (
             "entropy: of the final P(L | I), in nats; a part's confidence: its marginal probability of lying "
@@ -194,8 +213,7 @@ def _parse_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        final_model = parser.region_model if parser.iterations else parser.edge_model
-        search = ScaleSearch(parser, tuple(args.heights), confidence_window=_window(final_model))
+        search = ScaleSearch(parser, tuple(args.heights), confidence_window=_window(parser.edge_model))
         if args.person_height is not None:
             search.person_heights((1, 1), args.person_height)
     except ValueError as err:
@@ -229,40 +247,37 @@ def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) 
 
 def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
     """Parse one photo over scales and write its picture and JSON (all in the photo's pixels)."""
-    model = search.parser.region_model if (args.iterations or search.parser.iterations) else search.parser.edge_model
+    tree = search.parser.edge_model.tree  # the region model's too
     found = search(image, args.person_height, args.iterations, args.samples, generator, entropy=True)
     confidence = found.confidence.numpy()
     # the picture at the parse maps' resolution (a large photo at a readable size)
     shown = found.parse_maps.shape[-2] / image.shape[0]
     small = cv2.resize(image, found.parse_maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
     samples = None if found.sample_axes is None else (found.sample_axes + 0.5) * shown - 0.5
-    note = (
+    note = _confidence_note(
+        path,
         f"person {float(found.person_heights[found.map_scale]):.0f} px tall (P = "
         f"{float(found.scale_posterior[found.map_scale]):.2f} over {len(found.factors)} scales); entropy "
-        f"{float(found.entropy):.1f} nats; mean part confidence {100 * confidence.mean():.0f}%"
+        f"{float(found.entropy):.1f} nats",
+        confidence,
     )
-    if confidence.mean() < LOW_CONFIDENCE:
-        note += " - LOW: the model may not fit this image"
-        logger.warning(
-            "%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * confidence.mean()
-        )
     scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
     figure = parse_figure(
         small,
         found.parse_maps,
         (found.map_axes + 0.5) * shown - 0.5,
         samples,
-        names=model.tree.names,
+        names=tree.names,
         confidence=confidence,
         scale=scale,
         note=note,
     )
     stem = Path(path).stem
     save_rgb(figure, out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_search_record(model, Path(path).name, found), indent=1))
+    (out / f"{stem}.json").write_text(json.dumps(_search_record(tree, Path(path).name, found), indent=1))
 
 
-def _search_record(model, name: str, found: ScaleParse) -> dict:
+def _search_record(tree, name: str, found: ScaleParse) -> dict:
     """The JSON record of a photo parsed over scales."""
     angles = angle_of(found.map_axes[:, 1] - found.map_axes[:, 0])
     confidence = found.confidence.numpy()
@@ -270,27 +285,12 @@ def _search_record(model, name: str, found: ScaleParse) -> dict:
         "image": name,
         "log_partition": float(found.log_partition),
         "entropy": float(found.entropy),
-        "mean_confidence": float(confidence.mean()),
-        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
         "person_height": float(found.person_heights[found.map_scale]),
         "scales": [
             {"person_height": float(h), "posterior": float(p)}
             for h, p in zip(found.person_heights, found.scale_posterior, strict=True)
         ],
-        "joints": {
-            k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
-            for k, xy in zip(model.tree.keypoints, found.map_joints, strict=True)
-        },
-        "parts": [
-            {
-                "name": part_name,
-                "anchor": [float(a[0][0]), float(a[0][1])],
-                "end": [float(a[1][0]), float(a[1][1])],
-                "angle": float(angle),
-                "confidence": float(c),
-            }
-            for part_name, a, angle, c in zip(model.tree.names, found.map_axes, angles, confidence, strict=True)
-        ],
+        **_pose_record(tree, found.map_joints, found.map_axes, angles, confidence),
         "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "
         "counter-clockwise",
         "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
@@ -320,11 +320,7 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
     entropy = float(final.entropy[0])
     stem = Path(path).stem
     scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
-    mean = float(confidence.mean())
-    note = f"entropy {entropy:.1f} nats; mean part confidence {100 * mean:.0f}%"
-    if mean < LOW_CONFIDENCE:
-        note += " - LOW: the model may not fit this image"
-        logger.warning("%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * mean)
+    note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence)
     figure = parse_figure(
         image,
         shown_parse_maps(parser, final, image.shape[:2])[0],

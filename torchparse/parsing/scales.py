@@ -175,13 +175,13 @@ class _ScaleSummary:
     """What the mixture needs of one scale's final parse, kept after the parse itself is dropped
     (its maps are the memory of a whole scale): log Z, the MAP pose and score, the samples drawn."""
 
-    def __init__(self, result: ParseResult, samples: Tensor | None, entropy: bool = False) -> None:
+    def __init__(self, result: ParseResult, entropy: bool = False) -> None:
         distribution = result.distribution
         self.entropy = result.entropy.detach() if entropy else None
         self.log_partition = result.log_partition.detach()
         self.argmax = result.map_poses
         self.max_score = distribution.score(self.argmax).detach()
-        self._samples = samples
+        self._samples = result.samples
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         if self._samples is None or self._samples.shape[0] < n:
@@ -391,11 +391,10 @@ class ScaleSearch(nn.Module):
         samples = None if final.samples is None else final.samples[:, 0]
         return {
             "factor": scale,
-            "summary": _ScaleSummary(final, final.samples, entropy),
+            "summary": _ScaleSummary(final, entropy),
             "log_weight": -math.log(count)
             - math.log(model.num_orientations * grid[0] * grid[1])
             + self.scale_bias * math.log(scale[0]),
-            "log_evidence": float(final.log_partition[0]),
             "joints": _to_photo(final.map_joints[0], scale),
             "axes": _to_photo(_axes(final.map_poses[0], model), scale),
             "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
