@@ -183,3 +183,15 @@ def test_learned_features_beat_the_papers_edges_on_synthetic_figures():
         error[name] = float(np.mean(np.linalg.norm(result["joints"] - test.joints, axis=-1)))
     assert log_prob["conv"] > log_prob["edges"] + 3, log_prob  # measured: -29.1 against -36.3
     assert error["conv"] < 0.7 * error["edges"], error  # mean joint error, pixels: 8.5 against 18.3
+
+
+def test_the_channels_last_layout_gives_the_layers_own_results():
+    """On the CPU the module runs its convolutions channels-last (faster there); the values must
+    be those of the layers on the default layout, and the output contiguous."""
+    torch.manual_seed(3)
+    net = ConvFeatures(width=4, depth=2, out_channels=5, stride=4).double()
+    images = torch.rand(2, 3, 37, 29, dtype=torch.float64)
+    reference = net.head(torch.relu(net.blocks(net.stem((images - 0.5) * 4))))
+    out = net(images)
+    assert out.is_contiguous() and not reference.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(out, reference, rtol=1e-12, atol=1e-12)

@@ -349,11 +349,25 @@ def _feature_spectrum(features: Tensor, reach: int, stride: int) -> tuple[Tensor
 
 def _filter_spectrum(bank: Tensor, anchor: tuple[int, int], stride: int, size: tuple[int, int]) -> Tensor:
     """Conjugate spectra of a rotated bank ``(T, C, Hc, Wc)``, polyphase as the features, each
-    canvas rolled so that its anchor sits at the origin: ``(T, C, s, s, P, Q//2 + 1)``."""
-    (hc, wc), (ay, ax) = bank.shape[-2:], anchor
-    canvas = F.pad(bank, (0, stride * size[1] - wc, 0, stride * size[0] - hc))
-    canvas = torch.roll(canvas, (-ay, -ax), (2, 3))
-    return torch.fft.rfft2(_phases(canvas, stride)).conj().resolve_conj()  # once, not per product
+    canvas shifted circularly so that its anchor sits at the origin: ``(T, C, s, s, P, Q//2 + 1)``.
+
+    The canvas is small beside the grid: it is split into phases at its own size, laid on the
+    grid's columns and transformed along ``x`` row by row, and only then laid on the grid's rows
+    for the transform along ``y`` (conjugated before it: the unnormalised inverse transform then
+    gives the conjugate spectrum). Cells that wrap onto the same grid cell hold disjoint phases
+    of it, so they are summed."""
+    (hc, wc), (ay, ax), s = bank.shape[-2:], anchor, stride
+    before_y, before_x = -(-ay // s), -(-ax // s)  # whole cells in front of the anchor's
+    top, left = before_y * s - ay, before_x * s - ax  # padding that starts the phases on a cell
+    rows, cols = -(-(hc + top) // s) * s, -(-(wc + left) // s) * s
+    phases = _phases(F.pad(bank, (left, cols - wc - left, top, rows - hc - top)), s)  # (T, C, s, s, h, w)
+    height, width = phases.shape[-2:]
+    on_columns = phases.new_zeros(*phases.shape[:-1], size[1])
+    on_columns.index_add_(-1, (torch.arange(width, device=bank.device) - before_x) % size[1], phases)
+    along_x = torch.fft.rfft(on_columns, dim=-1).conj()
+    on_rows = along_x.new_zeros(*along_x.shape[:-2], size[0], along_x.shape[-1])
+    on_rows = on_rows.index_add(-2, (torch.arange(height, device=bank.device) - before_y) % size[0], along_x)
+    return torch.fft.ifft(on_rows, dim=-2, norm="forward")
 
 
 def _fft_response(own: Tensor, kernel: Tensor, grid: tuple[int, int]) -> Tensor:
