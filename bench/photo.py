@@ -1,8 +1,8 @@
 """What a large photo costs: ``ScaleSearch`` over a PARSE test image scaled up to a given size
 (12 megapixels by default), each run in a fresh process, time and peak memory (resident set).
 
-    python bench/photo.py                  # 12 MP, the people model, 3 runs
-    python bench/photo.py --megapixels 6 --runs 5 --pretrained parse
+    python bench/photo.py                  # 12 MP, the people model, 3 runs of each cascade setting
+    python bench/photo.py --megapixels 6 --runs 5 --pretrained parse --reparse-scales 1
 
 Prints a table of medians (seconds and GiB) over the runs; run it on a quiet machine.
 """
@@ -24,18 +24,20 @@ import cv2, numpy as np, torch
 import torchparse as tp
 torch.set_flush_denormal(True)
 megapixels, name, image_path, iterations = float(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4])
+reparse = int(sys.argv[5]) or None
 photo = tp.data.read_rgb(image_path)
 factor = (megapixels * 1e6 / (photo.shape[0] * photo.shape[1])) ** 0.5
 size = (round(photo.shape[1] * factor), round(photo.shape[0] * factor))
 photo = cv2.resize(photo, size, interpolation=cv2.INTER_LINEAR)
-search = tp.ScaleSearch(tp.pretrained(name))
+search = tp.ScaleSearch(tp.pretrained(name), reparse_scales=reparse)
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 start = time.perf_counter()
 found = search(photo, iterations=iterations)
 seconds = time.perf_counter() - start
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"seconds": seconds, "peak_gib": peak / 2**20, "before_gib": base / 2**20,
-                  "scales": len(found.factors), "size": list(photo.shape[:2]), "map_scale": found.map_scale}))
+                  "scales": len(found.factors), "size": list(photo.shape[:2]), "map_scale": found.map_scale,
+                  "reparsed": found.reparsed.tolist()}))
 """
 
 
@@ -45,29 +47,39 @@ def main() -> int:
     p.add_argument("--pretrained", default="people", help="shipped model (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=1, help="region re-parses (default: %(default)s)")
     p.add_argument("--runs", type=int, default=3, help="fresh processes (default: %(default)s)")
+    p.add_argument(
+        "--reparse-scales",
+        type=int,
+        nargs="+",
+        default=[1, 0],
+        help="ScaleSearch's cascade, each in turn (0: the re-parse at every scale) (default: 1 0)",
+    )
     p.add_argument("--image", default=str(PARSE / "im0102.jpg"), help="the photo to scale up (default: %(default)s)")
     args = p.parse_args()
     if not Path(args.image).is_file():
         print(f"no photo at {args.image}: pass --image", file=sys.stderr)
         return 1
-    rows = []
-    for _ in range(args.runs):
-        command = [sys.executable, "-c", CHILD, str(args.megapixels), args.pretrained, args.image, str(args.iterations)]
-        done = subprocess.run(command, capture_output=True, text=True, check=True)
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    first = rows[0]
+    rows: dict[int, list[dict]] = {k: [] for k in args.reparse_scales}
+    for _ in range(args.runs):  # the settings in turn, so that a slow phase of the machine hits each
+        for k in args.reparse_scales:
+            command = [sys.executable, "-c", CHILD, str(args.megapixels), args.pretrained, args.image]
+            done = subprocess.run([*command, str(args.iterations), str(k)], capture_output=True, text=True, check=True)
+            rows[k].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    first = rows[args.reparse_scales[0]][0]
     print(
         f"ScaleSearch, {args.pretrained} model, {args.iterations} re-parse(s), photo {first['size'][1]} x "
-        f"{first['size'][0]} ({args.megapixels:g} MP), {first['scales']} scales, {args.runs} fresh processes"
+        f"{first['size'][0]} ({args.megapixels:g} MP), {first['scales']} scales, {args.runs} fresh processes each"
     )
-    print(f"{'':<34}{'median':>10}{'min':>10}{'max':>10}")
-    for key, label in (
-        ("seconds", "parse over scales (s)"),
-        ("peak_gib", "peak resident memory (GiB)"),
-        ("before_gib", "  of which before the parse (GiB)"),
-    ):
-        values = [r[key] for r in rows]
-        print(f"{label:<34}{statistics.median(values):>10.2f}{min(values):>10.2f}{max(values):>10.2f}")
+    print(f"{'':<44}{'median':>10}{'min':>10}{'max':>10}")
+    for k, runs in rows.items():
+        print("re-parse at every scale" if k == 0 else f"reparse_scales={k} (re-parsed: scales {runs[0]['reparsed']})")
+        for key, label in (
+            ("seconds", "  parse over scales (s)"),
+            ("peak_gib", "  peak resident memory (GiB)"),
+            ("before_gib", "    of which before the parse (GiB)"),
+        ):
+            values = [r[key] for r in runs]
+            print(f"{label:<44}{statistics.median(values):>10.2f}{min(values):>10.2f}{max(values):>10.2f}")
     return 0
 
 

@@ -103,6 +103,31 @@ def test_the_pyramid_covers_the_asked_heights_and_a_known_height_is_one_scale():
     assert found.scale_posterior.tolist() == [1.0] and found.map_axes.shape == (10, 2, 2)
 
 
+def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():
+    """With ``reparse_scales=k`` the region model re-parses the k scales the edge model alone
+    finds most probable; the others get weight 0, and among the kept ones the posterior is the
+    full search's, renormalised."""
+    photo = np.random.default_rng(0).integers(0, 256, (240, 160, 3), dtype=np.uint8)
+    parser = tp.pretrained("people")
+    full = tp.ScaleSearch(parser, reparse_scales=None)(photo, iterations=1, num_samples=4)
+    edge = tp.ScaleSearch(parser)(photo, iterations=0)
+    generator = torch.Generator().manual_seed(0)
+    cascade = tp.ScaleSearch(parser, reparse_scales=2)(photo, iterations=1, num_samples=40, generator=generator)
+    assert len(full.person_heights) == 4 and full.reparsed.tolist() == [0, 1, 2, 3]
+    assert full.edge_scale_posterior is None
+    kept = cascade.reparsed
+    assert kept.tolist() == sorted(edge.scale_posterior.topk(2).indices.tolist())
+    torch.testing.assert_close(cascade.edge_scale_posterior, edge.scale_posterior.double(), rtol=1e-4, atol=1e-6)
+    posterior = cascade.scale_posterior
+    dropped = [s for s in range(4) if s not in kept.tolist()]
+    assert float(posterior[dropped].abs().sum()) == 0.0 and math.isclose(float(posterior.sum()), 1.0, rel_tol=1e-6)
+    torch.testing.assert_close(posterior[kept], full.scale_posterior[kept] / full.scale_posterior[kept].sum())
+    assert cascade.map_scale in kept.tolist() and set(cascade.sample_scales.tolist()) <= set(kept.tolist())
+    assert cascade.parse_maps.shape == full.parse_maps.shape and cascade.confidence.shape == (10,)
+    with pytest.raises(ValueError, match="reparse_scales must be >= 1"):
+        tp.ScaleSearch(parser, reparse_scales=0)
+
+
 @pytest.mark.skipif(not PARSE_DIR.is_dir(), reason=f"PARSE not found at {PARSE_DIR}")
 def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
     import cv2
@@ -140,6 +165,8 @@ def test_the_parse_command_searches_scales_of_a_large_photo_and_says_their_poste
     heights = [s["person_height"] for s in record["scales"]]
     assert heights == sorted(heights, reverse=True) and heights[0] == 400.0 and len(heights) == 3
     assert math.isclose(sum(s["posterior"] for s in record["scales"]), 1.0, rel_tol=1e-5)
+    assert math.isclose(sum(s["edge_posterior"] for s in record["scales"]), 1.0, rel_tol=1e-5)
+    assert [s["reparsed"] for s in record["scales"]].count(True) == 1  # the default cascade
     assert record["person_height"] in heights and len(record["parts"]) == 10
     assert all(0 <= c["confidence"] <= 1 for c in record["parts"]) and record["entropy"] > 0
     assert (tmp_path / "out" / "tall_parse.png").exists()

@@ -4,6 +4,7 @@ reading models, and :class:`UsageError`, which a command turns into its exit mes
 from __future__ import annotations
 
 import argparse
+import inspect
 import logging
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -20,7 +21,7 @@ from ..parsing.pretrained import pretrained, pretrained_checkpoint
 __all__ = [
     "HelpFormatter",
     "UsageError",
-    "add_heights_option",
+    "add_scale_search_options",
     "flush_subnormals",
     "given_options",
     "load_any",
@@ -95,17 +96,22 @@ class HelpFormatter(argparse.HelpFormatter):
         return text
 
 
-def add_heights_option(parser: argparse.ArgumentParser) -> None:
-    """``--heights LOW HIGH``, the person heights a scale search covers (``eval.py``, ``parse``).
+def add_scale_search_options(parser: argparse.ArgumentParser) -> None:
+    """``--heights LOW HIGH``, the person heights a scale search covers, and ``--reparse-scales K``,
+    its cascade (``eval.py``, ``parse``; see :class:`~torchparse.ScaleSearch`).
 
     Examples:
         >>> import argparse
-        >>> from torchparse.cli.common import add_heights_option
+        >>> from torchparse.cli.common import add_scale_search_options
         >>> p = argparse.ArgumentParser()
-        >>> add_heights_option(p)
+        >>> add_scale_search_options(p)
         >>> p.parse_args([]).heights, p.parse_args(["--heights", "0.2", "0.9"]).heights
         ((0.1, 1.0), [0.2, 0.9])
+        >>> p.parse_args([]).reparse_scales, p.parse_args(["--reparse-scales", "0"]).reparse_scales
+        (1, 0)
     """
+    from ..parsing.scales import ScaleSearch
+
     parser.add_argument(
         "--heights",
         type=float,
@@ -113,6 +119,14 @@ def add_heights_option(parser: argparse.ArgumentParser) -> None:
         default=(0.1, 1.0),
         metavar=("LOW", "HIGH"),
         help="with the scale search: the person heights searched, as fractions of the image's height",
+    )
+    parser.add_argument(
+        "--reparse-scales",
+        type=int,
+        default=inspect.signature(ScaleSearch).parameters["reparse_scales"].default,
+        metavar="K",
+        help="with the scale search: the colour re-parses run at the K scales the edge model finds most "
+        "probable (0: at every scale)",
     )
 
 

@@ -16,7 +16,7 @@ from ..unary.features import EdgeFeatures
 from .common import (
     HelpFormatter,
     UsageError,
-    add_heights_option,
+    add_scale_search_options,
     load_any,
     progress_bar,
     require_non_negative,
@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
         help="parse every image over a pyramid of scales, the person's height a latent variable (as the parse "
         "command does; default: at the image's own scale, as the model was trained)",
     )
-    add_heights_option(p)
+    add_scale_search_options(p)
     p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
     p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p
@@ -97,9 +97,9 @@ def _scale_search_report(model, data, args: argparse.Namespace) -> list[dict]:
     if not isinstance(model, IterativeParser):
         raise UsageError("error: --scale-search needs a pipeline model.pt (an edge model alone is not a parser)")
     try:
-        search = ScaleSearch(model, tuple(args.heights))
+        search = ScaleSearch(model, tuple(args.heights), reparse_scales=args.reparse_scales or None)
     except ValueError as err:
-        raise UsageError(f"error: --heights: {err}") from None
+        raise UsageError(f"error: --heights / --reparse-scales: {err}") from None
     found = evaluate_scale_search(search, data, progress_bar)
     return [metrics_of(model.edge_model.tree, data, found["joints"], found["log_prob"])]
 

@@ -26,7 +26,7 @@ from ..parsing.scales import ScaleParse, ScaleSearch
 from .common import (
     HelpFormatter,
     UsageError,
-    add_heights_option,
+    add_scale_search_options,
     load_any,
     progress_bar,
     require_non_negative,
@@ -83,7 +83,7 @@ def _parser() -> argparse.ArgumentParser:
         f"for photos taller than {AUTO_SEARCH:g} times the model's own figure height (a person filling such a photo "
         "is larger than any the model was trained on), 'off' parses at the photo's own scale",
     )
-    add_heights_option(p)
+    add_scale_search_options(p)
     p.add_argument(
         "--person-height",
         type=float,
@@ -213,11 +213,16 @@ def _parse_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        search = ScaleSearch(parser, tuple(args.heights), confidence_window=_window(parser.edge_model))
+        search = ScaleSearch(
+            parser,
+            tuple(args.heights),
+            confidence_window=_window(parser.edge_model),
+            reparse_scales=args.reparse_scales or None,
+        )
         if args.person_height is not None:
             search.person_heights((1, 1), args.person_height)
     except ValueError as err:
-        raise UsageError(f"--heights / --person-height: {err}") from None
+        raise UsageError(f"--heights / --person-height / --reparse-scales: {err}") from None
     generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed)
     # with workers, images are read (and bad files found) in other processes while the models parse
     loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
@@ -254,11 +259,16 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
     shown = found.parse_maps.shape[-2] / image.shape[0]
     small = cv2.resize(image, found.parse_maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
     samples = None if found.sample_axes is None else (found.sample_axes + 0.5) * shown - 0.5
+    edge = found.edge_scale_posterior  # with the cascade, the posterior that chose the scales re-parsed
+    chance = (
+        f"{float(found.scale_posterior[found.map_scale]):.2f}"
+        if edge is None
+        else (f"{float(edge[found.map_scale]):.2f} under the edge model")
+    )
     note = _confidence_note(
         path,
-        f"person {float(found.person_heights[found.map_scale]):.0f} px tall (P = "
-        f"{float(found.scale_posterior[found.map_scale]):.2f} over {len(found.factors)} scales); entropy "
-        f"{float(found.entropy):.1f} nats",
+        f"person {float(found.person_heights[found.map_scale]):.0f} px tall (P = {chance} over "
+        f"{len(found.factors)} scales); entropy {float(found.entropy):.1f} nats",
         confidence,
     )
     scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
@@ -287,8 +297,17 @@ def _search_record(tree, name: str, found: ScaleParse) -> dict:
         "entropy": float(found.entropy),
         "person_height": float(found.person_heights[found.map_scale]),
         "scales": [
-            {"person_height": float(h), "posterior": float(p)}
-            for h, p in zip(found.person_heights, found.scale_posterior, strict=True)
+            {
+                "person_height": float(h),
+                "posterior": float(p),
+                "reparsed": s in found.reparsed.tolist(),
+                **(
+                    {}
+                    if found.edge_scale_posterior is None
+                    else {"edge_posterior": float(found.edge_scale_posterior[s])}
+                ),
+            }
+            for s, (h, p) in enumerate(zip(found.person_heights, found.scale_posterior, strict=True))
         ],
         **_pose_record(tree, found.map_joints, found.map_axes, angles, confidence),
         "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "

@@ -315,8 +315,11 @@ class IterativeParser(nn.Module):
         joints: np.ndarray | None = None,
         labelled: np.ndarray | None = None,
         generator: torch.Generator | None = None,
+        edge_responses: Tensor | None = None,
     ) -> list[ParseResult]:
-        """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``.
+        """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``;
+        ``edge_responses``: the edge model's filter responses to these features ``(B, K, T, H', W')``
+        (:meth:`PoseModel.responses`), when already computed.
 
         Examples:
             >>> import torch
@@ -336,7 +339,7 @@ class IterativeParser(nn.Module):
         model: PoseModel = self.edge_model
         # The frozen edge responses serve every iteration: the edge pass and each region pass.
         with record_function("torchparse.unaries"):
-            edge_phi = model.responses(edge_features)
+            edge_phi = model.responses(edge_features) if edge_responses is None else edge_responses
             phi = model.with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)

@@ -19,7 +19,9 @@ and the entropy is ``H(s) + sum_s P(s | I) H(L | s)`` (the scales' pose sets are
 :class:`~torchparse.PoseDistribution` objects, as the tests enumerate); :class:`ScaleSearch`
 runs an :class:`~torchparse.IterativeParser` over a photo's pyramid, one scale at a time so that
 memory stays that of the largest scale it parses, and returns a :class:`ScaleParse` in the
-photo's own pixels.
+photo's own pixels. By default it is a cascade: the edge model alone scores every scale (its
+log Z), and the region model re-parses only the few scales most probable under it; the scales
+left out get weight 0, and the mixture is exact over those kept.
 """
 
 from __future__ import annotations
@@ -160,9 +162,16 @@ class ScaleMixture:
     def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         """``n`` exact samples: ``(scales (n, B), poses (n, B, K, 3))``, the scale drawn first."""
         scales = torch.multinomial(self.scale_posterior, n, replacement=True, generator=generator).T  # (n, B)
-        per_scale = torch.stack([m.sample(n, generator) for m in self.members])  # (S, n, B, K, 3)
-        draw, image = torch.meshgrid(torch.arange(n), torch.arange(scales.shape[1]), indexing="ij")
-        return scales, per_scale[scales.cpu(), draw, image]
+        poses = None
+        for s in scales.unique().tolist():  # each scale drawn gives as many poses as it was drawn
+            drawn = scales == s  # (n, B)
+            count = int(drawn.sum(0).max())
+            own = self.members[s].sample(count, generator)  # (count, B, K, 3)
+            poses = torch.zeros((n, *own.shape[1:]), dtype=own.dtype, device=own.device) if poses is None else poses
+            rank = (drawn.cumsum(0) - 1).clamp(min=0)  # the j-th draw of scale s in a column takes sample j
+            picked = own.gather(0, rank[..., None, None].expand(n, *own.shape[1:]).to(own.device))
+            poses = torch.where(drawn[..., None, None].to(own.device), picked, poses)
+        return scales, poses
 
     def log_prob(self, scales: Tensor, poses: Tensor) -> Tensor:
         """``(B,)`` log P(L, s | I) of poses ``(B, K, 3)`` at scales ``(B,)``."""
@@ -199,7 +208,10 @@ class ScaleParse:
         factors: ``(S,)`` the resize factor of each scale (resized size / photo size).
         person_heights: ``(S,)`` the person height in photo pixels each scale searches.
         mixture: the :class:`ScaleMixture` of the scales' final parses (batch of one image).
-        scale_posterior: ``(S,)`` P(s | I).
+        scale_posterior: ``(S,)`` P(s | I) (0 at the scales the cascade did not re-parse).
+        reparsed: ``(k,)`` the scales parsed by the whole pipeline (every scale without a cascade).
+        edge_scale_posterior: ``(S,)`` float64 P(s | I) under the edge model alone, which chose
+            the scales re-parsed (``None`` without a cascade).
         log_partition: log Z over every scale and pose (a 0-dim tensor).
         map_scale: the scale of the most likely ``(s, L)``.
         map_joints: ``(J, 2)`` float64 its keypoints ``(x, y)``.
@@ -256,6 +268,13 @@ class ScaleSearch(nn.Module):
             (``beta < 0`` corrects that; 0: none). The default, -6, was chosen on PARSE and LSP
             validation images set into canvases 1, 2 and 3 times their size (people filling a
             third of the photo to all of it); see the README.
+        reparse_scales: a cascade: the region model re-parses only the ``k`` scales most probable
+            under the edge model alone (its log Z at every scale, from its upward pass, with the
+            same weights ``w_s``); the other scales get weight 0, so that the mixture is exact
+            over the scales kept. ``None``: the whole pipeline at every scale. The default, 1,
+            was chosen on the validation canvases of ``scale_bias``: as accurate as the whole
+            pipeline at every scale there (see the README), and the posterior over scales that
+            chose it is :attr:`ScaleParse.edge_scale_posterior`.
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -282,6 +301,7 @@ class ScaleSearch(nn.Module):
         maps_side: int = 1024,
         confidence_window: tuple[int, int | None] = (1, 1),
         scale_bias: float = -6.0,
+        reparse_scales: int | None = 1,
     ) -> None:
         super().__init__()
         low, high = heights
@@ -292,6 +312,8 @@ class ScaleSearch(nn.Module):
                 "scales_per_octave must be >= 1, max_upsampling > 0 and maps_side >= 1, got "
                 f"{scales_per_octave}, {max_upsampling}, {maps_side}"
             )
+        if reparse_scales is not None and reparse_scales < 1:
+            raise ValueError(f"reparse_scales must be >= 1 or None (every scale), got {reparse_scales}")
         self.parser = parser
         self.heights = (float(low), float(high))
         self.scales_per_octave = scales_per_octave
@@ -301,6 +323,7 @@ class ScaleSearch(nn.Module):
         self.maps_side = maps_side
         self.confidence_window = confidence_window
         self.scale_bias = float(scale_bias)
+        self.reparse_scales = reparse_scales
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
         """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
@@ -341,13 +364,29 @@ class ScaleSearch(nn.Module):
             raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
         size = image.shape[:2]
         heights = self.person_heights(size, person_height)
+        iterations = self.parser.iterations if iterations is None else iterations
+        first_pass, edge_posterior = self._scales_to_reparse(image, heights, iterations)
+        reparsed = sorted(first_pass) if first_pass is not None else list(range(len(heights)))
         maps_scale = min(1.0, self.maps_side / max(size))
         maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
         scales, maps = [], _RunningMixture()  # the maps summed as they come: one scale's maps in memory
-        for h in heights:
+        for k, h in enumerate(heights):
+            if k not in reparsed:
+                scales.append(_dropped_scale(size, self.reference_height / h, len(self.parser.edge_model.tree.parts)))
+                continue
             scales.append(
                 self._parse_scale(
-                    image, h, len(heights), maps_size, iterations, num_samples, generator, joints, labelled, entropy
+                    image,
+                    h,
+                    len(heights),
+                    maps_size,
+                    iterations,
+                    num_samples,
+                    generator,
+                    joints,
+                    labelled,
+                    entropy,
+                    None if first_pass is None else first_pass.pop(k),
                 )
             )
             maps.add(
@@ -362,6 +401,8 @@ class ScaleSearch(nn.Module):
             factors=torch.tensor([s["factor"][0] for s in scales]),
             person_heights=torch.tensor(heights),
             mixture=mixture,
+            reparsed=torch.tensor(reparsed),
+            edge_scale_posterior=edge_posterior,
             map_scale=map_scale,
             map_joints=best["joints"],
             map_axes=best["axes"],
@@ -374,27 +415,66 @@ class ScaleSearch(nn.Module):
             entropy=mixture.entropy[0] if entropy else None,
         )
 
+    def _scales_to_reparse(self, image, heights, iterations) -> tuple[dict | None, Tensor | None]:
+        """A cascade's first pass (``None, None`` without one): the edge model alone at every
+        scale, its log Z from the upward pass, with the same weights; the ``reparse_scales`` most
+        probable scales, each with its prepared inputs and edge responses for the whole pipeline
+        (only those are kept: at most ``reparse_scales`` scales' responses in memory), and the
+        edge model's posterior ``(S,)`` over the scales."""
+        if iterations == 0 or self.reparse_scales is None or self.reparse_scales >= len(heights):
+            return None, None
+        edge = self.parser.edge_model
+        log_posterior, kept = [], {}
+        for k, h in enumerate(heights):
+            resized = _resized(image, self.reference_height / h)
+            features, rgb, sizes = self.parser.prepare([resized])
+            features = features.to(edge.device, edge.dtype)
+            responses = edge.responses(features)
+            support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
+            log_z = edge.crf.distribution(support).log_partition
+            log_posterior.append(float(log_z[0]) + self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
+            kept[k] = (resized, features, rgb.to(edge.device), sizes, responses)
+            if len(kept) > self.reparse_scales:
+                del kept[min(kept, key=lambda j: log_posterior[j])]
+        return kept, torch.softmax(torch.tensor(log_posterior, dtype=torch.float64), 0)
+
+    def _log_weight(self, count: int, model, size: tuple[int, int], resized: tuple[int, int]) -> float:
+        """``log w_s``: the prior over the ``count`` scales, the location normalisation over the
+        model's grid of the resized image and the scale bias (see the module)."""
+        grid = model.grid_size(*resized)
+        return (
+            -math.log(count)
+            - math.log(model.num_orientations * grid[0] * grid[1])
+            + self.scale_bias * math.log(resized[0] / size[0])
+        )
+
     def _parse_scale(
-        self, image, height, count, maps_size, iterations, num_samples, generator, joints, labelled, entropy
+        self, image, height, count, maps_size, iterations, num_samples, generator, joints, labelled, entropy, first
     ) -> dict:
         """One scale's parse, reduced to what the mixture and the outputs need (in photo pixels):
-        the parse itself, with its maps at the scale's resolution, is dropped on return."""
+        the parse itself, with its maps at the scale's resolution, is dropped on return.
+        ``first``: the cascade's first pass at this scale (see :meth:`_scales_to_reparse`)."""
         size = image.shape[:2]
-        resized = _resized(image, self.reference_height / height)
+        if first is None:
+            resized = _resized(image, self.reference_height / height)
+            features, rgb, sizes = self.parser.prepare([resized])
+            device = self.parser.edge_model.device
+            features, rgb, responses = features.to(device, self.parser.edge_model.dtype), rgb.to(device), None
+        else:
+            resized, features, rgb, sizes, responses = first
         scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
         truth = None if joints is None else _from_photo(joints, scale)[None]
         truth_labelled = None if labelled is None else np.asarray(labelled)[None]
-        results = self.parser([resized], iterations, num_samples, truth, truth_labelled, generator)
+        results = self.parser.parse_features(
+            features, rgb, sizes, iterations, num_samples, truth, truth_labelled, generator, responses
+        )
         final = results[-1]
         model = self.parser.region_model if len(results) > 1 else self.parser.edge_model
-        grid = model.grid_size(*resized.shape[:2])
         samples = None if final.samples is None else final.samples[:, 0]
         return {
             "factor": scale,
             "summary": _ScaleSummary(final, entropy),
-            "log_weight": -math.log(count)
-            - math.log(model.num_orientations * grid[0] * grid[1])
-            + self.scale_bias * math.log(scale[0]),
+            "log_weight": self._log_weight(count, model, size, resized.shape[:2]),
             "joints": _to_photo(final.map_joints[0], scale),
             "axes": _to_photo(_axes(final.map_poses[0], model), scale),
             "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
@@ -406,10 +486,39 @@ class ScaleSearch(nn.Module):
         }
 
 
+def _resized_size(size: tuple[int, int], factor: float) -> tuple[int, int]:
+    return max(1, round(size[0] * factor)), max(1, round(size[1] * factor))
+
+
 def _resized(image: np.ndarray, factor: float) -> np.ndarray:
-    height, width = image.shape[:2]
-    size = (max(1, round(width * factor)), max(1, round(height * factor)))
-    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+    height, width = _resized_size(image.shape[:2], factor)
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+
+
+class _DroppedScale:
+    """A scale the cascade did not re-parse: in the mixture with weight 0 (``log w_s = -inf``)."""
+
+    def __init__(self, parts: int) -> None:
+        self.log_partition = torch.full((1,), -math.inf)
+        self.max_score = torch.full((1,), -math.inf)
+        self.argmax = torch.zeros(1, parts, 3, dtype=torch.long)
+        self.entropy = torch.zeros(1)
+
+    def score(self, poses: Tensor) -> Tensor:
+        return torch.full(poses.shape[:1], -math.inf)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        raise ValueError("a scale that was not re-parsed has weight 0 and is never drawn")
+
+
+def _dropped_scale(size: tuple[int, int], factor: float, parts: int) -> dict:
+    resized = _resized_size(size, factor)
+    return {
+        "factor": (resized[0] / size[0], resized[1] / size[1]),
+        "summary": _DroppedScale(parts),
+        "log_weight": -math.inf,
+        "truth": -math.inf,
+    }
 
 
 def _resized_maps(maps: Tensor, size: tuple[int, int]) -> Tensor:
