@@ -269,3 +269,25 @@ def test_fft_lengths_are_the_smallest_even_5_smooth_ones():
     for n in range(1, 400):
         m = fast_length(n)
         assert m >= n and smooth_even(m) and not any(smooth_even(k) for k in range(n, m))
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+@pytest.mark.parametrize("num_t", [1, 5, 12])
+def test_the_direct_method_s_support_boxes_give_the_whole_canvas_correlation(stride, num_t):
+    """The direct method correlates each rotation cropped to the box its pixels fill; the plain
+    reference correlates the whole canvas, anchored, at every state."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(stride * 10 + num_t)
+    bank = tp.OrientedFilterBank([(7, 3), (4, 2), (6, 4), (1, 1)], 2, num_t, stride, method="direct").double()
+    with torch.no_grad():
+        for f in bank.filters:
+            f.copy_(torch.randn(f.shape, generator=g, dtype=torch.float64))
+    feats = torch.randn(2, 2, 23, 19, generator=g, dtype=torch.float64)
+    whole = []
+    for i, rot in enumerate(bank.rotators):
+        (hc, wc), (ay, ax) = rot.canvas_size, rot.anchor
+        padded = F.pad(feats, (ax, wc - 1 - ax, ay, hc - 1 - ay))
+        whole.append(F.conv2d(padded, bank.bank(i), stride=stride))
+    with torch.no_grad():
+        torch.testing.assert_close(bank(feats), torch.stack(whole, 1), rtol=1e-12, atol=1e-12)

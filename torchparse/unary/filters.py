@@ -6,9 +6,10 @@ each filter rotated to every orientation (:class:`~torchparse.unary.rotation.Fil
 correlated with the features at every state of the grid. :func:`oriented_filter_responses` is
 the same without a module, for filters that come from elsewhere (another network, say).
 
-Two methods compute the same numbers (to rounding): ``"direct"`` (``conv2d``; parts sharing a
-canvas, an anchor and their channels in one call) and ``"fft"`` (a polyphase FFT on the state
-grid); ``"auto"`` picks the FFT for large canvases and whenever a gradient will be taken.
+Two methods compute the same numbers (to rounding): ``"direct"`` (``conv2d`` with each rotation
+cropped to the box its pixels fill; parts sharing a box size and their channels in one call) and
+``"fft"`` (a polyphase FFT on the state grid); ``"auto"`` picks the FFT for large canvases and
+whenever a gradient will be taken.
 """
 
 from __future__ import annotations
@@ -203,11 +204,11 @@ class OrientedFilterBank(nn.Module):
                 spectra[key] = _feature_spectrum(self.own_channels(i, features), self.reach(i), self.stride)
             own, size = spectra[key]
             yield i, _fft_response(own, self._filter_spectrum(i, size), self.grid_size(*features.shape[2:]))
-        direct: dict[tuple, list[int]] = {}  # filters correlated together, by canvas, anchor and channels
+        direct: dict[tuple, list[int]] = {}  # filters correlated together, by support box and channels
         for i in range(len(self)):
             if i not in fft:
-                rot = self.rotators[i]
-                direct.setdefault((rot.canvas_size, rot.anchor, self.part_channels[i]), []).append(i)
+                box = self._support_boxes(i)[1]
+                direct.setdefault((box, self.part_channels[i]), []).append(i)
         for members in direct.values():
             yield from zip(members, self._direct(members, features), strict=True)
 
@@ -241,14 +242,41 @@ class OrientedFilterBank(nn.Module):
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
     def _direct(self, members: list[int], features: Tensor) -> list[Tensor]:
-        """Responses of filters sharing a canvas, an anchor and their channels by one conv2d with
-        their rotated banks stacked (ten small parts: 1.1-1.2x over a conv2d per part; filters
-        reading different channels as one grouped conv2d gained nothing, so they are not merged)."""
-        first = members[0]
-        rot = self.rotators[first]
-        bank = torch.cat([self.bank(i) for i in members])
-        responses = _direct_response(self.own_channels(first, features), bank, rot.canvas_size, rot.anchor, self.stride)
+        """Responses of filters sharing a support box and their channels by one conv2d: each
+        orientation of each rotated bank cropped to the box that holds its pixels (the canvas,
+        which holds every rotation about the anchor, is 2.7-5x larger for the human's limbs),
+        the responses read at each crop's offset from the anchor. Filters reading different
+        channels as one grouped conv2d gained nothing, so they are not merged."""
+        kernels, offsets = self._boxed_kernels(members)
+        grid = self.grid_size(*features.shape[2:])
+        responses = _boxed_response(self.own_channels(members[0], features), kernels, offsets, self.stride, grid)
         return list(responses.split(self.num_orientations, 1))
+
+    def _support_boxes(self, i: int) -> tuple[list[tuple[int, int]], tuple[int, int]]:
+        key = ("boxes", i, self.stride)
+        if key not in self._kept:  # geometry alone: kept for good
+            self._kept[key] = self.rotators[i].support_boxes(self.stride)
+        return self._kept[key]
+
+    def _boxed_kernels(self, members: list[int]) -> tuple[Tensor, list[tuple[int, int]]]:
+        """The members' banks cropped to their support boxes, ``(len(members) * T, C, h, w)``, and
+        each crop's offset ``(dy, dx)`` from its anchor; kept while the filters are unchanged."""
+
+        def crop() -> Tensor:
+            crops = []
+            for i in members:
+                corners, (h, w) = self._support_boxes(i)
+                bank = F.pad(self.bank(i), (w, w, h, h))  # a box may reach past the canvas
+                crops += [bank[t, :, y + h : y + 2 * h, x + w : x + 2 * w] for t, (y, x) in enumerate(corners)]
+            return torch.stack(crops)
+
+        offsets = []
+        for i in members:
+            ay, ax = self.rotators[i].anchor
+            offsets += [(y - ay, x - ax) for y, x in self._support_boxes(i)[0]]
+        filters = tuple(self.filters[i] for i in members)
+        kept = kept_while_unchanged(self._kept, ("boxed", tuple(members)), filters, crop, extra=(self.channel_span,))
+        return kept, offsets
 
     def _filter_spectrum(self, i: int, size: tuple[int, int]) -> Tensor:
         """Conjugate polyphase spectra of filter ``i``'s rotated bank on the circular grid ``size``,
@@ -319,14 +347,27 @@ def _check_channels(part_channels: Sequence[Sequence[int]] | None, k: int, in_ch
     return out
 
 
-def _direct_response(
-    features: Tensor, bank: Tensor, canvas: tuple[int, int], anchor: tuple[int, int], stride: int
+def _boxed_response(
+    features: Tensor, kernels: Tensor, offsets: Sequence[tuple[int, int]], stride: int, grid: tuple[int, int]
 ) -> Tensor:
-    """Correlation of features ``(B, C, H, W)`` with a bank ``(N, C, Hc, Wc)`` anchored at
-    ``anchor``: ``(B, N, H', W')``."""
-    (hc, wc), (ay, ax) = canvas, anchor
-    padded = F.pad(features, (ax, wc - 1 - ax, ay, hc - 1 - ay))
-    return F.conv2d(padded, bank, stride=stride)
+    """Strided correlation of features ``(B, C, H, W)`` with kernels ``(N, C, h, w)`` whose top-left
+    pixel lies at ``offsets[n]`` ``(dy, dx)`` from the anchor (multiples of the stride), on the
+    state grid ``(H', W')``: ``(B, N, H', W')``. One conv2d over the features padded for every
+    offset; each kernel's responses are then read at its own offset."""
+    (height, width), (rows, cols), (h, w) = features.shape[2:], grid, kernels.shape[2:]
+    dys, dxs = [dy for dy, _ in offsets], [dx for _, dx in offsets]
+    top, left = max(0, -min(dys)), max(0, -min(dxs))
+    first_rows = [(dy + top) // stride for dy in dys]  # the output cell of state 0, per kernel
+    first_cols = [(dx + left) // stride for dx in dxs]
+    bottom = max(0, (max(first_rows) + rows - 1) * stride + h - height - top)
+    right = max(0, (max(first_cols) + cols - 1) * stride + w - width - left)
+    out = F.conv2d(F.pad(features, (left, right, top, bottom)), kernels, stride=stride)
+    if len(set(first_rows)) == 1 and len(set(first_cols)) == 1:
+        return out[:, :, first_rows[0] : first_rows[0] + rows, first_cols[0] : first_cols[0] + cols]
+    return torch.stack(
+        [out[:, n, y : y + rows, x : x + cols] for n, (y, x) in enumerate(zip(first_rows, first_cols, strict=True))],
+        1,
+    )
 
 
 def _fft_size(image_size: Sequence[int], reach: int, stride: int) -> tuple[int, int]:

@@ -72,6 +72,33 @@ class FilterRotator(nn.Module):
         self.register_buffer("_source", source, persistent=False)
         self.register_buffer("_weight", weight, persistent=False)
 
+    def support_boxes(self, stride: int = 1) -> tuple[list[tuple[int, int]], tuple[int, int]]:
+        """Where each rotation's splatted pixels lie on the canvas: the top-left corner
+        ``(row, col)`` of a box per orientation and one box size ``(h, w)`` that holds every
+        orientation's pixels; each corner's offset from the anchor is a multiple of ``stride``
+        (a box may reach past the canvas on any side, where the bank reads as zero).
+
+        Examples:
+            >>> rot = FilterRotator((3, 1), num_orientations=4)  # a 5 x 5 canvas, anchor (2, 2)
+            >>> rot.support_boxes()
+            ([(2, 2), (2, 2), (0, 2), (2, 0)], (3, 3))
+            >>> rot.support_boxes(stride=2)[0][0], rot.support_boxes(stride=2)[1]  # corners on the anchor's phase
+            ((2, 2), (3, 3))
+        """
+        hc, wc = self.canvas_size
+        covered = torch.zeros(self.num_orientations * hc * wc, dtype=torch.bool)
+        covered[self._target[self._weight != 0].cpu()] = True
+        corners, extents = [], []
+        for mask in covered.view(self.num_orientations, hc, wc):
+            rows, cols = mask.any(1).nonzero().flatten(), mask.any(0).nonzero().flatten()
+            if len(rows) == 0:  # nothing splatted (no filter pixels): any box at the anchor
+                rows = cols = torch.tensor([self.anchor[0]]), torch.tensor([self.anchor[1]])
+            top = int(rows[0]) - (int(rows[0]) - self.anchor[0]) % stride
+            left = int(cols[0]) - (int(cols[0]) - self.anchor[1]) % stride
+            corners.append((top, left))
+            extents.append((int(rows[-1]) - top + 1, int(cols[-1]) - left + 1))
+        return corners, (max(h for h, _ in extents), max(w for _, w in extents))
+
     def forward(self, filt: Tensor) -> Tensor:
         """Rotate ``filt`` ``(C, h, w)`` to the bank ``(T, C, Hc, Wc)``.
 
