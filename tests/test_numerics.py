@@ -106,8 +106,8 @@ def test_every_unary_method_gives_the_same_numbers_and_gradients(stride, channel
             p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
     for crf in crfs.values():
         crf.load_state_dict(crfs["direct"].state_dict())
-    # the long part's canvas (69 x 69) is past the threshold at strides 1 to 3, not at 8
-    assert [crfs["auto"].filter_bank.uses_fft(i) for i in range(4)] == [False, False, False, stride < 8]
+    # the long part's support boxes (about 34 x 37) are past the threshold at strides 1 and 2, not at 3 or 8
+    assert [crfs["auto"].filter_bank.uses_fft(i) for i in range(4)] == [False, False, False, stride < 3]
     feats = torch.randn(2, channels, 45, 37, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-45 // stride), -(-37 // stride), generator=g, dtype=torch.float64)
     _assert_same_unaries_and_gradients(crfs, feats, weights)

@@ -26,11 +26,12 @@ from .rotation import FilterRotator
 
 __all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses"]
 
-# Under method="auto", canvases of at least this many pixels per unit of stride are correlated
-# through the (polyphase) FFT, its filter spectra computed afresh; on a 200 x 170 image at T = 24
-# the FFT is as fast as conv2d near 31 x 31 canvases at stride 1 and 35 x 35 at stride 2, faster
-# beyond (at stride 4 conv2d stays faster up to 51 x 51 at least).
-_FFT_MIN_CANVAS = 600
+# Under method="auto", filters whose support boxes (see FilterRotator.support_boxes) hold at least
+# _FFT_MIN_BOX * stride ** 1.5 pixels are correlated through the (polyphase) FFT. At T = 12 with
+# the filter spectra computed afresh (a new image size), conv2d of the boxes was as fast as the
+# FFT near boxes of 450 pixels at stride 1 (16 channels, a 200 x 170 map), 2000 at stride 2 and
+# 2500 at stride 4 (1 channel, 800 x 600), faster below.
+_FFT_MIN_BOX = 450
 _METHODS = ("auto", "direct", "fft")
 
 
@@ -172,8 +173,8 @@ class OrientedFilterBank(nn.Module):
             return self.method == "fft"
         if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
             return True
-        hc, wc = self.rotators[i].canvas_size
-        return hc * wc >= _FFT_MIN_CANVAS * self.stride
+        h, w = self._support_boxes(i)[1]
+        return h * w >= _FFT_MIN_BOX * self.stride**1.5
 
     def forward(self, features: Tensor, check_values: bool = True) -> Tensor:
         """Unaries ``(B, K, T, H', W')`` of features ``(B, C, H, W)``.
