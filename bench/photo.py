@@ -3,6 +3,7 @@
 
     python bench/photo.py                  # 12 MP, the people model, 3 runs of each cascade setting
     python bench/photo.py --megapixels 6 --runs 5 --pretrained parse --reparse-scales 1
+    python bench/photo.py --canvas 4       # the photo in a canvas 4 times its size: a smaller person
 
 Prints a table of medians (seconds and GiB) over the runs; run it on a quiet machine.
 """
@@ -24,8 +25,11 @@ import cv2, numpy as np, torch
 import torchparse as tp
 torch.set_flush_denormal(True)
 megapixels, name, image_path, iterations = float(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4])
-reparse = int(sys.argv[5]) or None
+reparse, canvas = int(sys.argv[5]) or None, int(sys.argv[6])
 photo = tp.data.read_rgb(image_path)
+h, w = photo.shape[:2]  # the person canvas times smaller beside the photo's height, edges replicated
+photo = cv2.copyMakeBorder(photo, (canvas - 1) * h // 2, (canvas - 1) * h - (canvas - 1) * h // 2,
+                           (canvas - 1) * w // 2, (canvas - 1) * w - (canvas - 1) * w // 2, cv2.BORDER_REPLICATE)
 factor = (megapixels * 1e6 / (photo.shape[0] * photo.shape[1])) ** 0.5
 size = (round(photo.shape[1] * factor), round(photo.shape[0] * factor))
 photo = cv2.resize(photo, size, interpolation=cv2.INTER_LINEAR)
@@ -55,6 +59,13 @@ def main() -> int:
         help="ScaleSearch's cascade, each in turn (0: the re-parse at every scale) (default: 1 0)",
     )
     p.add_argument("--image", default=str(PARSE / "im0102.jpg"), help="the photo to scale up (default: %(default)s)")
+    p.add_argument(
+        "--canvas",
+        type=int,
+        default=1,
+        help="set the photo in the middle of a canvas this many times its size first (edges replicated): its "
+        "person N times smaller beside the photo's height (default: %(default)s)",
+    )
     args = p.parse_args()
     if not Path(args.image).is_file():
         print(f"no photo at {args.image}: pass --image", file=sys.stderr)
@@ -63,12 +74,14 @@ def main() -> int:
     for _ in range(args.runs):  # the settings in turn, so that a slow phase of the machine hits each
         for k in args.reparse_scales:
             command = [sys.executable, "-c", CHILD, str(args.megapixels), args.pretrained, args.image]
-            done = subprocess.run([*command, str(args.iterations), str(k)], capture_output=True, text=True, check=True)
+            settings = [str(args.iterations), str(k), str(args.canvas)]
+            done = subprocess.run([*command, *settings], capture_output=True, text=True, check=True)
             rows[k].append(json.loads(done.stdout.strip().splitlines()[-1]))
     first = rows[args.reparse_scales[0]][0]
     print(
         f"ScaleSearch, {args.pretrained} model, {args.iterations} re-parse(s), photo {first['size'][1]} x "
-        f"{first['size'][0]} ({args.megapixels:g} MP), {first['scales']} scales, {args.runs} fresh processes each"
+        f"{first['size'][0]} ({args.megapixels:g} MP, canvas {args.canvas}x), {first['scales']} "
+        f"scales, {args.runs} fresh processes each"
     )
     print(f"{'':<44}{'median':>10}{'min':>10}{'max':>10}")
     for k, runs in rows.items():
