@@ -30,8 +30,12 @@ __all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriente
 # _FFT_MIN_BOX * stride ** 1.5 pixels are correlated through the (polyphase) FFT. At T = 12 with
 # the filter spectra computed afresh (a new image size), conv2d of the boxes was as fast as the
 # FFT near boxes of 450 pixels at stride 1 (16 channels, a 200 x 170 map), 2000 at stride 2 and
-# 2500 at stride 4 (1 channel, 800 x 600), faster below.
+# 2500 at stride 4 (1 channel, 800 x 600), faster below. When the features have the size of the
+# previous call (a batch of one size, the region passes of a parse) the spectra are kept and
+# only their products remain: the FFT then paid from about a third of those boxes (the paper's
+# human at T = 24, stride 2: 15.8 ms against 22.6 with every 29 x 29 box correlated directly).
 _FFT_MIN_BOX = 450
+_FFT_MIN_BOX_KEPT = 150
 _METHODS = ("auto", "direct", "fft")
 
 
@@ -107,6 +111,7 @@ class OrientedFilterBank(nn.Module):
         for i, ch in enumerate(self.part_channels):
             self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
         self._kept: dict = {}  # rotated banks and filter spectra, one of each per filter
+        self._last_size: tuple[int, ...] | None = None  # the features' (H, W) at the previous call
 
     def __len__(self) -> int:
         return len(self.filters)
@@ -161,12 +166,16 @@ class OrientedFilterBank(nn.Module):
             turned.append(rolled if frac == 0.0 else (1 - frac) * rolled + frac * torch.roll(bank[t], low + 1, 0))
         return torch.stack(turned)
 
-    def uses_fft(self, i: int, backward: bool = False) -> bool:
-        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken).
+    def uses_fft(self, i: int, backward: bool = False, repeated: bool = False) -> bool:
+        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken;
+        ``repeated``: the features have the size of the previous call, so that filter spectra
+        computed now are kept for the next).
 
         Examples:
-            >>> bank = OrientedFilterBank([(3, 1)], in_channels=1, num_orientations=4)  # method "auto"
-            >>> bank.uses_fft(0), bank.uses_fft(0, backward=True)  # a small canvas: conv2d, unless for a gradient
+            >>> bank = OrientedFilterBank([(3, 1), (16, 8)], in_channels=1, num_orientations=4)  # method "auto"
+            >>> bank.uses_fft(0), bank.uses_fft(0, backward=True)  # a small filter: conv2d, unless for a gradient
+            (False, True)
+            >>> bank.uses_fft(1), bank.uses_fft(1, repeated=True)  # a larger one: the FFT once its spectra are kept
             (False, True)
         """
         if self.method != "auto":
@@ -174,7 +183,7 @@ class OrientedFilterBank(nn.Module):
         if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
             return True
         h, w = self._support_boxes(i)[1]
-        return h * w >= _FFT_MIN_BOX * self.stride**1.5
+        return h * w >= (_FFT_MIN_BOX_KEPT if repeated else _FFT_MIN_BOX) * self.stride**1.5
 
     def forward(self, features: Tensor, check_values: bool = True) -> Tensor:
         """Unaries ``(B, K, T, H', W')`` of features ``(B, C, H, W)``.
@@ -197,7 +206,9 @@ class OrientedFilterBank(nn.Module):
 
     def _responses(self, features: Tensor, backward: bool) -> Iterator[tuple[int, Tensor]]:
         """Each filter's response ``(B, T, H', W')`` with its index, as it is computed."""
-        fft = [i for i in range(len(self)) if self.uses_fft(i, backward)]
+        size = tuple(features.shape[2:])
+        repeated, self._last_size = size == self._last_size, size
+        fft = [i for i in range(len(self)) if self.uses_fft(i, backward, repeated)]
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}  # shared by filters of one reach and channels
         for i in fft:
             key = (self.reach(i), self.part_channels[i])
