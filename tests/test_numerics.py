@@ -291,3 +291,22 @@ def test_the_direct_method_s_support_boxes_give_the_whole_canvas_correlation(str
         whole.append(F.conv2d(padded, bank.bank(i), stride=stride))
     with torch.no_grad():
         torch.testing.assert_close(bank(feats), torch.stack(whole, 1), rtol=1e-12, atol=1e-12)
+
+
+def test_auto_turns_to_the_fft_when_the_size_repeats_and_gives_the_same_numbers():
+    """``auto`` correlates a mid-size filter directly at a new size and through the FFT (its
+    spectra kept) when the next features have the same size; the values agree to rounding."""
+    g = torch.Generator().manual_seed(7)
+    bank = tp.OrientedFilterBank([(16, 8), (3, 1)], 2, 4).double()
+    with torch.no_grad():
+        for f in bank.filters:
+            f.copy_(torch.randn(f.shape, generator=g, dtype=torch.float64))
+    first, second = (torch.randn(1, 2, 40, 36, generator=g, dtype=torch.float64) for _ in range(2))
+    with torch.no_grad():
+        direct = bank(first)
+        assert not any(key[0] == "spectrum" for key in bank._kept)
+        by_fft = bank(second)
+        assert ("spectrum", 0) in bank._kept and ("spectrum", 1) not in bank._kept
+        bank.method = "direct"
+        torch.testing.assert_close(by_fft, bank(second), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(direct, bank(first), rtol=1e-10, atol=1e-10)
