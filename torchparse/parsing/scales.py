@@ -162,15 +162,14 @@ class ScaleMixture:
     def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         """``n`` exact samples: ``(scales (n, B), poses (n, B, K, 3))``, the scale drawn first."""
         scales = torch.multinomial(self.scale_posterior, n, replacement=True, generator=generator).T  # (n, B)
-        poses = None
+        poses: Tensor | None = None
         for s in scales.unique().tolist():  # each scale drawn gives as many poses as it was drawn
             drawn = scales == s  # (n, B)
-            count = int(drawn.sum(0).max())
-            own = self.members[s].sample(count, generator)  # (count, B, K, 3)
-            poses = torch.zeros((n, *own.shape[1:]), dtype=own.dtype, device=own.device) if poses is None else poses
-            rank = (drawn.cumsum(0) - 1).clamp(min=0)  # the j-th draw of scale s in a column takes sample j
-            picked = own.gather(0, rank[..., None, None].expand(n, *own.shape[1:]).to(own.device))
-            poses = torch.where(drawn[..., None, None].to(own.device), picked, poses)
+            own = self.members[s].sample(int(drawn.sum(0).max()), generator)  # (count, B, K, 3)
+            rank = (drawn.cumsum(0) - 1).clamp(min=0).to(own.device)  # the j-th draw of s in a column: sample j
+            picked = own.gather(0, rank[..., None, None].expand(n, *own.shape[1:]))
+            # each draw belongs to one scale: a later scale overwrites the first one's picks where it is drawn
+            poses = picked if poses is None else torch.where(drawn[..., None, None].to(own.device), picked, poses)
         return scales, poses
 
     def log_prob(self, scales: Tensor, poses: Tensor) -> Tensor:
