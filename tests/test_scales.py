@@ -170,3 +170,16 @@ def test_the_parse_command_searches_scales_of_a_large_photo_and_says_their_poste
     assert record["person_height"] in heights and len(record["parts"]) == 10
     assert all(0 <= c["confidence"] <= 1 for c in record["parts"]) and record["entropy"] > 0
     assert (tmp_path / "out" / "tall_parse.png").exists()
+
+
+def test_search_scales_and_the_command_line_default_to_the_search_s_own_cascade():
+    import argparse
+    import inspect
+
+    from torchparse.cli.common import add_scale_search_options
+
+    own = inspect.signature(tp.ScaleSearch).parameters["reparse_scales"].default
+    assert inspect.signature(tp.IterativeParser.search_scales).parameters["reparse_scales"].default == own
+    p = argparse.ArgumentParser()
+    add_scale_search_options(p)
+    assert p.parse_args([]).reparse_scales == own

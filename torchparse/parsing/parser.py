@@ -367,12 +367,14 @@ class IterativeParser(nn.Module):
         image: np.ndarray,
         person_height: float | None = None,
         heights: tuple[float, float] = (0.1, 1.0),
+        reparse_scales: int | None = 1,
         **options,
     ) -> ScaleParse:
         """Parse one photo of any size with the person's height a latent variable:
-        ``ScaleSearch(self, heights)(image, person_height, **options)`` (see
-        :class:`~torchparse.ScaleSearch`; ``options``: ``iterations``, ``num_samples``,
-        ``generator``, ``joints``, ``labelled``, ``entropy``); everything in the photo's pixels.
+        ``ScaleSearch(self, heights, reparse_scales=reparse_scales)(image, person_height,
+        **options)`` (see :class:`~torchparse.ScaleSearch`; ``options``: ``iterations``,
+        ``num_samples``, ``generator``, ``joints``, ``labelled``, ``entropy``); everything in the
+        photo's pixels.
 
         Examples:
             >>> import numpy as np
@@ -383,7 +385,7 @@ class IterativeParser(nn.Module):
         """
         from .scales import ScaleSearch  # (scales builds on this module)
 
-        return ScaleSearch(self, heights)(image, person_height, **options)
+        return ScaleSearch(self, heights, reparse_scales=reparse_scales)(image, person_height, **options)
 
     def _result(self, iteration, model, posterior, maps, labels, num_samples, truth, generator) -> ParseResult:
         samples = None
