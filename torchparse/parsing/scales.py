@@ -371,7 +371,8 @@ class ScaleSearch(nn.Module):
         scales, maps = [], _RunningMixture()  # the maps summed as they come: one scale's maps in memory
         for k, h in enumerate(heights):
             if k not in reparsed:
-                scales.append(_dropped_scale(size, self.reference_height / h, len(self.parser.edge_model.tree.parts)))
+                edge = self.parser.edge_model
+                scales.append(_dropped_scale(size, self.reference_height / h, len(edge.tree.parts), edge.device))
                 continue
             scales.append(
                 self._parse_scale(
@@ -497,24 +498,24 @@ def _resized(image: np.ndarray, factor: float) -> np.ndarray:
 class _DroppedScale:
     """A scale the cascade did not re-parse: in the mixture with weight 0 (``log w_s = -inf``)."""
 
-    def __init__(self, parts: int) -> None:
-        self.log_partition = torch.full((1,), -math.inf)
-        self.max_score = torch.full((1,), -math.inf)
-        self.argmax = torch.zeros(1, parts, 3, dtype=torch.long)
-        self.entropy = torch.zeros(1)
+    def __init__(self, parts: int, device: torch.device) -> None:
+        self.log_partition = torch.full((1,), -math.inf, device=device)
+        self.max_score = torch.full((1,), -math.inf, device=device)
+        self.argmax = torch.zeros(1, parts, 3, dtype=torch.long, device=device)
+        self.entropy = torch.zeros(1, device=device)
 
     def score(self, poses: Tensor) -> Tensor:
-        return torch.full(poses.shape[:1], -math.inf)
+        return torch.full(poses.shape[:1], -math.inf, device=poses.device)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         raise ValueError("a scale that was not re-parsed has weight 0 and is never drawn")
 
 
-def _dropped_scale(size: tuple[int, int], factor: float, parts: int) -> dict:
+def _dropped_scale(size: tuple[int, int], factor: float, parts: int, device: torch.device) -> dict:
     resized = _resized_size(size, factor)
     return {
         "factor": (resized[0] / size[0], resized[1] / size[1]),
-        "summary": _DroppedScale(parts),
+        "summary": _DroppedScale(parts, device),
         "log_weight": -math.inf,
         "truth": -math.inf,
     }
@@ -541,7 +542,7 @@ def _from_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
 
 
 def _truth_log_prob(per_scale: list[float], posterior: Tensor) -> float:
-    log_posterior = torch.log(posterior.double())
+    log_posterior = torch.log(posterior.double().cpu())
     return float(torch.logsumexp(torch.tensor(per_scale, dtype=torch.float64) + log_posterior, 0))
 
 
