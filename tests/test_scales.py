@@ -183,3 +183,22 @@ def test_search_scales_and_the_command_line_default_to_the_search_s_own_cascade(
     p = argparse.ArgumentParser()
     add_scale_search_options(p)
     assert p.parse_args([]).reparse_scales == own
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+def test_the_scale_search_on_cuda_gives_the_cpu_s_posterior_and_scales():
+    import copy
+
+    photo = np.random.default_rng(1).integers(0, 256, (240, 160, 3), dtype=np.uint8)
+    truth = np.stack([np.full(14, 80.0), np.linspace(40.0, 200.0, 14)], 1)
+    parser = tp.pretrained("people")
+    options = {"iterations": 1, "num_samples": 3, "joints": truth, "entropy": True}
+    cpu = tp.ScaleSearch(parser)(photo, generator=torch.Generator().manual_seed(0), **options)
+    on_gpu = tp.ScaleSearch(copy.deepcopy(parser).to("cuda"))
+    gpu = on_gpu(photo, generator=torch.Generator("cuda").manual_seed(0), **options)
+    assert gpu.reparsed.tolist() == cpu.reparsed.tolist() and gpu.map_scale == cpu.map_scale
+    torch.testing.assert_close(gpu.edge_scale_posterior, cpu.edge_scale_posterior, rtol=1e-3, atol=1e-5)
+    torch.testing.assert_close(gpu.scale_posterior.cpu(), cpu.scale_posterior, rtol=1e-3, atol=1e-5)
+    torch.testing.assert_close(gpu.log_partition.cpu(), cpu.log_partition, rtol=1e-4, atol=1e-3)
+    assert math.isclose(gpu.log_prob, cpu.log_prob, rel_tol=1e-3, abs_tol=1e-2)
+    assert gpu.sample_joints.shape == (3, 14, 2) and gpu.parse_maps.device.type == "cpu"
