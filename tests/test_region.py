@@ -367,3 +367,22 @@ def test_the_process_wide_caches_are_bounded_and_cleared():
     assert region._mask_spectra.cache_info().currsize > 0 and region._mask_spectra.cache_info().maxsize == 8
     tp.clear_caches()
     assert region._mask_spectra.cache_info().currsize == 0 and region._group_index.cache_info().currsize == 0
+
+
+def test_a_feature_module_s_coarse_parse_maps_land_on_their_own_pixels(monkeypatch):
+    """With a feature module the maps are painted on its grid, whose pixel p is image pixel
+    stride * p: resized to the image, a coarse cell's mass peaks at that pixel, not half a cell
+    beyond, and the map covers every pixel of the image."""
+    import torchparse.parsing.model as model_module
+
+    specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+    geometry = tp.PartGeometry([8.0, 4.0], [3, 3], [(0.0, 0.0), (8.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+    tree = tp.PartTree(["a", "b", "c"], specs, [0, 1, 2])
+    model = tp.PoseModel(tree, geometry, 4, stride=4, features=tp.ConvFeatures(width=4, depth=1, stride=4))
+    coarse = torch.zeros(1, 2, 5, 4)
+    coarse[0, :, 2, 1] = 1.0  # a painted coarse map: one cell, at image pixel (8, 4)
+    monkeypatch.setattr(model_module, "parse_maps", lambda marginals, crf, size: coarse[..., : size[0], : size[1]])
+    fine = model.parse_maps(torch.zeros(1, 2, 4, 5, 4), (19, 15))
+    assert fine.shape == (1, 2, 19, 15)
+    assert divmod(int(fine[0, 0].argmax()), 15) == (8, 4) and float(fine[0, 0, 8, 4]) == 1.0
+    assert float(fine[0, 0, 9, 4]) == 0.75 and float(fine[0, 0, 8, 7]) == 0.25

@@ -312,7 +312,12 @@ class PoseModel(nn.Module):
         if scale == 1:
             return parse_maps(marginals, self.crf, image_size)
         coarse = parse_maps(marginals, self.crf, tuple(-(-n // scale) for n in image_size))
-        fine = F.interpolate(coarse, scale_factor=scale, mode="bilinear", align_corners=False)
+        # coarse pixel p is image pixel scale * p (the features' convention): corners aligned on
+        # those pixels, the last coarse row and column held over the image's remaining pixels
+        height, width = coarse.shape[-2:]
+        size = ((height - 1) * scale + 1, (width - 1) * scale + 1)
+        fine = F.interpolate(coarse, size=size, mode="bilinear", align_corners=True)
+        fine = F.pad(fine, (0, scale - 1, 0, scale - 1), mode="replicate")
         return fine[..., : image_size[0], : image_size[1]].clamp(0.0, 1.0)
 
     # -- learning and prediction -------------------------------------------------------------------
