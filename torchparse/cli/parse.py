@@ -263,7 +263,7 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
     chance = (
         f"{float(found.scale_posterior[found.map_scale]):.2f}"
         if edge is None
-        else (f"{float(edge[found.map_scale]):.2f} under the edge model")
+        else f"{float(edge[found.map_scale]):.2f} under the edge model"
     )
     note = _confidence_note(
         path,

@@ -426,17 +426,23 @@ class ScaleSearch(nn.Module):
         edge = self.parser.edge_model
         log_posterior, kept = [], {}
         for k, h in enumerate(heights):
-            resized = _resized(image, self.reference_height / h)
-            features, rgb, sizes = self.parser.prepare([resized])
-            features = features.to(edge.device, edge.dtype)
+            resized, features, rgb, sizes = self._inputs(image, h)
             responses = edge.responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             log_z = edge.crf.distribution(support).log_partition
             log_posterior.append(float(log_z[0]) + self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
-            kept[k] = (resized, features, rgb.to(edge.device), sizes, responses)
+            kept[k] = (resized, features, rgb, sizes, responses)
             if len(kept) > self.reparse_scales:
                 del kept[min(kept, key=lambda j: log_posterior[j])]
         return kept, torch.softmax(torch.tensor(log_posterior, dtype=torch.float64), 0)
+
+    def _inputs(self, image: np.ndarray, height: float) -> tuple[np.ndarray, Tensor, Tensor, list]:
+        """The photo resized for people ``height`` pixels tall, and the parser's inputs of it on the
+        models' device: ``(resized, edge features, RGB, sizes)``."""
+        resized = _resized(image, self.reference_height / height)
+        features, rgb, sizes = self.parser.prepare([resized])
+        edge = self.parser.edge_model
+        return resized, features.to(edge.device, edge.dtype), rgb.to(edge.device), sizes
 
     def _log_weight(self, count: int, model, size: tuple[int, int], resized: tuple[int, int]) -> float:
         """``log w_s``: the prior over the ``count`` scales, the location normalisation over the
@@ -455,13 +461,7 @@ class ScaleSearch(nn.Module):
         the parse itself, with its maps at the scale's resolution, is dropped on return.
         ``first``: the cascade's first pass at this scale (see :meth:`_scales_to_reparse`)."""
         size = image.shape[:2]
-        if first is None:
-            resized = _resized(image, self.reference_height / height)
-            features, rgb, sizes = self.parser.prepare([resized])
-            device = self.parser.edge_model.device
-            features, rgb, responses = features.to(device, self.parser.edge_model.dtype), rgb.to(device), None
-        else:
-            resized, features, rgb, sizes, responses = first
+        resized, features, rgb, sizes, responses = (*self._inputs(image, height), None) if first is None else first
         scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
         truth = None if joints is None else _from_photo(joints, scale)[None]
         truth_labelled = None if labelled is None else np.asarray(labelled)[None]

@@ -265,7 +265,7 @@ class OrientedFilterBank(nn.Module):
         return list(responses.split(self.num_orientations, 1))
 
     def _support_boxes(self, i: int) -> tuple[list[tuple[int, int]], tuple[int, int]]:
-        key = ("boxes", i, self.stride)
+        key = ("boxes", i)
         if key not in self._kept:  # geometry alone: kept for good
             self._kept[key] = self.rotators[i].support_boxes(self.stride)
         return self._kept[key]
