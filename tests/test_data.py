@@ -436,7 +436,8 @@ def test_lsp_extended_reads_its_own_layout_and_flags():
     from torchparse.data import LSPExtendedDataset
 
     ds = LSPExtendedDataset(LSPET_DIR)
-    assert len(ds) == 5000 and ds.names[0] == "im00001.jpg" and ds.joint_names == PARSE_JOINTS
+    assert len(ds) == 10000 and (ds.names[0], ds.names[-1]) == ("im00001.jpg", "im10000.jpg")
+    assert ds.joint_names == PARSE_JOINTS
     labelled = np.isfinite(ds._joints).all(-1)
     assert 0.86 < labelled.mean() < 0.90  # the README: 88% annotated (flag 1)
     ex = ds[0]

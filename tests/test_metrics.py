@@ -13,10 +13,13 @@ from torchparse.data.base import PARSE_JOINTS
 from torchparse.evaluation.metrics import (
     PARSE_STICKS,
     Stick,
+    double_counting,
+    mirror_pairs,
     pck,
     perplexity_score,
     sticks_from_part_tree,
     strict_pcp,
+    summarize_double_counting,
     summarize_pck,
     summarize_pcp,
 )
@@ -310,3 +313,71 @@ def test_perplexity_score_rejects_nan_and_bad_shapes():
         perplexity_score([float("inf")])
     with pytest.raises(ValueError, match=r"\(N,\)"):
         perplexity_score(np.zeros((2, 2)))
+
+
+# -- double counting ---------------------------------------------------------------------------------
+
+
+def _wide_person() -> np.ndarray:
+    pose = person()
+    pose[[J["left_ankle"], J["left_knee"], J["left_wrist"], J["left_elbow"]], 0] += 20  # pairs 32 px apart
+    return pose[None]
+
+
+def test_mirror_pairs_of_the_human_and_of_a_tree_without_sides():
+    from torchparse.core.skeleton import PARSE_MIRROR
+
+    pairs = mirror_pairs(PARSE_JOINTS, PARSE_MIRROR)
+    assert pairs["ankles"] == (J["right_ankle"], J["left_ankle"])
+    assert pairs["wrists"] == (J["right_wrist"], J["left_wrist"])
+    assert len(pairs) == 6 and "necks" not in pairs
+    assert mirror_pairs(["a", "b", "c"], [0, 2, 1]) == {"b/c": (1, 2)}
+    assert mirror_pairs(["a", "b"], [0, 1]) == {}
+
+
+@pytest.mark.parametrize(("moved", "expected"), [(0.0, True), (6.0, True), (6.5, False), (32.0, False)])
+def test_double_counting_threshold_is_a_fifth_of_the_true_distance(moved, expected):
+    gt = _wide_person()  # the ankles 32 px apart: threshold 6.4 px
+    pred = gt.copy()
+    pred[0, J["left_ankle"]] = pred[0, J["right_ankle"]] + [moved, 0.0]
+    counted, valid = double_counting(pred, gt, {"ankles": (J["right_ankle"], J["left_ankle"])})
+    assert valid.tolist() == [[True]] and counted.tolist() == [[expected]]
+
+
+def test_double_counting_skips_close_or_unlabelled_pairs_and_summarizes():
+    gt = np.concatenate([_wide_person(), person()[None], _wide_person()])  # image 1: ankles 12 px apart
+    labelled = np.ones(gt.shape[:2], dtype=bool)
+    labelled[2, J["left_knee"]] = False
+    pred = gt.copy()
+    pred[:, J["left_ankle"]] = pred[:, J["right_ankle"]]  # every image puts both ankles on one spot
+    pred[:, J["left_knee"]] = pred[:, J["right_knee"]]
+    pairs = {"ankles": (J["right_ankle"], J["left_ankle"]), "knees": (J["right_knee"], J["left_knee"]),
+             "wrists": (J["right_wrist"], J["left_wrist"])}  # fmt: skip
+    counted, valid = double_counting(pred, gt, pairs, labelled)
+    assert valid.tolist() == [[True, True, True], [False, False, False], [True, False, True]]
+    assert counted.tolist() == [[True, True, False], [False, False, False], [True, False, False]]
+    summary = summarize_double_counting(counted, valid, list(pairs))
+    assert summary == {"ankles": 100.0, "knees": 100.0, "wrists": 0.0, "overall": 60.0}
+    assert double_counting(pred, gt, pairs, labelled, min_distance=5)[1][1].all()  # 12 px now counts
+
+
+def test_double_counting_checks_its_inputs():
+    gt = _wide_person()
+    with pytest.raises(ValueError, match="fraction"):
+        double_counting(gt, gt, {"ankles": (0, 5)}, fraction=1.5)
+    with pytest.raises(ValueError, match=r"outside 0\.\.13"):
+        double_counting(gt, gt, {"ankles": (0, 14)})
+    with pytest.raises(ValueError, match="same shape"):
+        double_counting(gt[:, :13], gt, {"ankles": (0, 5)})
+
+
+def test_limb_end_pairs_are_the_mirrored_single_distal_keypoints():
+    from torchparse.evaluation.metrics import limb_end_pairs
+
+    pairs = limb_end_pairs(PartTree.human10())
+    assert pairs == {
+        "ankles": (J["right_ankle"], J["left_ankle"]),
+        "knees": (J["right_knee"], J["left_knee"]),
+        "wrists": (J["right_wrist"], J["left_wrist"]),
+        "elbows": (J["right_elbow"], J["left_elbow"]),
+    }

@@ -11,10 +11,13 @@ import torch
 from ..data.prepared import Prepared
 from ..evaluation.metrics import (
     PARSE_STICKS,
+    double_counting,
+    limb_end_pairs,
     pck,
     perplexity_score,
     sticks_from_part_tree,
     strict_pcp,
+    summarize_double_counting,
     summarize_pck,
     summarize_pcp,
 )
@@ -45,13 +48,17 @@ def metrics_of(tree: PartTree, data: Prepared, joints: np.ndarray, log_prob: np.
     correct, valid = strict_pcp(joints, data.joints, sticks, data.labelled)
     pck_correct, pck_valid = pck(joints, data.joints, data.labelled, alpha=0.1)
     _, known = tree.part_ends(data.joints, data.labelled)
-    return {
+    metrics = {
         "score": perplexity_score(log_prob),
         "num_latent_poses": int((~known.all(1)).sum()),
         "pcp": summarize_pcp(correct, valid, [s.name for s in sticks]),
         "pck": summarize_pck(pck_correct, pck_valid, list(tree.keypoints)),
-        "predictions": joints,
     }
+    pairs = limb_end_pairs(tree)
+    if pairs:
+        counted, scored = double_counting(joints, data.joints, pairs, data.labelled)
+        metrics["double_counting"] = summarize_double_counting(counted, scored, list(pairs))
+    return {**metrics, "predictions": joints}
 
 
 def evaluation_batch(device: str | torch.device, given: int | None = None) -> int:
@@ -82,7 +89,7 @@ def report(
         >>> data = load_split(config, "train")
         >>> metrics = report(new_edge_model(config, data, channels=1), data, batch_size=1)
         >>> len(metrics), sorted(metrics[0]), metrics[0]["predictions"].shape
-        (1, ['num_latent_poses', 'pck', 'pcp', 'predictions', 'score'], (2, 14, 2))
+        (1, ['double_counting', 'num_latent_poses', 'pck', 'pcp', 'predictions', 'score'], (2, 14, 2))
     """
     if isinstance(model, IterativeParser):
         results = evaluate_parser(model, data, batch_size, progress)
@@ -128,7 +135,14 @@ def print_report(metrics: list[dict], title: str) -> None:
     print(header)
     print(f"{'  -log P(L_gt | I)':<22}" + "".join(f"{m['score']['mean_neg_log_prob']:>9.2f}" for m in metrics))
     print(f"{'  unsupported':<22}" + "".join(f"{m['score']['num_unsupported']:>9d}" for m in metrics))
-    for section, key in (("strict PCP %", "pcp"), ("PCK@0.1 %", "pck")):
+    sections = [
+        ("strict PCP %", "pcp"),
+        ("PCK@0.1 %", "pck"),
+        ("double counted % (left and right within 0.2 x)", "double_counting"),
+    ]
+    for section, key in sections:
+        if key not in metrics[0]:
+            continue
         print(section)
         for name in metrics[0][key]:
             print(f"  {name:<20}" + "".join(f"{m[key][name]:>9.1f}" for m in metrics))

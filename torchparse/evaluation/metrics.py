@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,10 +28,14 @@ from ..parsing.pose import PartTree
 __all__ = [
     "PARSE_STICKS",
     "Stick",
+    "double_counting",
+    "limb_end_pairs",
+    "mirror_pairs",
     "pck",
     "perplexity_score",
     "sticks_from_part_tree",
     "strict_pcp",
+    "summarize_double_counting",
     "summarize_pck",
     "summarize_pcp",
 ]
@@ -349,6 +354,123 @@ def summarize_pck(correct: ArrayLike, valid: ArrayLike, names: Sequence[str] = P
         {'a': 100.0, 'b': 50.0, 'c': 0.0, 'overall': 60.0}
     """
     return _summarize(correct, valid, _names(names), "J")
+
+
+# -- double counting ----------------------------------------------------------------------------------
+
+
+def mirror_pairs(keypoints: Sequence[str], keypoint_mirror: Sequence[int]) -> dict[str, tuple[int, int]]:
+    """The left-right pairs of a skeleton's keypoints, named by what they share.
+
+    A pair is ``(j, keypoint_mirror[j])`` for every keypoint that a horizontal flip sends to
+    another one; its name drops ``left`` / ``right`` from the first keypoint's name (``ankles``
+    for ``right_ankle`` and ``left_ankle``), or joins both names with ``/`` when that leaves
+    nothing shared.
+
+    Examples:
+        >>> from torchparse.core.skeleton import PARSE_JOINTS, PARSE_MIRROR
+        >>> from torchparse.evaluation.metrics import mirror_pairs
+        >>> mirror_pairs(PARSE_JOINTS, PARSE_MIRROR)
+        {'ankles': (0, 5), 'knees': (1, 4), 'hips': (2, 3), 'wrists': (6, 11), 'elbows': (7, 10), 'shoulders': (8, 9)}
+    """
+    pairs = {}
+    for j, k in enumerate(keypoint_mirror):
+        if j < k:
+            shared = _without_side(keypoints[j])
+            name = (
+                f"{shared}s" if shared and shared == _without_side(keypoints[k]) else f"{keypoints[j]}/{keypoints[k]}"
+            )
+            pairs[name] = (j, int(k))
+    return pairs
+
+
+def limb_end_pairs(tree: PartTree) -> dict[str, tuple[int, int]]:
+    """The :func:`mirror_pairs` whose keypoints are each placed by a part of their own: the sole
+    distal keypoint of a part (the human's knees, ankles, elbows and wrists; not the hips, both
+    ends of the one torso, nor the shoulders, which no part ends at).
+
+    Examples:
+        >>> import torchparse as tp
+        >>> from torchparse.evaluation.metrics import limb_end_pairs
+        >>> limb_end_pairs(tp.PartTree.human10())
+        {'ankles': (0, 5), 'knees': (1, 4), 'wrists': (6, 11), 'elbows': (7, 10)}
+    """
+    ends = {tree.keypoints.index(part.distal[0]) for part in tree.parts if len(part.distal) == 1}
+    pairs = mirror_pairs(tree.keypoints, tree.keypoint_mirror)
+    return {name: (a, b) for name, (a, b) in pairs.items() if a in ends and b in ends}
+
+
+def _without_side(name: str) -> str:
+    return re.sub(r"(?:^|_)(?:left|right)(?:_|$)", "", name)
+
+
+def double_counting(
+    pred: ArrayLike,
+    gt: ArrayLike,
+    pairs: dict[str, tuple[int, int]],
+    labelled: ArrayLike | None = None,
+    fraction: float = 0.2,
+    min_distance: float = 20.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Double counting: the two joints of a left-right pair predicted on top of each other.
+
+    A pair ``(a, b)`` of an image is double counted when its predicted joints lie closer than
+    ``fraction`` times their ground-truth distance. Only images where both are labelled and
+    that true distance exceeds ``min_distance`` pixels are scored (a pair that truly overlaps,
+    a side view's two knees, is not an error). A tree model is prone to it: nothing in the tree
+    says that the left and the right leg are two legs, so both may take the same strong
+    evidence.
+
+    Args:
+        pred: ``(N, J, 2)`` predicted joints ``(x, y)``; a non-finite prediction never counts.
+        gt: ``(N, J, 2)`` ground-truth joints ``(x, y)``; ``nan`` marks an unlabelled joint.
+        pairs: ``{name: (a, b)}`` keypoint index pairs, e.g. from :func:`mirror_pairs`.
+        labelled: optional ``(N, J)`` bool, False for unlabelled ground-truth joints.
+        fraction: the share of the true distance under which the pair counts as one place.
+        min_distance: pixels the true joints must lie apart for the pair to be scored.
+
+    Returns:
+        ``counted`` and ``valid``, both ``(N, P)`` bool in the order of ``pairs``; the share of
+        double-counted images per pair is ``counted.sum(0) / valid.sum(0)`` (summarize with
+        :func:`summarize_pck`, which pools the same way).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import double_counting
+        >>> gt = np.array([[[0.0, 0.0], [40.0, 0.0]], [[0.0, 0.0], [10.0, 0.0]]])  # 40 px apart, then 10
+        >>> pred = np.array([[[19.0, 0.0], [21.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]])  # both on one spot
+        >>> counted, valid = double_counting(pred, gt, {"feet": (0, 1)})
+        >>> counted.tolist(), valid.tolist()  # the second image's true feet are too close to score
+        ([[True], [False]], [[True], [False]])
+    """
+    if not 0 < fraction < 1:
+        raise ValueError(f"fraction must lie in (0, 1), got {fraction}")
+    if not min_distance >= 0:
+        raise ValueError(f"min_distance must be non-negative, got {min_distance}")
+    pred, gt, known = _poses(pred, gt, labelled)
+    index = np.array(list(pairs.values()), dtype=np.int64).reshape(-1, 2)
+    if index.size and (index.min() < 0 or index.max() >= gt.shape[1]):
+        raise ValueError(f"pairs {pairs} name keypoints outside 0..{gt.shape[1] - 1}")
+    a, b = index[:, 0], index[:, 1]
+    with np.errstate(invalid="ignore"):
+        true_distance = np.linalg.norm(gt[:, a] - gt[:, b], axis=-1)  # (N, P)
+        valid = known[:, a] & known[:, b] & (true_distance > min_distance)
+        counted = np.linalg.norm(pred[:, a] - pred[:, b], axis=-1) < fraction * true_distance
+    return counted & valid, valid
+
+
+def summarize_double_counting(counted: ArrayLike, valid: ArrayLike, names: Sequence[str]) -> dict[str, float]:
+    """Per-pair and overall share (percent) of double-counted images from :func:`double_counting`.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import summarize_double_counting
+        >>> counted = np.array([[True, False], [False, False]])
+        >>> valid = np.array([[True, True], [True, False]])
+        >>> summarize_double_counting(counted, valid, ["ankles", "knees"])
+        {'ankles': 50.0, 'knees': 0.0, 'overall': 33.333333333333336}
+    """
+    return _summarize(counted, valid, list(names), "P")
 
 
 # -- the paper's score --------------------------------------------------------------------------------
