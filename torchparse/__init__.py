@@ -19,6 +19,7 @@ from .core.crf import TreeCRF
 from .core.distribution import PoseDistribution
 from .core.pairwise import BinnedPairwise
 from .core.part import Part
+from .core.repulsion import Repulsion, repelled_argmax
 from .core.semiring import LogSemiring, MaxSemiring
 from .core.skeleton import HUMAN10_NAMES, Skeleton
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
@@ -54,6 +55,7 @@ __all__ = [
     "PoseDistribution",
     "PoseModel",
     "RegionModel",
+    "Repulsion",
     "ScaleMixture",
     "ScaleParse",
     "ScaleSearch",
@@ -71,6 +73,7 @@ __all__ = [
     "oriented_filter_responses",
     "parse_maps",
     "pretrained",
+    "repelled_argmax",
 ]
 
 __version__ = "0.1.0"

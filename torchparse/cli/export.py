@@ -30,6 +30,21 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         help="the exported parser's default number of region re-parses (default: the one it was trained with)",
     )
+    p.add_argument(
+        "--repulsion",
+        type=float,
+        nargs=3,
+        metavar=("WEIGHT", "REACH", "EXCLUSION"),
+        help="keep the symmetric limbs of the MAP pose apart (torchparse.Repulsion: penalty in nats, reach and "
+        "exclusion in part lengths; default: the checkpoint's own, none for a train.py run)",
+    )
+    p.add_argument("--no-repulsion", action="store_true", help="the plain MAP pose, whatever the checkpoint says")
+    p.add_argument(
+        "--mirror-test",
+        choices=("on", "off"),
+        help="average the edge responses with the mirror image's (default: the checkpoint's own, off for a "
+        "train.py run)",
+    )
     return p
 
 
@@ -63,6 +78,18 @@ def _export_run(args: argparse.Namespace) -> int:
     zero_subnormal_(parser.region_model.parameters())  # they slow every CPU product they enter
     if args.iterations is not None:
         parser.iterations = args.iterations
+    if args.repulsion is not None and args.no_repulsion:
+        raise UsageError("error: --repulsion and --no-repulsion contradict each other")
+    if args.repulsion is not None:
+        weight, reach, exclusion = args.repulsion
+        try:
+            parser.repulsion = parser.edge_model.repulsion(weight, reach, exclusion)
+        except ValueError as bad:
+            raise UsageError(f"error: --repulsion: {bad}") from None
+    if args.no_repulsion:
+        parser.repulsion = None
+    if args.mirror_test is not None:
+        parser.mirror_test = args.mirror_test == "on"
     payload = {**parser.checkpoint(), "run_config": saved.get("run_config", {}), "history": saved.get("history", [])}
     save_checkpoint(args.out, payload)
     print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1024:.0f} KiB)")

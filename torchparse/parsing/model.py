@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from ..core import fastpaths
 from ..core.crf import TreeCRF
 from ..core.distribution import PoseDistribution
+from ..core.repulsion import Repulsion
 from ..core.skeleton import Skeleton
 from ..unary.conv import feature_channels, feature_module, feature_module_config
 from .pose import PartGeometry, PartTree, decode_poses, encode_poses
@@ -160,6 +161,19 @@ class PoseModel(nn.Module):
         return self.crf.grid_size(-(-height // scale), -(-width // scale))
 
     # -- plain-data form ---------------------------------------------------------------------------
+
+    def repulsion(self, weight: float = 8.0, reach: float = 0.5, exclusion: float = 0.5) -> Repulsion:
+        """A :class:`~torchparse.Repulsion` between this model's symmetric parts (the tree's
+        ``symmetric_pairs``), with the parts' lengths on its state grid.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> rep = tp.pretrained("people").edge_model.repulsion(weight=4.0)
+            >>> len(rep.pairs), rep.weight  # left and right upper and lower arms and legs
+            (4, 4.0)
+        """
+        lengths = [length / self.stride for length in self.geometry.lengths]
+        return Repulsion(tuple(self.tree.symmetric_pairs), tuple(lengths), weight, reach, exclusion)
 
     def config(self) -> dict:
         """Everything but the weights, as plain data (for ``torch.load(weights_only=True)``).
@@ -400,6 +414,47 @@ class PoseModel(nn.Module):
             torch.Size([1, 2, 4, 8, 6])
         """
         return self.crf.unaries(self.feature_maps(inputs))
+
+    def mirror_averaged_responses(self, inputs: Tensor) -> Tensor:
+        """:meth:`responses` averaged with those of the mirror image: ``(B, K, T, H', W')``.
+
+        The input is flipped left to right, its responses are flipped back with each part read
+        off its mirror part (left and right swapped, the tree's ``symmetric_pairs``) and each
+        orientation ``theta`` off ``-theta``, and the two are averaged: a test-time ensemble of
+        the model with itself, which was trained on mirrored images too. The input is first
+        widened on the right (edge pixels repeated) to a width of ``stride * m + 1`` pixels, so
+        that the flip maps the state grid onto itself.
+
+        Convention:
+            Input channels must not change meaning under a flip (RGB, or a single edge
+            channel); features with orientation channels are refused.
+
+        Examples:
+            >>> import torch
+            >>> import torchparse as tp
+            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
+            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
+            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> symmetric = torch.rand(1, 1, 16, 13)
+            >>> symmetric = symmetric + symmetric.flip(-1)  # a picture that is its own mirror image
+            >>> both = model.mirror_averaged_responses(symmetric)
+            >>> both.shape, bool(torch.allclose(both, model.responses(symmetric), atol=1e-5))
+            (torch.Size([1, 2, 4, 8, 7]), True)
+        """
+        if inputs.shape[1] not in (1, 3):
+            raise ValueError(
+                f"mirror-averaged responses need inputs whose channels a flip leaves as they are (RGB or one edge "
+                f"channel), got {inputs.shape[1]} channels"
+            )
+        width = inputs.shape[-1]
+        widened = F.pad(inputs, (0, (1 - width) % self.stride, 0, 0), mode="replicate")
+        own = self.responses(inputs)
+        mirrored = self.responses(widened.flip(-1)).flip(-1)[..., : own.shape[-1]]
+        partner = list(range(len(self.tree.names)))
+        for a, b in self.tree.symmetric_pairs:
+            partner[a], partner[b] = b, a
+        turned = [(-t) % self.num_orientations for t in range(self.num_orientations)]
+        return 0.5 * (own + mirrored[:, partner][:, :, turned])
 
     def feature_maps(self, inputs: Tensor) -> Tensor:
         """What the CRF's filters read: the feature module's output ``(B, C, H / s, W / s)`` for

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from ..core.distribution import PoseDistribution
+from ..core.repulsion import Repulsion, repelled_argmax
 from ..data.prepared import Prepared, pad_batch, tracked_batches
 from ..unary.features import EdgeFeatures
 from .checkpoint import load_checkpoint
@@ -47,7 +48,9 @@ class ParseResult:
             the values instead).
         log_partition: ``(B,)`` log Z.
         marginals: ``(B, K, T, H', W')`` P(l_i | I).
-        map_poses: long ``(B, K, 3)`` the most likely pose as ``(t, y, x)`` states.
+        map_poses: long ``(B, K, 3)`` the most likely pose as ``(t, y, x)`` states; with a
+            ``repulsion``, the best pose found with symmetric limbs kept apart
+            (:func:`~torchparse.repelled_argmax`).
         map_joints: ``(B, J, 2)`` float64 its keypoints ``(x, y)`` in pixels.
         entropy: ``(B,)`` the exact entropy of P(L | I), in nats.
         parse_maps: ``(B, K, H, W)`` eq. 7, from this iteration's marginals (0 outside each image).
@@ -85,8 +88,10 @@ class ParseResult:
         label_images: Tensor | None = None,
         samples: Tensor | None = None,
         log_prob: Tensor | None = None,
+        repulsion: Repulsion | None = None,
     ) -> None:
         self.iteration = iteration
+        self.repulsion = repulsion
         self.distribution: PoseDistribution | None = distribution
         self.label_images = label_images
         self.samples = samples
@@ -113,8 +118,11 @@ class ParseResult:
 
     @property
     def map_poses(self) -> Tensor:
-        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access)."""
-        return self._value("map_poses", lambda: self.distribution.argmax)
+        """Long ``(B, K, 3)``: the most likely pose (max-product, on first access; with a
+        ``repulsion``, :func:`~torchparse.repelled_argmax`)."""
+        if self.repulsion is None:
+            return self._value("map_poses", lambda: self.distribution.argmax)
+        return self._value("map_poses", lambda: repelled_argmax(self.distribution, self.repulsion))
 
     @property
     def map_joints(self) -> np.ndarray:
@@ -162,6 +170,13 @@ class IterativeParser(nn.Module):
             ``edge_model`` supplies the edge responses, so normally it is ``edge_model``.
         iterations: default number of region re-parses (the paper: 1-2).
         features: the edge features both models were trained on.
+        repulsion: when given, every iteration's most likely pose keeps the tree's symmetric
+            limbs apart (:func:`~torchparse.repelled_argmax`; build one with
+            :meth:`PoseModel.repulsion`); ``None``: the plain MAP. Marginals, samples, log Z
+            and entropy are the tree's own either way.
+        mirror_test: average the edge model's responses with those of the mirror image
+            (:meth:`PoseModel.mirror_averaged_responses`) in every iteration; about twice the
+            cost of the edge responses.
 
     Convention:
         Images are RGB uint8 ``(H, W, 3)`` (NumPy or torch); a batch is a list (sizes may differ,
@@ -182,16 +197,25 @@ class IterativeParser(nn.Module):
         region_model: RegionModel,
         iterations: int = 2,
         features: EdgeFeatures | None = None,
+        repulsion: Repulsion | None = None,
+        mirror_test: bool = False,
     ) -> None:
         super().__init__()
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
+        if repulsion is not None and len(repulsion.lengths) != len(edge_model.tree.names):
+            raise ValueError(
+                f"the repulsion has {len(repulsion.lengths)} part lengths, the models {len(edge_model.tree.names)} "
+                "parts"
+            )
         if region_model.tree.to_dict() != edge_model.tree.to_dict():
             raise ValueError("the edge and region models have different part trees")
         self.edge_model = edge_model
         self.region_model = region_model
         self.iterations = iterations
         self.features = features or EdgeFeatures()
+        self.repulsion = repulsion
+        self.mirror_test = bool(mirror_test)
 
     # -- inputs ------------------------------------------------------------------------------------
 
@@ -226,6 +250,13 @@ class IterativeParser(nn.Module):
                 f"{max(lengths)} pixels long, the widest {max(widths)} wide): resize it to the scale the model "
                 "was trained at"
             )
+
+    def edge_responses(self, edge_features: Tensor) -> Tensor:
+        """The edge model's filter responses ``(B, K, T, H', W')`` to prepared edge features, as
+        every iteration reads them (mirror-averaged with ``mirror_test``)."""
+        if self.mirror_test:
+            return self.edge_model.mirror_averaged_responses(edge_features)
+        return self.edge_model.responses(edge_features)
 
     def region_features(
         self,
@@ -319,7 +350,7 @@ class IterativeParser(nn.Module):
     ) -> list[ParseResult]:
         """:meth:`forward` on prepared inputs: edge features ``(B, C_e, H, W)``, RGB ``(B, 3, H, W)``;
         ``edge_responses``: the edge model's filter responses to these features ``(B, K, T, H', W')``
-        (:meth:`PoseModel.responses`), when already computed.
+        (:meth:`edge_responses`), when already computed.
 
         Examples:
             >>> import torch
@@ -339,7 +370,7 @@ class IterativeParser(nn.Module):
         model: PoseModel = self.edge_model
         # The frozen edge responses serve every iteration: the edge pass and each region pass.
         with record_function("torchparse.unaries"):
-            edge_phi = model.responses(edge_features) if edge_responses is None else edge_responses
+            edge_phi = self.edge_responses(edge_features) if edge_responses is None else edge_responses
             phi = model.with_support(edge_phi, sizes, tuple(edge_features.shape[-2:]))
         labels = None
         valid = _valid_mask(sizes, tuple(edge_features.shape[-2:]), edge_features.device)
@@ -395,7 +426,7 @@ class IterativeParser(nn.Module):
         log_prob = None
         if truth is not None:
             log_prob = -model.nll_unaries(posterior.unaries, truth[0], truth[1], posterior.log_partition)
-        return ParseResult(iteration, posterior, model.decode, maps.inside, labels, samples, log_prob)
+        return ParseResult(iteration, posterior, model.decode, maps.inside, labels, samples, log_prob, self.repulsion)
 
     # -- plain-data form ---------------------------------------------------------------------------
 
@@ -417,10 +448,16 @@ class IterativeParser(nn.Module):
             >>> sorted(torch.load(io.BytesIO(buffer.getvalue()), weights_only=True)["model_config"])
             ['colour', 'edge', 'kind']
         """
+        settings = {"iterations": self.iterations, "features": self.features.to_dict()}
+        if self.repulsion is not None:
+            rep = self.repulsion
+            settings["repulsion"] = {"weight": rep.weight, "reach": rep.reach, "exclusion": rep.exclusion}
+        if self.mirror_test:
+            settings["mirror_test"] = True
         return {
             "model_config": self.region_model.config(),
             "state_dict": self.region_model.state_dict(),
-            "parser": {"iterations": self.iterations, "features": self.features.to_dict()},
+            "parser": settings,
         }
 
     @classmethod
@@ -448,7 +485,10 @@ class IterativeParser(nn.Module):
         """The parser of a region model already built from ``checkpoint``, with its settings."""
         settings = checkpoint.get("parser", {})
         features = EdgeFeatures(**settings.get("features", {}))
-        return cls(region.edge_model, region, int(settings.get("iterations", 2)), features)
+        repulsion = settings.get("repulsion")
+        repulsion = None if repulsion is None else region.edge_model.repulsion(**repulsion)
+        iterations, mirror_test = int(settings.get("iterations", 2)), bool(settings.get("mirror_test", False))
+        return cls(region.edge_model, region, iterations, features, repulsion, mirror_test)
 
 
 class _ParseMaps:

@@ -427,7 +427,7 @@ class ScaleSearch(nn.Module):
         log_posterior, kept = [], {}
         for k, h in enumerate(heights):
             resized, features, rgb, sizes = self._inputs(image, h)
-            responses = edge.responses(features)
+            responses = self.parser.edge_responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             log_z = edge.crf.distribution(support).log_partition
             log_posterior.append(float(log_z[0]) + self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
