@@ -161,3 +161,31 @@ def test_parse_results_read_the_repelled_map_of_their_distribution():
     plain = tp.IterativeParser(parser.edge_model, parser.region_model, parser.iterations, parser.features)
     final = plain([image])[-1]
     assert torch.equal(final.map_poses, final.distribution.argmax)
+
+
+def test_export_sets_or_drops_the_repulsion_and_the_mirror_test(tmp_path):
+    from importlib import resources
+
+    from torchparse.cli import export_main
+
+    shipped = str(resources.files("torchparse").joinpath("weights", "people.pt"))
+    out = tmp_path / "people.pt"
+    cases = [
+        (["--no-repulsion"], None, False),
+        (["--repulsion", "3", "0.4", "0.6", "--mirror-test", "on"], (3.0, 0.4, 0.6), True),
+        ([], (2.0, 0.35, 0.75), False),  # the checkpoint's own
+    ]
+    for given, expected, mirror in cases:
+        assert export_main([shipped, str(out), *given]) == 0
+        parser = tp.IterativeParser.from_checkpoint(torch.load(out, weights_only=True))
+        got = (
+            None
+            if parser.repulsion is None
+            else (parser.repulsion.weight, parser.repulsion.reach, parser.repulsion.exclusion)
+        )
+        assert got == expected and parser.mirror_test == mirror
+    with pytest.raises(SystemExit, match="contradict"):
+        export_main([shipped, str(tmp_path / "x.pt"), "--repulsion", "2", "0.3", "0.7", "--no-repulsion"])
+    with pytest.raises(SystemExit, match="--repulsion: the repulsion weight must be positive"):
+        export_main([shipped, str(tmp_path / "x.pt"), "--repulsion", "0", "0.3", "0.7"])
+    assert not (tmp_path / "x.pt").exists()
