@@ -34,10 +34,15 @@ TINY = ["--train-images", "4", "--test-images", "2", "--image-size", "48", "40",
 TINY += ["--epochs", "1", "--region-epochs", "0"]
 
 
+DOCUMENTS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+
+
 def readme_commands() -> list[str]:
-    """Every command of the README's ``bash`` blocks, continuation lines joined, comments dropped."""
+    """Every command of the ``bash`` blocks of the README and the docs pages, continuation lines
+    joined, comments dropped."""
     commands, inside = [], False
-    for line in (REPO / "README.md").read_text().splitlines():
+    lines = [line for page in DOCUMENTS for line in page.read_text().splitlines()]
+    for line in lines:
         if line.startswith("```"):
             inside = line.strip() == "```bash" if not inside else False
             continue
