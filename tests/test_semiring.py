@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchparse.core.semiring import LogSemiring, MaxSemiring, Stage, exp_normal, safe_logsumexp
+from torchparse.core.semiring import LogSemiring, MaxSemiring, Stage, exp_normal, reference_message, safe_logsumexp
 
 
 def _reference_correlate(x, kernel, dim, starts, reduce):
@@ -203,3 +203,22 @@ def test_fused_message_does_not_overflow_where_every_term_is_the_maximum(dtype):
     assert torch.isfinite(got).all()
     inside = got[0, 0, 30:40, 30:40]  # windows wholly on the grid
     torch.testing.assert_close(inside, torch.full_like(inside, 5.0 + math.log(num_t * length * length)))
+
+
+def test_a_subclass_takes_the_reference_unless_it_names_a_fast_path():
+    """A subclass may redefine the operations the fast paths build in: it is served by the
+    reference (its own ``reduce``) unless its body names a fast path."""
+
+    class Doubled(MaxSemiring):
+        @staticmethod
+        def reduce(x):
+            return 2 * x.amax(-1)
+
+    class Named(Doubled):
+        fast_path = "max"
+
+    x = torch.arange(10.0).view(1, 2, 1, 5)
+    stages = [Stage(1, torch.zeros(2)), Stage(3, torch.zeros(2))]
+    assert torch.equal(Doubled.message(x, stages), reference_message(Doubled, x, stages))
+    assert torch.equal(Doubled.correlate(x, torch.zeros(2), 3, 0), 2 * MaxSemiring.correlate(x, torch.zeros(2), 3, 0))
+    assert torch.equal(Named.message(x, stages), MaxSemiring.message(x, stages))

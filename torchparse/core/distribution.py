@@ -21,7 +21,8 @@ from torch import Tensor
 from . import fastpaths
 from .pairwise import BinnedPairwise
 from .passing import descend, downward, upward
-from .semiring import DeferredChecks, LogSemiring, MaxSemiring, _finite_shift, exp_normal, safe_log
+from .reference import marginals_of
+from .semiring import DeferredChecks, LogSemiring, MaxSemiring
 
 __all__ = ["PoseDistribution", "marginals_of", "part_confidence"]
 
@@ -464,31 +465,3 @@ def part_confidence(marginals: Tensor, poses: Tensor, radius: int = 1, orientati
     values = mass.flatten(2).gather(2, index.flatten(2)).view(index.shape)
     total = torch.where(inside, values, torch.zeros_like(values)).sum((2, 3, 4))
     return total.clamp(0, 1)
-
-
-def marginals_of(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Tensor]:
-    """Every part's normalised inside-plus-outside log-beliefs: ``(marginals, log_marginals)``,
-    each ``(B, K, T, H', W')`` (the plain, differentiable definition; without gradients
-    :func:`torchparse.core.fastpaths.marginals` computes the same in place).
-
-    One exponential serves both; probabilities below the float's normal range are 0
-    (subnormals would slow every later use). An image without any supported pose (log Z =
-    -inf) gets all-zero marginals, not NaN.
-
-    Examples:
-        >>> beliefs, outside = [torch.zeros(1, 2, 1, 1)], [torch.log(torch.tensor([1.0, 3.0])).view(1, 2, 1, 1)]
-        >>> [round(p, 4) for p in marginals_of(beliefs, outside)[0].flatten().tolist()]
-        [0.25, 0.75]
-    """
-    full = torch.stack([b + o for b, o in zip(beliefs, outside, strict=True)], 1)
-    shift = _finite_shift(full, (2, 3, 4))
-    weights = exp_normal(full - shift)
-    total = weights.sum((2, 3, 4), keepdim=True)
-    norm = _log_norm(total, shift)
-    return weights / torch.where(total > 0, total, torch.ones_like(total)), full - norm
-
-
-def _log_norm(total: Tensor, shift: Tensor) -> Tensor:
-    """``log(total) + shift``, 0 where nothing is supported (so that log-marginals stay -inf, not NaN)."""
-    norm = safe_log(total) + shift
-    return torch.where(torch.isfinite(norm), norm, torch.zeros_like(norm))

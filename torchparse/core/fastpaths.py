@@ -1,7 +1,8 @@
 """The fast paths of the semiring operations, behind one dispatch point: :func:`message`.
 
-:mod:`torchparse.core.semiring` defines every operation plainly (:func:`~torchparse.core.semiring.reference_stage`:
-each window gathered, its terms added and reduced); what runs by default is chosen here:
+:mod:`torchparse.core.reference` defines every operation plainly (:func:`~torchparse.core.reference.reference_stage`:
+each window gathered, its terms added and reduced); what runs by default is chosen here, for the
+semirings of :mod:`torchparse.core.semiring`, whose operations call this module:
 
 - the log semiring's message fused in the exponential domain, the stages as banded matrix
   products (blocks of outputs, or one dense matrix per orientation for short lines), with
@@ -9,7 +10,9 @@ each window gathered, its terms added and reduced); what runs by default is chos
 - without gradients the same steps in place (fewer passes over memory);
 - the max semiring's correlations as loops of whole-map operations, or, on the CPU, the compiled
   ``torchparse::window_max`` operator (:mod:`torchparse.core.native`);
-- kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference.
+- kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference (a
+  semiring class names the path that serves it in its own body: ``fast_path``, ``"log"`` or
+  ``"max"``).
 
 Each path is tested against the reference (``tests/test_semiring.py``,
 ``tests/test_distribution.py``). What a path derives from a stage (its shift, exponentiated
@@ -20,30 +23,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from . import native
-from .semiring import (
-    DeferredChecks,
-    LogSemiring,
-    MaxSemiring,
-    Semiring,
-    Stage,
-    _aligned,
-    _exp_normal_,
-    _extend,
-    _finite_range,
-    _finite_shift,
-    _logsumexp_rows,
-    _needs_grad,
+from .logspace import (
     exp_normal,
-    reference_message,
-    reference_stage,
+    exp_normal_,
+    finite_range,
+    finite_shift,
+    log_norm,
+    logsumexp_rows,
+    needs_grad,
     safe_log,
 )
+from .reference import Stage, aligned, extend, marginals_of, reference_message, reference_stage
 
 __all__ = ["marginals", "message", "plus_product", "stacked", "stage"]
 
@@ -64,42 +61,54 @@ _DENSE_LINE = 160
 _FLUSH = 16
 
 
-def message(semiring: type[Semiring], x: Tensor, stages: list[Stage], checks: DeferredChecks | None = None) -> Tensor:
-    """The dispatch point: ``stages`` in order on ``x`` ``(B, T, H, W)`` in ``semiring``, by the
-    fastest path that serves them (see the module docstring); ``checks`` defers the log
-    semiring's accuracy tests (see :class:`~torchparse.core.semiring.DeferredChecks`).
+class Checks(Protocol):
+    """Where fused log-semiring messages record their accuracy instead of testing it
+    (:class:`~torchparse.core.semiring.DeferredChecks`)."""
+
+    def record(self, inaccurate: Tensor) -> None: ...
+
+
+def message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None = None) -> Tensor:
+    """The dispatch point: ``stages`` in order on ``x`` ``(B, T, H, W)`` in ``semiring`` (a class
+    of :mod:`torchparse.core.semiring`), by the fastest path that serves them (see the module
+    docstring); ``checks`` defers the log semiring's accuracy tests (see
+    :class:`~torchparse.core.semiring.DeferredChecks`).
 
     Examples:
+        >>> from torchparse.core.semiring import LogSemiring
         >>> x = torch.linspace(-3.0, 3.0, 120).view(1, 4, 6, 5)
         >>> stages = [Stage(1, torch.zeros(4)), Stage(2, torch.zeros(3), -1), Stage(3, torch.zeros(3), -1)]
         >>> fused = message(LogSemiring, x, stages)
         >>> fused.shape, torch.allclose(fused, reference_message(LogSemiring, x, stages), atol=1e-5)
         (torch.Size([1, 4, 6, 5]), True)
     """
-    if any(s.batched for s in stages) or semiring not in (LogSemiring, MaxSemiring):
+    path = _path(semiring)
+    if any(s.batched for s in stages) or path is None:
         return reference_message(semiring, x, stages)
-    if semiring is LogSemiring:
-        return _log_message(x, stages, checks)
+    if path == "log":
+        return _log_message(semiring, x, stages, checks)
     return _exact_stages(semiring, x, stages)
 
 
-def stage(semiring: type[Semiring], x: Tensor, one: Stage) -> Tensor:
+def stage(semiring: type, x: Tensor, one: Stage) -> Tensor:
     """One stage, exact, by the fastest path that serves it.
 
     Examples:
+        >>> from torchparse.core.semiring import MaxSemiring
         >>> x, one = torch.linspace(-3.0, 3.0, 120).view(1, 4, 6, 5), Stage(3, torch.tensor([0.0, -1.0, -2.0]), -1)
         >>> torch.equal(stage(MaxSemiring, x, one), reference_stage(MaxSemiring, x, one))  # max-plus: bit for bit
         True
     """
-    if one.batched or semiring not in (LogSemiring, MaxSemiring):
+    path = _path(semiring)
+    if one.batched or path is None:
         return reference_stage(semiring, x, one)
-    if semiring is LogSemiring:
+    if path == "log":
         return _log_circulant(x, one) if one.dim == 1 else _log_correlate(x, one)
     return _max_circulant(x, one) if one.dim == 1 else _max_correlate(x, one)
 
 
 def marginals(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Tensor]:
-    """:func:`~torchparse.core.distribution.marginals_of`, without gradients in place: the sums
+    """:func:`~torchparse.core.reference.marginals_of`, without gradients in place: the sums
     go into one buffer (no stacked copy), which becomes the log-marginals, and the exponential,
     its flush and the division reuse one more (a fresh buffer is cold in the cache).
 
@@ -108,17 +117,15 @@ def marginals(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Ten
         >>> [round(p, 4) for p in marginals(beliefs, outside)[0].flatten().tolist()]
         [0.25, 0.75]
     """
-    from .distribution import _log_norm, marginals_of  # the reference beside the fast path
-
     if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
         return marginals_of(beliefs, outside)
     full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
     for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
         torch.add(b, o, out=full[:, k])
-    shift = _finite_shift(full, (2, 3, 4))
-    weights = _exp_normal_(full - shift)
+    shift = finite_shift(full, (2, 3, 4))
+    weights = exp_normal_(full - shift)
     total = weights.sum((2, 3, 4), keepdim=True)
-    norm = _log_norm(total, shift)
+    norm = log_norm(total, shift)
     return weights.div_(torch.where(total > 0, total, torch.ones_like(total))), full.sub_(norm)
 
 
@@ -130,7 +137,7 @@ def plus_product(x: Tensor, weight: Tensor, y: Tensor) -> Tensor:
         >>> plus_product(torch.ones(2), torch.tensor(2.0), torch.tensor([1.0, 3.0])).tolist()
         [3.0, 7.0]
     """
-    if _needs_grad(x, weight, y):
+    if needs_grad(x, weight, y):
         return x + weight * y
     return x.addcmul_(weight, y)
 
@@ -159,7 +166,15 @@ def stacked(count: int, maps: Iterable[tuple[int, Tensor]], differentiable: bool
     return buffer  # type: ignore[return-value]
 
 
-def _exact_stages(semiring: type[Semiring], x: Tensor, stages: list[Stage]) -> Tensor:
+def _path(semiring) -> str | None:
+    """``"log"`` or ``"max"``: the fast path that a semiring class names in its own body
+    (``fast_path``); ``None`` (the reference) for a class that names none, a subclass
+    inheriting its parent's included, and for anything that is not a class."""
+    path = vars(semiring).get("fast_path") if isinstance(semiring, type) else None
+    return path if path in ("log", "max") else None
+
+
+def _exact_stages(semiring: type, x: Tensor, stages: list[Stage]) -> Tensor:
     for one in stages:
         x = stage(semiring, x, one)
     return x
@@ -170,12 +185,12 @@ def _exact_stages(semiring: type[Semiring], x: Tensor, stages: list[Stage]) -> T
 
 def _shift(stage: Stage) -> Tensor:
     """The largest finite log-weight (0 if none): weights are exponentiated relative to it."""
-    return stage.cached(("shift",), lambda: _finite_shift(stage.kernel, 0))
+    return stage.cached(("shift",), lambda: finite_shift(stage.kernel, 0))
 
 
 def _spread(stage: Stage) -> Tensor:
     """``max - min`` of the finite log-weights."""
-    return stage.cached(("spread",), lambda: _finite_range(stage.kernel, (0,)))
+    return stage.cached(("spread",), lambda: finite_range(stage.kernel, (0,)))
 
 
 def _taps(stage: Stage) -> list[float]:
@@ -225,7 +240,7 @@ def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
 # -- the log semiring ---------------------------------------------------------------------------------
 
 
-def _log_message(x: Tensor, stages: list[Stage], checks: DeferredChecks | None) -> Tensor:
+def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
     """All stages in the exponential domain at once, each map's maximum shifted to near the top
     of the float range (:func:`_headroom`): one ``exp`` and one ``log`` for the message.
     Where some output came out too small to be accurate (a window more than about 130 nats
@@ -234,7 +249,7 @@ def _log_message(x: Tensor, stages: list[Stage], checks: DeferredChecks | None) 
     exact; outputs with no finite term at all are exactly ``-inf`` already (found by running
     the stages on the indicator of finite values).
 
-    Inside :class:`DeferredChecks` the fused result is returned as it is and whether it is
+    Inside :class:`~torchparse.core.semiring.DeferredChecks` the fused result is returned as it is and whether it is
     accurate is recorded on the device instead (no value is read back)."""
     if checks is not None:
         total, offset, threshold = _fused_total(x, stages)
@@ -245,11 +260,11 @@ def _log_message(x: Tensor, stages: list[Stage], checks: DeferredChecks | None) 
     if out is None and wider:
         wide = _fused_message(x.double(), stages, zeros_may_be_exact=True)
         out = None if wide is None else wide.to(x.dtype)
-    return _exact_stages(LogSemiring, x, stages) if out is None else out
+    return _exact_stages(semiring, x, stages) if out is None else out
 
 
 def _differentiable(x: Tensor, stages: list[Stage]) -> bool:
-    return _needs_grad(x, *(stage.kernel for stage in stages))
+    return needs_grad(x, *(stage.kernel for stage in stages))
 
 
 def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
@@ -265,7 +280,7 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     for stage in stages:
         offset = offset + _shift(stage).to(x.dtype)
     if not _differentiable(x, stages):  # the same steps in place: fewer passes over memory
-        total = _exp_normal_(x - shift)
+        total = exp_normal_(x - shift)
         for stage in stages:
             total = F.threshold_(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
         return total, offset, threshold
@@ -291,7 +306,7 @@ def _headroom(x: Tensor, stages: list[Stage]) -> float:
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
     """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
-    if _needs_grad(total):
+    if needs_grad(total):
         return safe_log(total) + offset
     return total.log_().add_(offset)
 
@@ -307,7 +322,7 @@ def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float
 
 
 def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
-    """:meth:`LogSemiring.message` in one pass, or ``None`` where some output is not accurate
+    """:meth:`~torchparse.core.semiring.LogSemiring.message` in one pass, or ``None`` where some output is not accurate
     (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
     total, offset, threshold = _fused_total(x, stages)
     return _logged(total, offset) if _accurate(x, stages, total, threshold, zeros_may_be_exact) else None
@@ -319,7 +334,7 @@ def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, z
         return True
     # Every term is at least exp(headroom - spread): if that is above the threshold nothing
     # underflowed, a zero sum has no finite term (exactly -inf) and every other sum is accurate.
-    spread = _finite_range(x, (1, 2, 3)).amax() + sum(_spread(stage) for stage in stages)
+    spread = finite_range(x, (1, 2, 3)).amax() + sum(_spread(stage) for stage in stages)
     if bool(spread <= _headroom(x, stages) + math.log(1 / threshold)):
         return True
     return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
@@ -364,7 +379,7 @@ def _log_circulant(x: Tensor, stage: Stage) -> Tensor:
     if bool(inaccurate.any()):
         b, j, y, xx = inaccurate.nonzero().unbind(1)
         windows = x[b[:, None], torch.arange(num_t, device=x.device), y[:, None], xx[:, None]]
-        exact = _logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
+        exact = logsumexp_rows(windows + w[_circulant_index(num_t, x.device)][j])
         out = out.index_put((b, j, y, xx), exact)
     return out
 
@@ -381,7 +396,7 @@ def _linear_stage(e: Tensor, stage: Stage, kind: str) -> Tensor:
     count = -(-n // _LINEAR_BLOCK)
     block = -(-n // count)  # equal blocks, the last one possibly overhanging the line
     window = block + length - 1
-    ext = _aligned(e, stage, (count - 1) * block + window, 0.0)
+    ext = aligned(e, stage, (count - 1) * block + window, 0.0)
     band = _stage_band(stage, kind, e.dtype, block, window)
     # products on views of ext (each window's rows are contiguous): no copy of overlapping windows
     pieces = [ext.narrow(dim, j * block, window) for j in range(count)]
@@ -396,7 +411,7 @@ def _block_windows(x: Tensor, stage: Stage, fill: float) -> tuple[Tensor, Tensor
     dim, n = stage.dim, x.shape[stage.dim]
     block = min(n, _BLOCK)
     window = block + len(stage) - 1
-    ext = _aligned(x, stage, (-(-n // block) - 1) * block + window, fill)
+    ext = aligned(x, stage, (-(-n // block) - 1) * block + window, fill)
     return ext, ext.unfold(dim, window, block)
 
 
@@ -436,7 +451,7 @@ def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim
         windows = ext[b[:, None], t[:, None], y[:, None] + q, x[:, None]]
     else:
         windows = ext[b[:, None], t[:, None], y[:, None], x[:, None] + q]
-    return out.index_put((b, t, y, x), _logsumexp_rows(windows + kernel))
+    return out.index_put((b, t, y, x), logsumexp_rows(windows + kernel))
 
 
 # -- the max semiring ---------------------------------------------------------------------------------
@@ -445,8 +460,8 @@ def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim
 def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     dim, kernel = stage.dim, stage.kernel
     n, length = x.shape[dim], len(stage)
-    if _needs_grad(x, kernel):
-        ext = _aligned(x, stage, n + length - 1)
+    if needs_grad(x, kernel):
+        ext = aligned(x, stage, n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
             out = torch.maximum(out, ext.narrow(dim, q, n) + kernel[q])
@@ -454,11 +469,11 @@ def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     if _compiled_fits(x, stage):
         return _compiled_correlate(x, stage)
     if dim == 2:
-        return _window_max(_aligned(x, stage, n + length - 1), _taps(stage), 2, n)
+        return _window_max(aligned(x, stage, n + length - 1), _taps(stage), 2, n)
     # Along x each tap would be a row-by-row operation on short, misaligned rows (2x slower per
     # tap than along y, where a shifted map is one contiguous run): the taps run on the
     # transposed map, and the result is transposed back.
-    ext = _aligned(x.transpose(2, 3), stage, n + length - 1, dim=2)
+    ext = aligned(x.transpose(2, 3), stage, n + length - 1, dim=2)
     return _window_max(ext, _taps(stage), 2, n).transpose(2, 3).contiguous()
 
 
@@ -466,7 +481,7 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
     num_t, w = x.shape[1], stage.kernel
     # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
     ext = torch.cat([x, x[:, : num_t - 1]], 1)
-    if _needs_grad(x, w):
+    if needs_grad(x, w):
         windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
         return (windows + w).amax(-1)
     if _compiled_fits(x, stage):
@@ -494,7 +509,7 @@ def _compiled_correlate(x: Tensor, stage: Stage) -> Tensor:
     dim, n, length = stage.dim, x.shape[stage.dim], len(stage)
     starts = stage.starts(num_t)
     low = min(starts)
-    ext = _extend(x, dim, low, n + length - 1 + max(starts) - low).contiguous()
+    ext = extend(x, dim, low, n + length - 1 + max(starts) - low).contiguous()
     if dim == 2:
         lines = ext.view(batch * num_t, 1, ext.shape[2], width)
     else:
