@@ -22,13 +22,13 @@ weights, band and line matrices, host taps) is kept on the stage (:meth:`Stage.c
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from typing import Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..unary.filters import stacked  # the filter bank's stacking of per-part maps, kept beside it
 from . import native
 from .logspace import (
     exp_normal,
@@ -140,30 +140,6 @@ def plus_product(x: Tensor, weight: Tensor, y: Tensor) -> Tensor:
     if needs_grad(x, weight, y):
         return x + weight * y
     return x.addcmul_(weight, y)
-
-
-def stacked(count: int, maps: Iterable[tuple[int, Tensor]], differentiable: bool) -> Tensor:
-    """Per-part maps ``(B, T, H', W')``, given as ``(part, map)`` in any order, stacked along dim 1:
-    ``(B, count, T, H', W')``. With ``differentiable`` (a gradient will be taken through any of
-    them) plainly ``torch.stack``; otherwise each map is copied into one buffer as it comes, while
-    it is still in the cache (a stack at the end reads them all back from memory).
-
-    Examples:
-        >>> maps = iter([(1, torch.ones(1, 3, 2, 2)), (0, torch.zeros(1, 3, 2, 2))])
-        >>> stacked(2, maps, differentiable=False)[0, :, 0, 0, 0].tolist()
-        [0.0, 1.0]
-    """
-    if differentiable:
-        collected: list[Tensor | None] = [None] * count
-        for part, one in maps:
-            collected[part] = one
-        return torch.stack(collected, 1)  # type: ignore[arg-type]
-    buffer: Tensor | None = None
-    for part, one in maps:
-        if buffer is None:
-            buffer = one.new_empty(one.shape[0], count, *one.shape[1:])
-        buffer[:, part] = one
-    return buffer  # type: ignore[return-value]
 
 
 def _path(semiring) -> str | None:

@@ -15,16 +15,15 @@ whenever a gradient will be taken.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..core import fastpaths
 from .rotation import FilterRotator
 
-__all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses"]
+__all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses", "stacked"]
 
 # Under method="auto", filters whose support boxes (see FilterRotator.support_boxes) hold at least
 # _FFT_MIN_BOX * stride ** 1.5 pixels are correlated through the (polyphase) FFT. At T = 12 with
@@ -202,7 +201,7 @@ class OrientedFilterBank(nn.Module):
         """
         self._check_features(features, check_values)
         backward = torch.is_grad_enabled() and (features.requires_grad or any(f.requires_grad for f in self.filters))
-        return fastpaths.stacked(len(self), self._responses(features, backward), differentiable=backward)
+        return stacked(len(self), self._responses(features, backward), differentiable=backward)
 
     def _responses(self, features: Tensor, backward: bool) -> Iterator[tuple[int, Tensor]]:
         """Each filter's response ``(B, T, H', W')`` with its index, as it is computed."""
@@ -467,6 +466,30 @@ def fast_length(n: int) -> int:
         if m == 1:
             return n
         n += 2
+
+
+def stacked(count: int, maps: Iterable[tuple[int, Tensor]], differentiable: bool) -> Tensor:
+    """Per-part maps ``(B, T, H', W')``, given as ``(part, map)`` in any order, stacked along dim 1:
+    ``(B, count, T, H', W')``. With ``differentiable`` (a gradient will be taken through any of
+    them) plainly ``torch.stack``; otherwise each map is copied into one buffer as it comes, while
+    it is still in the cache (a stack at the end reads them all back from memory).
+
+    Examples:
+        >>> maps = iter([(1, torch.ones(1, 3, 2, 2)), (0, torch.zeros(1, 3, 2, 2))])
+        >>> stacked(2, maps, differentiable=False)[0, :, 0, 0, 0].tolist()
+        [0.0, 1.0]
+    """
+    if differentiable:
+        collected: list[Tensor | None] = [None] * count
+        for part, one in maps:
+            collected[part] = one
+        return torch.stack(collected, 1)  # type: ignore[arg-type]
+    buffer: Tensor | None = None
+    for part, one in maps:
+        if buffer is None:
+            buffer = one.new_empty(one.shape[0], count, *one.shape[1:])
+        buffer[:, part] = one
+    return buffer  # type: ignore[return-value]
 
 
 def kept_while_unchanged(store: dict, slot, tensors: Sequence[Tensor], make, extra: tuple = ()):
