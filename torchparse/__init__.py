@@ -19,12 +19,13 @@ from .core.crf import TreeCRF
 from .core.distribution import PoseDistribution
 from .core.pairwise import BinnedPairwise
 from .core.part import Part
+from .core.part_tree import PartSpec, PartTree
 from .core.repulsion import Repulsion, repelled_argmax
 from .core.semiring import LogSemiring, MaxSemiring
 from .core.skeleton import HUMAN10_NAMES, Skeleton
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
 from .parsing.parser import IterativeParser, ParseResult, load_parser
-from .parsing.pose import PartGeometry, PartSpec, PartTree, fit_geometry
+from .parsing.pose import PartGeometry, fit_geometry
 from .parsing.pretrained import PRETRAINED, pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
 from .parsing.scales import ScaleMixture, ScaleParse, ScaleSearch, figure_height

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from torch import nn
 
-from ..parsing.pose import PartTree
+from ..core.part_tree import PartTree
 from ..unary.conv import ConvFeatures
 from ..unary.features import EdgeFeatures
 from ..unary.gradients import OrientedGradients

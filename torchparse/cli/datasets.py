@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from ..core.part_tree import PartTree
 from ..data import (
     CocoKeypoints,
     CroppedToJoints,
@@ -20,7 +21,6 @@ from ..data import (
 from ..data.base import JointDataset
 from ..data.images import ImageReadError
 from ..data.prepared import Prepared, prepare
-from ..parsing.pose import PartTree
 from ..unary.features import EdgeFeatures
 from .common import UsageError, progress_bar
 from .config import DATASETS, RunConfig, featurizer, part_tree_for

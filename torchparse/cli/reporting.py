@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from ..core.part_tree import PartTree
 from ..data.prepared import Prepared
 from ..evaluation.metrics import (
     PARSE_STICKS,
@@ -24,7 +25,6 @@ from ..evaluation.metrics import (
 from ..learning.learn import evaluate
 from ..parsing.model import PoseModel
 from ..parsing.parser import IterativeParser, evaluate_parser
-from ..parsing.pose import PartTree
 
 __all__ = ["evaluation_batch", "metrics_json", "metrics_of", "print_report", "report"]
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.part_tree import PartTree
 from ..data.augment import RandomSimilarity
 from ..data.prepared import Prepared, concat_prepared, subset
 from ..evaluation.viz import save_filter_image
@@ -24,7 +25,7 @@ from ..learning.learn import TrainConfig, TrainingInterruptedError, evaluate, tr
 from ..learning.stacking import assign_folds, out_of_fold_region_data
 from ..parsing.model import PoseModel, RegionModel
 from ..parsing.parser import IterativeParser, evaluate_parser, region_data
-from ..parsing.pose import PartGeometry, PartTree, fit_geometry
+from ..parsing.pose import PartGeometry, fit_geometry
 from ..parsing.region import ColourSettings
 from ..unary.features import EdgeFeatures
 from .common import HelpFormatter, UsageError, given_options, load_model, progress_bar, run_command, start

@@ -1,2 +1,2 @@
-"""The tree-CRF core: skeletons, semirings and their fast paths, pairwise terms, message passing,
-``PoseDistribution`` and ``TreeCRF``."""
+"""The tree-CRF core: skeletons and part trees, semirings and their fast paths, pairwise terms,
+message passing, ``PoseDistribution`` and ``TreeCRF``."""

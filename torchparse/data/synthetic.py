@@ -27,7 +27,7 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from ..parsing.pose import PartTree
+from ..core.part_tree import PartTree
 from .base import Example, JointDataset
 
 __all__ = [

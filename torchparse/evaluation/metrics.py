@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..core.part_tree import PartTree
 from ..core.skeleton import PARSE_JOINTS
-from ..parsing.pose import PartTree
 
 __all__ = [
     "PARSE_STICKS",

@@ -18,10 +18,11 @@ from torch import Tensor, nn
 from ..core import fastpaths
 from ..core.crf import TreeCRF
 from ..core.distribution import PoseDistribution
+from ..core.part_tree import PartTree
 from ..core.repulsion import Repulsion
 from ..core.skeleton import Skeleton
 from ..unary.conv import feature_channels, feature_module, feature_module_config
-from .pose import PartGeometry, PartTree, decode_poses, encode_poses
+from .pose import PartGeometry, decode_poses, encode_poses
 from .region import ColourSettings, parse_maps, part_groups
 
 __all__ = ["PoseModel", "RegionModel", "UnsupportedPoseError", "clamp_unary", "model_from_config"]

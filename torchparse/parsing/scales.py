@@ -36,8 +36,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core.distribution import part_confidence
+from ..core.part_tree import PartTree
 from .parser import IterativeParser, ParseResult, shown_parse_maps
-from .pose import PartGeometry, PartTree, part_axes
+from .pose import PartGeometry, part_axes
 
 __all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
 
