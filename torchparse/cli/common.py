@@ -17,6 +17,7 @@ from ..parsing.checkpoint import load_checkpoint
 from ..parsing.model import PoseModel, RegionModel
 from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import pretrained, pretrained_checkpoint
+from ..parsing.scales import ScaleSearch
 
 __all__ = [
     "HelpFormatter",
@@ -110,8 +111,6 @@ def add_scale_search_options(parser: argparse.ArgumentParser) -> None:
         >>> p.parse_args([]).reparse_scales, p.parse_args(["--reparse-scales", "0"]).reparse_scales
         (1, 0)
     """
-    from ..parsing.scales import ScaleSearch
-
     parser.add_argument(
         "--heights",
         type=float,

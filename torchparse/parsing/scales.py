@@ -37,8 +37,8 @@ from torch import Tensor, nn
 
 from ..core.distribution import part_confidence
 from ..core.part_tree import PartTree
-from .parser import IterativeParser, ParseResult, shown_parse_maps
 from .pose import PartGeometry, part_axes
+from .result import ParseResult, shown_parse_maps
 
 __all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
 
@@ -252,7 +252,8 @@ class ScaleSearch(nn.Module):
     person's scale a latent variable (see the module).
 
     Args:
-        parser: the pipeline, trained on people of about ``reference_height`` pixels.
+        parser: the pipeline, an :class:`~torchparse.IterativeParser` trained on people of about
+            ``reference_height`` pixels.
         heights: ``(low, high)``: the person heights searched, as fractions of the photo's height.
         scales_per_octave: scales per halving of the person height (their spacing).
         max_upsampling: the largest resize factor (people smaller than ``reference_height /
@@ -293,7 +294,7 @@ class ScaleSearch(nn.Module):
 
     def __init__(
         self,
-        parser: IterativeParser,
+        parser: nn.Module,
         heights: tuple[float, float] = (0.1, 1.0),
         scales_per_octave: int = 2,
         max_upsampling: float = 2.0,
