@@ -4,8 +4,8 @@ step by its definition (:func:`reference_stage`), and the marginals of the two p
 
 :mod:`torchparse.core.fastpaths` computes the same faster and falls back to these where no fast
 path serves; it is tested against them. What a stage computes is set out in
-:mod:`torchparse.core.semiring`, which re-exports the names of this module, as
-:mod:`torchparse.core.distribution` re-exports :func:`marginals_of`.
+:mod:`torchparse.core.semiring`, which re-exports :class:`Stage`, :func:`reference_stage` and
+:func:`reference_message`, as :mod:`torchparse.core.distribution` re-exports :func:`marginals_of`.
 """
 
 from __future__ import annotations
