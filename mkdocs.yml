@@ -8,6 +8,7 @@ nav:
   - Using torchparse: usage.md
   - Results: results.md
   - Reading the pose off the posterior: decoding.md
+  - Design: design.md
   - Conventions and inference paths: conventions.md
   - Performance: performance.md
   - What the tests check: testing.md

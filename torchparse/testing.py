@@ -15,9 +15,10 @@ Examples:
 
 from __future__ import annotations
 
+from .core.part_tree import PartSpec, PartTree
 from .parsing.model import PoseModel, RegionModel
 from .parsing.parser import IterativeParser
-from .parsing.pose import PartGeometry, PartSpec, PartTree
+from .parsing.pose import PartGeometry
 
 __all__ = ["toy_geometry", "toy_model", "toy_parser", "toy_tree"]
 
