@@ -72,9 +72,8 @@ class PoseModel(nn.Module):
     Examples:
         >>> import torch
         >>> import torchparse as tp
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> model.crf.num_parts, model.num_orientations, model.stride, model.crf.grid_size(16, 12)
         (2, 4, 2, (8, 6))
         >>> model.device, model.dtype  # where the weights are
@@ -198,9 +197,8 @@ class PoseModel(nn.Module):
 
         Examples:
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> clone = tp.PoseModel.from_config(model.config())
             >>> clone.load_state_dict(model.state_dict())
             <All keys matched successfully>
@@ -227,9 +225,8 @@ class PoseModel(nn.Module):
 
         Examples:
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> support = model.support([(16, 12), (8, 12)], shape=(16, 12))  # image 1 is padded to 16 rows
             >>> support.shape, int(support[0].isinf().sum()), int(support[1, 0, 0].isinf().sum())  # 4 rows x 6
             (torch.Size([2, 2, 4, 8, 6]), 0, 24)
@@ -264,9 +261,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import numpy as np
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> joints = np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]], [[8.0, 4.0], [8.0, 10.0], [8.0, 30.0]]])
             >>> poses, known = model.encode(joints, None, sizes=[(16, 12), (16, 12)])
             >>> poses.tolist(), known.tolist()  # the second tail's anchor stays inside its 8 x 6 grid
@@ -296,9 +292,8 @@ class PoseModel(nn.Module):
             >>> import numpy as np
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> model.decode(torch.tensor([[[0, 2, 4], [0, 5, 4]]])).tolist()  # anchors at (x, y) = (8, 4) and (8, 10)
             [[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]]
             >>> joints = np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]])
@@ -344,9 +339,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> model.check_supported(torch.tensor([[[0, 2, 4], [0, 5, 4]]]))  # the tail where the body ends: fine
             >>> model.check_supported(torch.tensor([[[0, 2, 4], [0, 0, 0]]]), names=["im1"])  # doctest: +ELLIPSIS
             Traceback (most recent call last):
@@ -389,9 +383,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> phi = model.unaries(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
             >>> phi.shape, int(phi[0].isinf().sum()), int(phi[1].isinf().sum())  # image 1: 2 parts x 4 angles x 4 x 6
             (torch.Size([2, 2, 4, 8, 6]), 0, 192)
@@ -408,9 +401,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> model.responses(torch.zeros(1, 1, 16, 12)).shape
             torch.Size([1, 2, 4, 8, 6])
         """
@@ -433,9 +425,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> symmetric = torch.rand(1, 1, 16, 13)
             >>> symmetric = symmetric + symmetric.flip(-1)  # a picture that is its own mirror image
             >>> both = model.mirror_averaged_responses(symmetric)
@@ -495,9 +486,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> features, poses = torch.zeros(1, 1, 16, 12), torch.tensor([[[0, 2, 4], [0, 5, 4]]])
             >>> loss = model.nll(features, poses, sizes=[(16, 12)])
             >>> loss.shape, bool(torch.allclose(loss, -model.posterior(features, [(16, 12)]).log_prob(poses)))
@@ -515,9 +505,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> features, poses = torch.zeros(1, 1, 16, 12), torch.tensor([[[0, 2, 4], [0, 5, 4]]])
             >>> phi = model.unaries(features, sizes=[(16, 12)])
             >>> bool(torch.allclose(model.nll_unaries(phi, poses), model.nll(features, poses, [(16, 12)])))
@@ -537,9 +526,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> posterior = model.posterior(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
             >>> posterior.log_partition.shape, posterior.marginals.shape
             (torch.Size([2]), torch.Size([2, 2, 4, 8, 6]))
@@ -555,9 +543,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> poses = model.predict(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
             >>> poses.shape, poses.dtype, bool((poses[1, :, 1] < 4).all())  # (t, y, x); image 1 has 4 rows of states
             (torch.Size([2, 2, 3]), torch.int64, True)
@@ -574,9 +561,8 @@ class PoseModel(nn.Module):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> model.with_support(None, [(16, 12)], shape=(16, 12)) is None  # nothing to add
             True
             >>> int(model.with_support(torch.zeros(1, 2, 4, 8, 6), [(8, 12)], shape=(16, 12)).isinf().sum())
@@ -634,9 +620,8 @@ class RegionModel(PoseModel):
     Examples:
         >>> import torch
         >>> import torchparse as tp
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> region = tp.RegionModel(model)
         >>> edges = torch.rand(1, 1, 16, 12, generator=torch.Generator().manual_seed(0))
         >>> features = torch.cat([edges, torch.zeros(1, region.num_groups, 16, 12)], 1)  # edges, then G label images
@@ -698,9 +683,8 @@ class RegionModel(PoseModel):
 
         Examples:
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> config = tp.RegionModel(model).config()
             >>> sorted(config), config["kind"], config["edge"] == model.config()
             (['colour', 'edge', 'kind'], 'region', True)
@@ -713,9 +697,8 @@ class RegionModel(PoseModel):
 
         Examples:
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> region = tp.RegionModel(model, tp.ColourSettings(bins=4))
             >>> clone = tp.RegionModel.from_config(region.config())
             >>> clone.load_state_dict(region.state_dict())
@@ -740,9 +723,8 @@ class RegionModel(PoseModel):
         Examples:
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> region, features = tp.RegionModel(model), torch.zeros(1, 1 + 2, 16, 12)  # C_e = 1 edge channel, G = 2
             >>> phi = region.unaries(features, sizes=[(16, 12)])
             >>> phi_e = model.crf.unaries(features[:, :1])  # the frozen edge model's responses, computed once
@@ -771,9 +753,8 @@ def model_from_config(config: dict) -> PoseModel:
     Examples:
         >>> import torchparse as tp
         >>> from torchparse.parsing.model import model_from_config
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, num_orientations=4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> edge, region = model_from_config(model.config()), model_from_config(tp.RegionModel(model).config())
         >>> type(edge).__name__, type(region).__name__
         ('PoseModel', 'RegionModel')

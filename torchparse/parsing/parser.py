@@ -106,9 +106,8 @@ class IterativeParser(nn.Module):
         Examples:
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> features, rgb, sizes = parser.prepare([images[0], images[1][:16]])  # padded to the largest
@@ -155,9 +154,8 @@ class IterativeParser(nn.Module):
         Examples:
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> features, rgb, sizes = parser.prepare(images)
@@ -201,9 +199,8 @@ class IterativeParser(nn.Module):
             >>> import numpy as np
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> image, truth = np.zeros((24, 20, 3), np.uint8), np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]])
             >>> results = parser([image], num_samples=3, joints=truth, generator=torch.Generator().manual_seed(0))
@@ -237,9 +234,8 @@ class IterativeParser(nn.Module):
             >>> import torch
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> results = parser.parse_features(*parser.prepare(images), iterations=0)  # the edge parse only
@@ -316,9 +312,8 @@ class IterativeParser(nn.Module):
             >>> import io
             >>> import torch
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> sorted(parser.checkpoint()), parser.checkpoint()["parser"]
             (['model_config', 'parser', 'state_dict'], {'iterations': 1, 'features': {'kind': 'edges', 'blur': 0.0}})
@@ -345,9 +340,8 @@ class IterativeParser(nn.Module):
 
         Examples:
             >>> import torchparse as tp
-            >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-            >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-            >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+            >>> from torchparse.testing import toy_model
+            >>> model = toy_model()
             >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
             >>> clone = tp.IterativeParser.from_checkpoint(parser.checkpoint())
             >>> clone.iterations, clone.features, clone.region_model.config() == parser.region_model.config()
@@ -402,9 +396,8 @@ def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> I
         >>> from pathlib import Path
         >>> import torchparse as tp
         >>> from torchparse.parsing.checkpoint import save_checkpoint
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     save_checkpoint(Path(folder) / "model.pt", parser.checkpoint())
@@ -464,9 +457,8 @@ def region_data(
         >>> from torchparse.data import SyntheticFigures
         >>> from torchparse.data.prepared import prepare
         >>> from torchparse.parsing.parser import region_data
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
         >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
         >>> inputs = region_data(parser, data, iterations=1, with_edge_unaries=True)
@@ -518,9 +510,8 @@ def evaluate_parser(
         >>> from torchparse.data import SyntheticFigures
         >>> from torchparse.data.prepared import prepare
         >>> from torchparse.parsing.parser import evaluate_parser
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
         >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
         >>> scores = evaluate_parser(parser, data)

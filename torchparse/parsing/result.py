@@ -51,9 +51,8 @@ class ParseResult:
         >>> import torch
         >>> import torchparse as tp
         >>> from torchparse.data import SyntheticFigures
-        >>> specs = [tp.PartSpec("body", None, ("a",), ("b",)), tp.PartSpec("tail", "body", ("b",), ("c",))]
-        >>> geometry = tp.PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
-        >>> model = tp.PoseModel(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry, 4, stride=2)
+        >>> from torchparse.testing import toy_model
+        >>> model = toy_model()
         >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
         >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
         >>> [r.iteration for r in results], results[0].label_images is None, results[1].label_images.shape
