@@ -37,6 +37,7 @@ from torchparse.evaluation.metrics import (
     strict_pcp,
     summarize_double_counting,
 )
+from torchparse.parsing.checkpoint import load_checkpoint
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -46,6 +47,15 @@ def validation_sets(data: Path, limit: int | None) -> dict[str, tp.data.JointDat
     lsp = ImageRange(LSPDataset(data / "lsp-train"), 900, 1000)
     sets = {"PARSE": parse, "LSP": lsp}
     return {name: ImageRange(ds, 0, limit) if limit else ds for name, ds in sets.items()}
+
+
+def parser_of(path: str) -> tp.IterativeParser:
+    """The parser of a pipeline checkpoint, or an edge checkpoint's model as a parser of no re-parse."""
+    model, saved = load_checkpoint(path)
+    if isinstance(model, tp.RegionModel):
+        return tp.IterativeParser.from_checkpoint(saved).eval()
+    features = tp.EdgeFeatures(**saved.get("parser", {}).get("features", {}))
+    return tp.IterativeParser(model, tp.RegionModel(model), 0, features).eval()
 
 
 def parsed(parser: tp.IterativeParser, dataset, iterations: int) -> list[tuple]:
@@ -88,6 +98,9 @@ def decode(items: list[tuple], repulsion: tp.Repulsion | None) -> tuple[list[np.
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pretrained", default="people", help="shipped model (default: %(default)s)")
+    p.add_argument(
+        "--checkpoint", default=None, help="a train.py checkpoint instead (model.pt, or edge.pt: its edge parse alone)"
+    )
     p.add_argument("--iterations", type=int, default=None, help="region re-parses (default: the parser's)")
     p.add_argument("--weights", type=float, nargs="+", default=[8.0], help="repulsion weights, nats")
     p.add_argument("--reach", type=float, nargs="+", default=[0.5], help="repulsion reach, part lengths")
@@ -99,7 +112,7 @@ def main() -> int:
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
     torch.set_num_threads(1)
-    parser = tp.pretrained(args.pretrained)
+    parser = tp.pretrained(args.pretrained) if args.checkpoint is None else parser_of(args.checkpoint)
     parser.mirror_test = args.mirror_test
     iterations = parser.iterations if args.iterations is None else args.iterations
     settings = [None, *itertools.product(args.weights, args.reach, args.exclusion)]
