@@ -189,3 +189,17 @@ def test_export_sets_or_drops_the_repulsion_and_the_mirror_test(tmp_path):
     with pytest.raises(SystemExit, match="--repulsion: the repulsion weight must be positive"):
         export_main([shipped, str(tmp_path / "x.pt"), "--repulsion", "0", "0.3", "0.7"])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_an_infinite_weight_rules_out_meeting_poses_without_nan():
+    T, H, W = 4, 4, 4
+    crf = legs_crf(T, 1)
+    rep = tp.Repulsion(crf.skeleton.symmetric_pairs, (2.0, 2.0, 2.0), weight=math.inf, reach=0.6, exclusion=0.6)
+    d = crf.distribution(both_legs_drawn_to_one_place(T, H, W, 1))
+    poses, scores = brute_force(d)
+    values = rep.objective(tp.PoseDistribution(d.unaries.expand(len(poses), -1, -1, -1, -1), d.pairwise), poses)
+    meets = rep.meetings(poses, T)[:, 0]
+    assert not values.isnan().any() and meets.any() and (~meets).any()
+    assert torch.equal(values[~meets], scores[~meets]) and bool((values[meets] == -math.inf).all())
+    found = tp.repelled_argmax(d, rep)
+    assert not rep.meetings(found, T).any()

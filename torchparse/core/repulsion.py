@@ -102,22 +102,23 @@ class Repulsion:
         """``(B,)`` the repelled score of ``poses`` ``(B, K, 3)``: ``score - weight * meetings``."""
         meets = self.meetings(poses, distribution.unaries.shape[2]).sum(-1)
         score = distribution.score(poses)
+        # an infinite weight times no meeting would be nan: only poses that meet pay
         penalty = torch.where(meets > 0, meets.to(score.dtype) * self.weight, torch.zeros_like(score))
         return score - penalty
 
-    def keep_off(self, part_lengths: float, end: Tensor, shape: Sequence[int]) -> Tensor:
-        """Bool ``(B, T, H', W')``: the states whose far end (of a part ``part_lengths`` long) lies
-        within ``exclusion`` times that length of ``end`` ``(B, 2)``."""
+    def keep_off(self, length: float, end: Tensor, shape: Sequence[int]) -> Tensor:
+        """Bool ``(B, T, H', W')`` over a grid of ``shape`` ``(T, H', W')``: the states of a part
+        ``length`` cells long whose far end lies within ``exclusion * length`` of ``end`` ``(B, 2)``."""
         num_t, height, width = shape
         theta = torch.arange(num_t, dtype=torch.float64, device=end.device) * (2 * math.pi / num_t)
-        reach_y = end[:, None, 0] - part_lengths * theta.cos()  # (B, T): anchors whose end is `end`
-        reach_x = end[:, None, 1] - part_lengths * theta.sin()
+        anchor_y = end[:, None, 0] - length * theta.cos()  # (B, T): the anchor whose far end is `end`
+        anchor_x = end[:, None, 1] - length * theta.sin()
         y = torch.arange(height, dtype=torch.float64, device=end.device)
         x = torch.arange(width, dtype=torch.float64, device=end.device)
-        dist2 = (y[None, None, :, None] - reach_y[..., None, None]) ** 2 + (
-            x[None, None, None, :] - reach_x[..., None, None]
+        dist2 = (y[None, None, :, None] - anchor_y[..., None, None]) ** 2 + (
+            x[None, None, None, :] - anchor_x[..., None, None]
         ) ** 2
-        return dist2 < (self.exclusion * part_lengths) ** 2
+        return dist2 < (self.exclusion * length) ** 2
 
 
 def repelled_argmax(distribution: PoseDistribution, repulsion: Repulsion) -> Tensor:
