@@ -18,6 +18,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
+from ..gradmode import records_graph
 from . import fastpaths
 from .pairwise import BinnedPairwise
 from .passing import descend, downward, upward
@@ -142,8 +143,7 @@ class PoseDistribution:
 
     def _records_grad(self) -> bool:
         """Whether a pass run now records a graph (a gradient is on and some input requires one)."""
-        tracked = self.unaries.requires_grad or any(w.requires_grad for w in self.pairwise.weights())
-        return torch.is_grad_enabled() and tracked
+        return records_graph(self.unaries, *self.pairwise.weights())
 
     @property
     def marginals(self) -> Tensor:
@@ -340,7 +340,7 @@ class PoseDistribution:
             True
         """
         weights = self.pairwise.weights()
-        differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in (self.unaries, *weights))
+        differentiable = records_graph(self.unaries, *weights)
         with nullcontext() if differentiable else _AutogradAllowed():
             # one image at a time: the gradient of its own log Z with respect to weights that all
             # images share is that image's expected bin counts, at the cost of one pass in all

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..gradmode import records_graph
 from ..unary.filters import stacked  # the filter bank's stacking of per-part maps, kept beside it
 from . import native
 from .logspace import (
@@ -37,7 +38,6 @@ from .logspace import (
     finite_shift,
     log_norm,
     logsumexp_rows,
-    needs_grad,
     safe_log,
 )
 from .reference import Stage, aligned, extend, marginals_of, reference_message, reference_stage
@@ -117,7 +117,7 @@ def marginals(beliefs: list[Tensor], outside: list[Tensor]) -> tuple[Tensor, Ten
         >>> [round(p, 4) for p in marginals(beliefs, outside)[0].flatten().tolist()]
         [0.25, 0.75]
     """
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (*beliefs, *outside)):
+    if records_graph(*beliefs, *outside):
         return marginals_of(beliefs, outside)
     full = beliefs[0].new_empty(beliefs[0].shape[0], len(beliefs), *beliefs[0].shape[1:])
     for k, (b, o) in enumerate(zip(beliefs, outside, strict=True)):
@@ -137,7 +137,7 @@ def plus_product(x: Tensor, weight: Tensor, y: Tensor) -> Tensor:
         >>> plus_product(torch.ones(2), torch.tensor(2.0), torch.tensor([1.0, 3.0])).tolist()
         [3.0, 7.0]
     """
-    if needs_grad(x, weight, y):
+    if records_graph(x, weight, y):
         return x + weight * y
     return x.addcmul_(weight, y)
 
@@ -240,7 +240,7 @@ def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks 
 
 
 def _differentiable(x: Tensor, stages: list[Stage]) -> bool:
-    return needs_grad(x, *(stage.kernel for stage in stages))
+    return records_graph(x, *(stage.kernel for stage in stages))
 
 
 def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
@@ -282,7 +282,7 @@ def _headroom(x: Tensor, stages: list[Stage]) -> float:
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
     """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
-    if needs_grad(total):
+    if records_graph(total):
         return safe_log(total) + offset
     return total.log_().add_(offset)
 
@@ -436,7 +436,7 @@ def _exact_correlate(out: Tensor, mask: Tensor, ext: Tensor, kernel: Tensor, dim
 def _max_correlate(x: Tensor, stage: Stage) -> Tensor:
     dim, kernel = stage.dim, stage.kernel
     n, length = x.shape[dim], len(stage)
-    if needs_grad(x, kernel):
+    if records_graph(x, kernel):
         ext = aligned(x, stage, n + length - 1)
         out = ext.narrow(dim, 0, n) + kernel[0]
         for q in range(1, length):
@@ -457,7 +457,7 @@ def _max_circulant(x: Tensor, stage: Stage) -> Tensor:
     num_t, w = x.shape[1], stage.kernel
     # ext[:, j + d] = x[:, (j + d) mod T]: the orientations wrapped once
     ext = torch.cat([x, x[:, : num_t - 1]], 1)
-    if needs_grad(x, w):
+    if records_graph(x, w):
         windows = ext.unfold(1, num_t, 1)  # (B, T, H, W, T): windows[b, j, ..., d] = ext[b, j + d]
         return (windows + w).amax(-1)
     if _compiled_fits(x, stage):

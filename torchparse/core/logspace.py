@@ -20,7 +20,6 @@ __all__ = [
     "finite_shift",
     "log_norm",
     "logsumexp_rows",
-    "needs_grad",
     "safe_log",
     "safe_logsumexp",
 ]
@@ -84,20 +83,6 @@ def exp_normal_(z: Tensor) -> Tensor:
     """
     tiny = torch.finfo(z.dtype).tiny
     return F.threshold_(z.clamp_min_(math.log(4 * tiny)).exp_(), 4.5 * tiny, 0.0)
-
-
-def needs_grad(*tensors: Tensor) -> bool:
-    """Whether autograd records an operation on ``tensors`` (else it may run in place).
-
-    Examples:
-        >>> w = torch.zeros(2, requires_grad=True)
-        >>> needs_grad(torch.zeros(2), w), needs_grad(torch.zeros(2))
-        (True, False)
-        >>> with torch.no_grad():
-        ...     needs_grad(w)
-        False
-    """
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 def finite_shift(x: Tensor, dims: int | tuple[int, ...]) -> Tensor:

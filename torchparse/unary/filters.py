@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..gradmode import records_graph
 from .rotation import FilterRotator
 
 __all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses", "stacked"]
@@ -200,7 +201,7 @@ class OrientedFilterBank(nn.Module):
             (torch.Size([1, 1, 2, 2, 3]), True)
         """
         self._check_features(features, check_values)
-        backward = torch.is_grad_enabled() and (features.requires_grad or any(f.requires_grad for f in self.filters))
+        backward = records_graph(features, *self.filters)
         return stacked(len(self), self._responses(features, backward), differentiable=backward)
 
     def _responses(self, features: Tensor, backward: bool) -> Iterator[tuple[int, Tensor]]:
