@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -91,6 +92,8 @@ class ScaleMixture:
             :class:`~torchparse.PoseDistribution` has); their grids may differ.
         log_weights: ``(S,)`` or ``(B, S)``: ``log w_s`` (prior and location normalisation).
 
+    Every value is computed when first read and kept (the members do not change).
+
     Convention:
         Scales are indices ``0 .. S-1`` into ``members``; a pose is the ``(B, K, 3)`` states
         ``(t, y, x)`` on its scale's grid, always given with its scale ``(B,)``.
@@ -124,35 +127,35 @@ class ScaleMixture:
     def _stacked(self, name: str) -> Tensor:
         return torch.stack([getattr(m, name) for m in self.members], -1)  # (B, S)
 
-    @property
+    @cached_property
     def log_partition(self) -> Tensor:
         """``(B,)`` log Z over every scale and pose."""
         return torch.logsumexp(self._stacked("log_partition") + self.log_weights, -1)
 
-    @property
+    @cached_property
     def scale_posterior(self) -> Tensor:
         """``(B, S)`` P(s | I), each row summing to 1."""
         return torch.softmax(self._stacked("log_partition") + self.log_weights, -1)
 
-    @property
+    @cached_property
     def max_score(self) -> Tensor:
         """``(B,)`` the largest ``log w_s + score_s(L)`` of any scale and pose."""
         return (self._stacked("max_score") + self.log_weights).amax(-1)
 
-    @property
+    @cached_property
     def argmax(self) -> tuple[Tensor, Tensor]:
         """``(scale (B,), pose (B, K, 3))``: the most likely scale and pose together."""
         best = (self._stacked("max_score") + self.log_weights).argmax(-1)
         poses = torch.stack([m.argmax for m in self.members])  # (S, B, K, 3)
         return best, poses[best, torch.arange(best.shape[0], device=best.device)]
 
-    @property
+    @cached_property
     def marginals(self) -> list[Tensor]:
         """``S`` tensors ``(B, K, T, H'_s, W'_s)``: P(l_i, s | I); for each part they sum to 1 over all scales."""
         weights = self.scale_posterior
         return [m.marginals * weights[:, s, None, None, None, None] for s, m in enumerate(self.members)]
 
-    @property
+    @cached_property
     def entropy(self) -> Tensor:
         """``(B,)`` the exact entropy ``H(s) + sum_s P(s | I) H(L | s)`` in nats."""
         p = self.scale_posterior
