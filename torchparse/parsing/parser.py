@@ -106,9 +106,9 @@ class IterativeParser(nn.Module):
         Examples:
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> model = parser.edge_model
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> features, rgb, sizes = parser.prepare([images[0], images[1][:16]])  # padded to the largest
             >>> features.shape, rgb.shape, rgb.dtype, sizes
@@ -154,9 +154,9 @@ class IterativeParser(nn.Module):
         Examples:
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> model = parser.edge_model
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> features, rgb, sizes = parser.prepare(images)
             >>> marginals = model.posterior(features, sizes).marginals  # the edge model's soft parse
@@ -199,9 +199,8 @@ class IterativeParser(nn.Module):
             >>> import numpy as np
             >>> import torch
             >>> import torchparse as tp
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
             >>> image, truth = np.zeros((24, 20, 3), np.uint8), np.array([[[8.0, 4.0], [8.0, 10.0], [8.0, 14.0]]])
             >>> results = parser([image], num_samples=3, joints=truth, generator=torch.Generator().manual_seed(0))
             >>> len(results), results[-1].samples.shape, bool(torch.isfinite(results[-1].log_prob).all())
@@ -234,9 +233,9 @@ class IterativeParser(nn.Module):
             >>> import torch
             >>> import torchparse as tp
             >>> from torchparse.data import SyntheticFigures
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> model = parser.edge_model
             >>> images = [e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)]
             >>> results = parser.parse_features(*parser.prepare(images), iterations=0)  # the edge parse only
             >>> len(results), bool(torch.allclose(results[0].log_partition, parser(images)[0].log_partition))
@@ -312,9 +311,8 @@ class IterativeParser(nn.Module):
             >>> import io
             >>> import torch
             >>> import torchparse as tp
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
             >>> sorted(parser.checkpoint()), parser.checkpoint()["parser"]
             (['model_config', 'parser', 'state_dict'], {'iterations': 1, 'features': {'kind': 'edges', 'blur': 0.0}})
             >>> buffer = io.BytesIO()
@@ -340,9 +338,9 @@ class IterativeParser(nn.Module):
 
         Examples:
             >>> import torchparse as tp
-            >>> from torchparse.testing import toy_model
-            >>> model = toy_model()
-            >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> model = parser.edge_model
             >>> clone = tp.IterativeParser.from_checkpoint(parser.checkpoint())
             >>> clone.iterations, clone.features, clone.region_model.config() == parser.region_model.config()
             (1, EdgeFeatures(kind='edges', blur=0.0), True)
@@ -396,9 +394,9 @@ def load_parser(path: str | Path, map_location: str | torch.device = "cpu") -> I
         >>> from pathlib import Path
         >>> import torchparse as tp
         >>> from torchparse.parsing.checkpoint import save_checkpoint
-        >>> from torchparse.testing import toy_model
-        >>> model = toy_model()
-        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> from torchparse.testing import toy_parser
+        >>> parser = toy_parser()
+        >>> model = parser.edge_model
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     save_checkpoint(Path(folder) / "model.pt", parser.checkpoint())
         ...     loaded = tp.load_parser(Path(folder) / "model.pt")
@@ -457,9 +455,9 @@ def region_data(
         >>> from torchparse.data import SyntheticFigures
         >>> from torchparse.data.prepared import prepare
         >>> from torchparse.parsing.parser import region_data
-        >>> from torchparse.testing import toy_model
-        >>> model = toy_model()
-        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> from torchparse.testing import toy_parser
+        >>> parser = toy_parser()
+        >>> model = parser.edge_model
         >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
         >>> inputs = region_data(parser, data, iterations=1, with_edge_unaries=True)
         >>> len(inputs), inputs.features[0].shape, inputs.edge_unaries[0].shape  # C_e + G channels; (K, T, h', w')
@@ -510,9 +508,9 @@ def evaluate_parser(
         >>> from torchparse.data import SyntheticFigures
         >>> from torchparse.data.prepared import prepare
         >>> from torchparse.parsing.parser import evaluate_parser
-        >>> from torchparse.testing import toy_model
-        >>> model = toy_model()
-        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> from torchparse.testing import toy_parser
+        >>> parser = toy_parser()
+        >>> model = parser.edge_model
         >>> data = prepare(list(SyntheticFigures(3, image_size=(24, 20), part_tree=model.tree)), parser.features, True)
         >>> scores = evaluate_parser(parser, data)
         >>> len(scores), scores[0]["joints"].shape, scores[-1]["log_prob"].shape  # edge parse, then 1 re-parse

@@ -51,9 +51,9 @@ class ParseResult:
         >>> import torch
         >>> import torchparse as tp
         >>> from torchparse.data import SyntheticFigures
-        >>> from torchparse.testing import toy_model
-        >>> model = toy_model()
-        >>> parser = tp.IterativeParser(model, tp.RegionModel(model), iterations=1)
+        >>> from torchparse.testing import toy_parser
+        >>> parser = toy_parser()
+        >>> model = parser.edge_model
         >>> results = parser([e.image for e in SyntheticFigures(2, image_size=(24, 20), part_tree=model.tree)])
         >>> [r.iteration for r in results], results[0].label_images is None, results[1].label_images.shape
         ([0, 1], True, torch.Size([2, 2, 24, 20]))
@@ -107,9 +107,9 @@ class ParseResult:
     def map_poses(self) -> Tensor:
         """Long ``(B, K, 3)``: the most likely pose (max-product, on first access; with a
         ``repulsion``, :func:`~torchparse.repelled_argmax`)."""
-        if self.repulsion is None:
-            return self._value("map_poses", lambda: self.distribution.argmax)
-        return self._value("map_poses", lambda: repelled_argmax(self.distribution, self.repulsion))
+        rep = self.repulsion
+        best = (lambda: self.distribution.argmax) if rep is None else (lambda: repelled_argmax(self.distribution, rep))
+        return self._value("map_poses", best)
 
     @property
     def map_joints(self) -> np.ndarray:
