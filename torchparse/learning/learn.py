@@ -61,7 +61,7 @@ class TrainConfig:
         ValueError: optimizer must be 'adam' or 'sgd', got 'lbfgs'
     """
 
-    epochs: int = 6
+    epochs: int = 9
     batch_size: int = 8
     lr: float = 0.02
     weight_decay: float = 1e-3
