@@ -9,6 +9,7 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..learning.config import PipelineConfig
 from ..parsing.parser import IterativeParser
 from ..parsing.pretrained import PRETRAINED
 from ..parsing.scales import ScaleSearch, evaluate_scale_search
@@ -23,7 +24,7 @@ from .common import (
     run_command,
     start,
 )
-from .config import DATASETS, RunConfig, config_from
+from .config import DATASETS, config_from
 from .datasets import load_split
 from .reporting import evaluation_batch, metrics_json, metrics_of, print_report, report
 
@@ -104,16 +105,16 @@ def _scale_search_report(model, data, args: argparse.Namespace) -> list[dict]:
     return [metrics_of(model.edge_model.tree, data, found["joints"], found["log_prob"])]
 
 
-def _data_root(args: argparse.Namespace, config: RunConfig) -> str | None:
+def _data_root(args: argparse.Namespace, config: PipelineConfig) -> str | None:
     """The data set folder to read: ``--root``, else the one the model was trained on, which must
     then be found from here."""
-    if args.root is not None or config.dataset == "synthetic":
+    dataset, root = config.data.dataset, config.data.root
+    if args.root is not None or dataset == "synthetic":
         return args.root
-    root = config.root
     if root is not None and not Path(root).is_dir():
         raise UsageError(
-            f"error: the {config.dataset} folder this model was trained on, {root}, is not found from {Path.cwd()}: "
-            f"pass --root with the {config.dataset} folder"
+            f"error: the {dataset} folder this model was trained on, {root}, is not found from {Path.cwd()}: "
+            f"pass --root with the {dataset} folder"
         )
     return root
 
@@ -130,7 +131,7 @@ def _eval_run(args: argparse.Namespace) -> int:
     if args.validation is not None:
         saved = {**saved, "validation": args.validation}
     config = config_from(saved)
-    if args.split == "validation" and not config.validation:
+    if args.split == "validation" and not config.data.validation:
         raise UsageError("error: --split validation needs --validation N (the run held out no images of this data set)")
     if isinstance(model, IterativeParser):
         if args.iterations is not None:
@@ -138,22 +139,24 @@ def _eval_run(args: argparse.Namespace) -> int:
         features = model.features
     else:
         features = EdgeFeatures(
-            **checkpoint.get("parser", {}).get("features", {"kind": config.features, "blur": config.edge_blur})
+            **checkpoint.get("parser", {}).get(
+                "features", {"kind": config.features.kind, "blur": config.features.edge_blur}
+            )
         )
     data = load_split(config, args.split, root=_data_root(args, config), features=features)
     logger.info(
         "evaluating %s on %d images of the %s %s split",
         args.checkpoint or args.pretrained,
         len(data),
-        config.dataset,
+        config.data.dataset,
         args.split,
     )
+    title = f"{config.data.dataset} {args.split} ({len(data)} images)"
     if args.scale_search:
         metrics = _scale_search_report(model, data, args)
-        title = f"{config.dataset} {args.split} ({len(data)} images), over scales {args.heights[0]}..{args.heights[1]}"
+        title += f", over scales {args.heights[0]}..{args.heights[1]}"
     else:
         metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar)
-        title = f"{config.dataset} {args.split} ({len(data)} images)"
     print_report(metrics, title)
     if args.metrics:
         Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
