@@ -192,7 +192,7 @@ def test_the_usage_page_trains_the_pipeline_in_python(tmp_path, monkeypatch):
     test = doctest.DocTestParser().get_doctest(example, {}, "usage.md", "docs/usage.md", 0)
     runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
     runner.run(test)
-    assert runner.failures == 0 and runner.tries == 6
+    assert runner.failures == 0 and runner.tries == 7
     assert (tmp_path / "runs" / "tiny" / "model.pt").exists()
 
 

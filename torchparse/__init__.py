@@ -23,8 +23,6 @@ from .core.part_tree import PartSpec, PartTree
 from .core.repulsion import Repulsion, repelled_argmax
 from .core.semiring import LogSemiring, MaxSemiring
 from .core.skeleton import HUMAN10_NAMES, Skeleton
-from .learning.config import PipelineConfig
-from .learning.pipeline import train_pipeline
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
 from .parsing.parser import IterativeParser, ParseResult, load_parser
 from .parsing.pose import PartGeometry, fit_geometry
@@ -55,7 +53,6 @@ __all__ = [
     "PartGeometry",
     "PartSpec",
     "PartTree",
-    "PipelineConfig",
     "PoseDistribution",
     "PoseModel",
     "RegionModel",
@@ -78,7 +75,6 @@ __all__ = [
     "parse_maps",
     "pretrained",
     "repelled_argmax",
-    "train_pipeline",
 ]
 
 __version__ = "0.1.0"

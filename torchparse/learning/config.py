@@ -466,7 +466,7 @@ class PipelineConfig:
         for name, (section, part) in _FLAT.items():
             if name in saved:
                 sections[section][part] = saved[name]
-        problems: list[str] = []  # of the sections' own objects, named after the settings' own checks
+        problems: list[str] = []  # refusals of the sections' own objects, which check themselves
         built = {}
         for section, kind in (("data", DataConfig), ("features", FeatureConfig), ("model", ModelConfig)):
             built[section] = kind(**sections[section])
