@@ -30,47 +30,94 @@ def _brute(crf, feats, log_weights):
     return [(poses, scores + log_weights[s]) for s, (poses, scores) in enumerate(brute_force(crf, f) for f in feats)]
 
 
-def test_log_partition_scale_posterior_and_map_equal_brute_force():
-    crf, feats, log_weights, mix = _mixture()
+def _tolerance(dtype):
+    return {"rtol": 1e-9, "atol": 1e-9} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_log_partition_scale_posterior_and_map_equal_brute_force(dtype):
+    crf, feats, log_weights, mix = _mixture(dtype)
     joint = _brute(crf, feats, log_weights)
     log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
-    assert torch.allclose(mix.log_partition[0], log_z)
+    tol = _tolerance(dtype)
+    torch.testing.assert_close(mix.log_partition[0], log_z, **tol)
     posterior = torch.stack([torch.logsumexp(scores, 0) - log_z for _, scores in joint]).exp()
-    assert torch.allclose(mix.scale_posterior[0], posterior)
-    assert torch.allclose(mix.scale_posterior.sum(), torch.tensor(1.0, dtype=torch.float64))
+    torch.testing.assert_close(mix.scale_posterior[0], posterior, **tol)
+    torch.testing.assert_close(mix.scale_posterior.sum(), torch.tensor(1.0, dtype=dtype), **tol)
     best = max(range(len(joint)), key=lambda s: float(joint[s][1].max()))
-    scale, pose = mix.argmax
+    assert mix.argmax.shape == (1, 3, 4) and mix.argmax.dtype == torch.long
+    scale, pose = mix.split(mix.argmax)
     assert int(scale) == best and torch.equal(pose[0], joint[best][0][joint[best][1].argmax()])
-    assert torch.allclose(mix.max_score[0], joint[best][1].max())
-    assert torch.allclose(mix.log_prob(scale, pose), mix.max_score - mix.log_partition)
+    assert torch.equal(mix.mode, mix.argmax)
+    torch.testing.assert_close(mix.max_score[0], joint[best][1].max(), **tol)
+    torch.testing.assert_close(mix.log_prob(mix.argmax), mix.max_score - mix.log_partition, **tol)
+    # the pair forms of one release: the old argmax, sample and log_prob(scales, poses)
+    old_scale, old_pose = mix.map_scale_and_pose
+    assert torch.equal(old_scale, scale) and torch.equal(old_pose, pose)
+    assert torch.equal(mix.log_prob(scale, pose), mix.log_prob(mix.argmax))
 
 
-def test_marginals_are_the_scale_weighted_marginals_and_the_entropy_is_exact():
-    crf, feats, log_weights, mix = _mixture(seed=3)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_log_prob_of_every_scale_and_pose_is_its_brute_force_probability(dtype):
+    """Every (s, L) of every scale, poses that lie off another scale's grid among them."""
+    crf, feats, log_weights, mix = _mixture(dtype, seed=7)
     joint = _brute(crf, feats, log_weights)
     log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
+    for s, (poses, scores) in enumerate(joint):
+        value = mix.join(torch.full((len(poses), 1), s), poses[:, None])  # (N, 1, K, 4): a sample shape (N,)
+        torch.testing.assert_close(mix.log_prob(value)[:, 0], scores - log_z, **_tolerance(dtype))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_marginals_are_the_scale_weighted_marginals_and_the_entropy_is_exact(dtype):
+    crf, feats, log_weights, mix = _mixture(dtype, seed=3)
+    joint = _brute(crf, feats, log_weights)
+    log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
+    tol = _tolerance(dtype)
     entropy = 0.0
+    assert isinstance(mix.marginals, tuple) and len(mix.marginals) == len(SIZES)
     for s, (poses, scores) in enumerate(joint):
         shape = (3, 2, *SIZES[s])
         weight = (torch.logsumexp(scores, 0) - log_z).exp()
-        assert torch.allclose(mix.marginals[s][0], brute_marginals(poses, scores, shape) * weight)
-        p = (scores - log_z).exp()
-        entropy -= float((p * torch.where(p > 0, scores - log_z, torch.zeros_like(p))).sum())
+        torch.testing.assert_close(mix.marginals[s][0], brute_marginals(poses, scores, shape) * weight, **tol)
+        p = (scores - log_z).double().exp()
+        entropy -= float((p * torch.where(p > 0, (scores - log_z).double(), torch.zeros_like(p))).sum())
     per_part = sum(m[0].sum((1, 2, 3)) for m in mix.marginals)
-    assert torch.allclose(per_part, torch.ones(3, dtype=torch.float64))
-    assert math.isclose(float(mix.entropy[0].detach()), entropy, rel_tol=1e-9)
+    torch.testing.assert_close(per_part, torch.ones(3, dtype=dtype), **tol)
+    assert math.isclose(float(mix.entropy[0].detach()), entropy, rel_tol=tol["rtol"] * 10)
+    assert torch.equal(mix.entropy(), mix.entropy) and type(mix.entropy()) is torch.Tensor
 
 
-def test_samples_draw_the_scale_from_its_posterior_and_the_pose_from_that_scale():
-    _, _, _, mix = _mixture(seed=5)
-    scales, poses = mix.sample(4000, torch.Generator().manual_seed(0))
-    assert scales.shape == (4000, 1) and poses.shape == (4000, 1, 3, 3)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_samples_draw_the_scale_from_its_posterior_and_the_pose_from_that_scale(dtype):
+    crf, feats, log_weights, mix = _mixture(dtype, seed=5)
+    drawn = mix.sample(4000, torch.Generator().manual_seed(0))
+    assert drawn.shape == (4000, 1, 3, 4) and drawn.dtype == torch.long
+    scales, poses = mix.split(drawn)
+    assert bool((drawn[..., 0] == scales[..., None]).all())  # one scale for every part of a draw
     frequency = torch.bincount(scales[:, 0], minlength=3).double() / 4000
-    assert torch.allclose(frequency, mix.scale_posterior[0], atol=0.03)
+    assert torch.allclose(frequency, mix.scale_posterior[0].double(), atol=0.03)
     for s, (h, w) in enumerate(SIZES):  # each pose lies on its own scale's grid
         mine = poses[scales[:, 0] == s, 0]
         assert bool((mine[..., 1] < h).all() and (mine[..., 2] < w).all())
         assert torch.isfinite(mix.members[s].score(mine[:1])).all()
+    # each part's frequency at each (s, state) against the brute-force P(l_i, s | I)
+    joint = _brute(crf, feats, log_weights)
+    log_z = torch.logsumexp(torch.cat([scores for _, scores in joint]), 0)
+    for s, (pose_set, scores) in enumerate(joint):
+        shape = (3, 2, *SIZES[s])
+        weight = (torch.logsumexp(scores, 0) - log_z).exp()
+        expected = (brute_marginals(pose_set, scores, shape) * weight).double()
+        mine = poses[scales[:, 0] == s, 0]
+        counts = torch.zeros(shape, dtype=torch.float64)
+        for k in range(3):
+            counts[k].index_put_(tuple(mine[:, k].T), torch.ones(len(mine), dtype=torch.float64), accumulate=True)
+        assert float((counts / 4000 - expected).abs().max()) < 0.03
+    # the pair form of one release, and sample shapes
+    old_scales, old_poses = mix.sample_scales_and_poses(5, torch.Generator().manual_seed(1))
+    again = mix.sample(5, torch.Generator().manual_seed(1))
+    assert torch.equal(mix.join(old_scales, old_poses), again)
+    assert mix.sample().shape == (1, 3, 4) and mix.sample((2, 3)).shape == (2, 3, 1, 3, 4)
 
 
 def test_log_partition_gradient_over_scales_passes_gradcheck():
@@ -87,8 +134,10 @@ def test_log_partition_gradient_over_scales_passes_gradcheck():
 
 def test_bad_mixtures_are_refused():
     crf = make_crf("chain", T=2, C=2)
-    with pytest.raises(ValueError, match="at least one scale"):
+    with pytest.raises(ValueError, match="ScaleMixture needs at least one member"):
         tp.ScaleMixture([], torch.zeros(0))
+    with pytest.raises(TypeError, match="not a torchparse StructuredDistribution"):
+        tp.ScaleMixture([object()], torch.zeros(1))
     with pytest.raises(ValueError, match=r"log_weights must be \(S,\) or \(B, S\) with S = 1"):
         tp.ScaleMixture([crf(torch.zeros(1, 2, 3, 3, dtype=torch.float64))], torch.zeros(2))
 
@@ -100,7 +149,8 @@ def test_the_pyramid_covers_the_asked_heights_and_a_known_height_is_one_scale():
     with pytest.raises(ValueError, match="smaller than the 68 px this model can parse"):
         search.person_heights((60, 40))
     found = search(np.zeros((200, 150, 3), np.uint8), person_height=140, iterations=0)
-    assert found.scale_posterior.tolist() == [1.0] and found.map_axes.shape == (10, 2, 2)
+    assert found.scale_posterior.tolist() == [[1.0]] and found.map_axes.shape == (1, 10, 2, 2)
+    assert found.axes is found.map_axes and found.joints.shape == (1, 14, 2) and found.map_joints is found.joints
 
 
 def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():
@@ -116,14 +166,19 @@ def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():
     assert len(full.person_heights) == 4 and full.reparsed.tolist() == [0, 1, 2, 3]
     assert full.edge_scale_posterior is None
     kept = cascade.reparsed
-    assert kept.tolist() == sorted(edge.scale_posterior.topk(2).indices.tolist())
+    assert kept.tolist() == sorted(edge.scale_posterior[0].topk(2).indices.tolist())
     torch.testing.assert_close(cascade.edge_scale_posterior, edge.scale_posterior.double(), rtol=1e-4, atol=1e-6)
-    posterior = cascade.scale_posterior
+    posterior = cascade.scale_posterior[0]
     dropped = [s for s in range(4) if s not in kept.tolist()]
     assert float(posterior[dropped].abs().sum()) == 0.0 and math.isclose(float(posterior.sum()), 1.0, rel_tol=1e-6)
-    torch.testing.assert_close(posterior[kept], full.scale_posterior[kept] / full.scale_posterior[kept].sum())
-    assert cascade.map_scale in kept.tolist() and set(cascade.sample_scales.tolist()) <= set(kept.tolist())
-    assert cascade.parse_maps.shape == full.parse_maps.shape and cascade.confidence.shape == (10,)
+    full_kept = full.scale_posterior[0, kept]
+    torch.testing.assert_close(posterior[kept], full_kept / full_kept.sum())
+    assert int(cascade.map_scale[0]) in kept.tolist() and set(cascade.sample_scales.flatten().tolist()) <= set(
+        kept.tolist()
+    )
+    assert cascade.samples.shape == (40, 1, 10, 4) and cascade.sample_joints.shape == (40, 1, 14, 2)
+    assert cascade.parse_maps.shape == full.parse_maps.shape and cascade.confidence.shape == (1, 10)
+    assert isinstance(cascade, tp.ParseResult) and isinstance(cascade.distribution, tp.ScaleMixture)
     with pytest.raises(ValueError, match="reparse_scales must be >= 1"):
         tp.ScaleSearch(parser, reparse_scales=0)
 
@@ -142,12 +197,12 @@ def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
         resized = cv2.resize(photo, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
         found = search(resized, iterations=0)
         assert math.isclose(float(found.scale_posterior.sum()), 1.0, rel_tol=1e-5)
-        back = (found.map_joints + 0.5) / np.array([size[0] / photo.shape[1], size[1] / photo.shape[0]]) - 0.5
+        back = (found.joints[0] + 0.5) / np.array([size[0] / photo.shape[1], size[1] / photo.shape[0]]) - 0.5
         # the median joint: resampling may flip one ambiguous limb (im0102's right arm at x2), not the pose
-        error = np.median(np.linalg.norm(back - original.map_joints, axis=1))
+        error = np.median(np.linalg.norm(back - original.joints[0], axis=1))
         assert error < 0.05 * height, f"x{factor}: joints {error:.1f} px from the original's ({height:.0f} px person)"
-        picked = float(found.person_heights[found.map_scale]) / factor
-        assert math.isclose(picked, float(original.person_heights[original.map_scale]), rel_tol=0.2)
+        picked = float(found.person_heights[found.map_scale[0]]) / factor
+        assert math.isclose(picked, float(original.person_heights[original.map_scale[0]]), rel_tol=0.2)
 
 
 def test_the_parse_command_searches_scales_of_a_large_photo_and_says_their_posterior(tmp_path):
@@ -196,9 +251,9 @@ def test_the_scale_search_on_cuda_gives_the_cpu_s_posterior_and_scales():
     cpu = tp.ScaleSearch(parser)(photo, generator=torch.Generator().manual_seed(0), **options)
     on_gpu = tp.ScaleSearch(copy.deepcopy(parser).to("cuda"))
     gpu = on_gpu(photo, generator=torch.Generator("cuda").manual_seed(0), **options)
-    assert gpu.reparsed.tolist() == cpu.reparsed.tolist() and gpu.map_scale == cpu.map_scale
+    assert gpu.reparsed.tolist() == cpu.reparsed.tolist() and gpu.map_scale.tolist() == cpu.map_scale.tolist()
     torch.testing.assert_close(gpu.edge_scale_posterior, cpu.edge_scale_posterior, rtol=1e-3, atol=1e-5)
     torch.testing.assert_close(gpu.scale_posterior.cpu(), cpu.scale_posterior, rtol=1e-3, atol=1e-5)
     torch.testing.assert_close(gpu.log_partition.cpu(), cpu.log_partition, rtol=1e-4, atol=1e-3)
-    assert math.isclose(gpu.log_prob, cpu.log_prob, rel_tol=1e-3, abs_tol=1e-2)
-    assert gpu.sample_joints.shape == (3, 14, 2) and gpu.parse_maps.device.type == "cpu"
+    assert math.isclose(float(gpu.log_prob[0]), float(cpu.log_prob[0]), rel_tol=1e-3, abs_tol=1e-2)
+    assert gpu.sample_joints.shape == (3, 1, 14, 2) and gpu.parse_maps.device.type == "cpu"

@@ -16,10 +16,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from ..core.distribution import part_confidence
 from ..data.images import ImageFiles, image_paths
 from ..evaluation.viz import figure_scale, parse_figure, save_rgb
-from ..parsing.parser import IterativeParser, shown_parse_maps
+from ..parsing.parser import IterativeParser, ParseResult, shown_parse_maps
 from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained
 from ..parsing.scales import ScaleParse, ScaleSearch
@@ -147,29 +146,60 @@ def _confidence_note(path: str, note: str, confidence: np.ndarray) -> str:
     return note
 
 
-def _parse_record(model, name: str, results: list, confidence: np.ndarray, entropy: float) -> dict:
-    """The JSON record of one image's ``results`` (one per iteration): the final MAP joints and
-    parts, each part's confidence ``(K,)`` and the final posterior's entropy."""
-    final = results[-1]
-    pose = final.map_poses[0].cpu().numpy()
-    axes = part_axes(pose, model.geometry.lengths, model.num_orientations, model.stride)
-    step = 2 * math.pi / model.num_orientations
-    cells, steps = _window(model)
-    pose_record = _pose_record(model.tree, final.map_joints[0], axes, pose[:, 0] * step, confidence)
-    for part, (t, y, x) in zip(pose_record["parts"], pose, strict=True):
-        part["state"] = [int(t), int(y), int(x)]
+def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results: list | None = None) -> dict:
+    """The JSON record of one image's parse ``found`` (the final iteration's, or a photo's
+    :class:`~torchparse.ScaleParse`): its MAP joints and parts, each part's ``confidence``
+    ``(K,)``, the entropy, and for a parse at the image's own scale its iterations ``results``
+    (each one's log Z) and each part's state, for a scale search the scales (all in the photo's
+    pixels)."""
+    searched = isinstance(found, ScaleParse)
+    axes = found.axes[0]
+    if searched:
+        angles = angle_of(axes[:, 1] - axes[:, 0])
+    else:
+        pose = found.argmax[0].cpu().numpy()
+        angles = pose[:, 0] * (2 * math.pi / found.model.num_orientations)
+    pose_record = _pose_record(tree, found.joints[0], axes, angles, confidence)
+    if not searched:
+        for part, (t, y, x) in zip(pose_record["parts"], pose, strict=True):
+            part["state"] = [int(t), int(y), int(x)]
+        model = found.model
+        cells, steps = _window(model)
+        return {
+            "image": name,
+            "iterations": len(results) - 1,
+            "log_partition": [float(r.log_partition[0]) for r in results],
+            "entropy": float(found.entropy[0]),
+            **pose_record,
+            "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
+            "uncertainty": (
+                "entropy: of the final P(L | I), in nats; a part's confidence: its marginal probability of lying "
+                f"within {cells} grid cells ({cells * model.stride} pixels) in x and y and {steps} orientation "
+                f"steps ({steps * 360 / model.num_orientations:g} degrees) of its MAP state"
+            ),
+        }
+    reparsed = found.reparsed.tolist()
+    edge = found.edge_scale_posterior
     return {
         "image": name,
-        "iterations": len(results) - 1,
-        "log_partition": [float(r.log_partition[0]) for r in results],
-        "entropy": entropy,
+        "log_partition": float(found.log_partition[0]),
+        "entropy": float(found.entropy[0]),
+        "person_height": float(found.person_heights[found.map_scale[0]]),
+        "scales": [
+            {
+                "person_height": float(h),
+                "posterior": float(p),
+                "reparsed": s in reparsed,
+                **({} if edge is None else {"edge_posterior": float(edge[0, s])}),
+            }
+            for s, (h, p) in enumerate(zip(found.person_heights, found.scale_posterior[0], strict=True))
+        ],
         **pose_record,
-        "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
-        "uncertainty": (
-            "entropy: of the final P(L | I), in nats; a part's confidence: its marginal probability of lying "
-            f"within {cells} grid cells ({cells * model.stride} pixels) in x and y and {steps} orientation steps "
-            f"({steps * 360 / model.num_orientations:g} degrees) of its MAP state"
-        ),
+        "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "
+        "counter-clockwise",
+        "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
+        "a part's confidence: its posterior probability of lying at the MAP scale and within "
+        f"{CONFIDENCE_PIXELS:g} pixels of the resized image and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
     }
 
 
@@ -254,28 +284,30 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
     """Parse one photo over scales and write its picture and JSON (all in the photo's pixels)."""
     tree = search.parser.edge_model.tree  # the region model's too
     found = search(image, args.person_height, args.iterations, args.samples, generator, entropy=True)
-    confidence = found.confidence.numpy()
+    confidence = found.confidence[0].numpy()
+    maps = found.parse_maps[0]
     # the picture at the parse maps' resolution (a large photo at a readable size)
-    shown = found.parse_maps.shape[-2] / image.shape[0]
-    small = cv2.resize(image, found.parse_maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
-    samples = None if found.sample_axes is None else (found.sample_axes + 0.5) * shown - 0.5
+    shown = maps.shape[-2] / image.shape[0]
+    small = cv2.resize(image, maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
+    samples = None if found.sample_axes is None else (found.sample_axes[:, 0] + 0.5) * shown - 0.5
+    map_scale = int(found.map_scale[0])
     edge = found.edge_scale_posterior  # with the cascade, the posterior that chose the scales re-parsed
     chance = (
-        f"{float(found.scale_posterior[found.map_scale]):.2f}"
+        f"{float(found.scale_posterior[0, map_scale]):.2f}"
         if edge is None
-        else f"{float(edge[found.map_scale]):.2f} under the edge model"
+        else f"{float(edge[0, map_scale]):.2f} under the edge model"
     )
     note = _confidence_note(
         path,
-        f"person {float(found.person_heights[found.map_scale]):.0f} px tall (P = {chance} over "
-        f"{len(found.factors)} scales); entropy {float(found.entropy):.1f} nats",
+        f"person {float(found.person_heights[map_scale]):.0f} px tall (P = {chance} over "
+        f"{len(found.factors)} scales); entropy {float(found.entropy[0]):.1f} nats",
         confidence,
     )
     scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
     figure = parse_figure(
         small,
-        found.parse_maps,
-        (found.map_axes + 0.5) * shown - 0.5,
+        maps,
+        (found.axes[0] + 0.5) * shown - 0.5,
         samples,
         names=tree.names,
         confidence=confidence,
@@ -284,38 +316,7 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
     )
     stem = Path(path).stem
     save_rgb(figure, out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_search_record(tree, Path(path).name, found), indent=1))
-
-
-def _search_record(tree, name: str, found: ScaleParse) -> dict:
-    """The JSON record of a photo parsed over scales."""
-    angles = angle_of(found.map_axes[:, 1] - found.map_axes[:, 0])
-    confidence = found.confidence.numpy()
-    return {
-        "image": name,
-        "log_partition": float(found.log_partition),
-        "entropy": float(found.entropy),
-        "person_height": float(found.person_heights[found.map_scale]),
-        "scales": [
-            {
-                "person_height": float(h),
-                "posterior": float(p),
-                "reparsed": s in found.reparsed.tolist(),
-                **(
-                    {}
-                    if found.edge_scale_posterior is None
-                    else {"edge_posterior": float(found.edge_scale_posterior[s])}
-                ),
-            }
-            for s, (h, p) in enumerate(zip(found.person_heights, found.scale_posterior, strict=True))
-        ],
-        **_pose_record(tree, found.map_joints, found.map_axes, angles, confidence),
-        "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "
-        "counter-clockwise",
-        "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
-        "a part's confidence: its posterior probability of lying at the MAP scale and within "
-        f"{CONFIDENCE_PIXELS:g} pixels of the resized image and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
-    }
+    (out / f"{stem}.json").write_text(json.dumps(_record(tree, Path(path).name, found, confidence), indent=1))
 
 
 def _as_read(item: tuple) -> tuple:
@@ -325,17 +326,15 @@ def _as_read(item: tuple) -> tuple:
 def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
     """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``."""
     results = parser([image], args.iterations)
-    model = parser.region_model if len(results) > 1 else parser.edge_model
     final = results[-1]
-    lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
-    best = part_axes(final.map_poses[0].cpu().numpy(), lengths, t, s)
+    model = final.model
     samples = None
     if args.samples:
         # drawn from the final posterior alone, from the upward beliefs its marginals computed
         drawn = final.distribution.sample(args.samples, generator)
+        lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
         samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
-    with torch.inference_mode():
-        confidence = part_confidence(final.marginals, final.map_poses, *_window(model))[0].cpu().numpy()
+    confidence = final.confidence_within(*_window(model))[0].cpu().numpy()
     entropy = float(final.entropy[0])
     stem = Path(path).stem
     scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
@@ -343,7 +342,7 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
     figure = parse_figure(
         image,
         shown_parse_maps(parser, final, image.shape[:2])[0],
-        best,
+        final.axes[0],
         samples,
         names=model.tree.names,
         confidence=confidence,
@@ -351,5 +350,5 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
-    record = _parse_record(model, Path(path).name, results, confidence, entropy)
+    record = _record(model.tree, Path(path).name, final, confidence, results)
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))

@@ -1,6 +1,8 @@
-"""``PoseDistribution``: the tree CRF's P(L | I) as a structured distribution over poses.
+"""``PoseDistribution``: the tree CRF's P(L | I) as a structured distribution over poses, and
+``StructuredDistribution``, the contract it shares with every distribution over poses (a mixture
+over scales, :class:`~torchparse.core.mixture.MixtureDistribution`, among them).
 
-Built from unaries ``(B, K, T, H', W')`` and pairwise terms (a
+A :class:`PoseDistribution` is built from unaries ``(B, K, T, H', W')`` and pairwise terms (a
 :class:`~torchparse.core.pairwise.BinnedPairwise`), it computes what is asked when it is first asked
 and keeps it: log Z, the marginals, the most likely pose, exact samples, the score and
 probability of given poses, and the exact entropy. Every value is differentiable where that
@@ -17,6 +19,7 @@ from functools import cached_property
 
 import torch
 from torch import Tensor
+from torch.distributions import Distribution
 
 from ..gradmode import records_graph
 from . import fastpaths
@@ -25,15 +28,161 @@ from .passing import descend, downward, upward
 from .reference import marginals_of
 from .semiring import DeferredChecks, LogSemiring, MaxSemiring
 
-__all__ = ["PoseDistribution", "marginals_of", "part_confidence"]
+__all__ = ["CallableTensor", "PoseDistribution", "StructuredDistribution", "marginals_of", "part_confidence"]
 
 logger = logging.getLogger(__name__)
 
 _STATE_DIMS = (1, 2, 3)
 
 
-class PoseDistribution:
+class CallableTensor(Tensor):
+    """A tensor that, called with no arguments, gives itself back as a plain tensor.
+
+    :attr:`StructuredDistribution.entropy` is one: read as a value (``d.entropy[b]``) and called
+    as :class:`torch.distributions.Distribution` calls it (``d.entropy()``), both give the same
+    numbers. Operations on it give plain tensors (``__torch_function__`` is disabled), and it
+    pickles and copies as a plain tensor.
+
+    Examples:
+        >>> value = torch.tensor([0.5, 1.5]).as_subclass(CallableTensor)
+        >>> value[1], value(), type(value * 2).__name__, type(value()).__name__
+        (tensor(1.5000), tensor([0.5000, 1.5000]), 'Tensor', 'Tensor')
+    """
+
+    __torch_function__ = torch._C._disabled_torch_function_impl
+
+    def __call__(self) -> Tensor:
+        return self.as_subclass(Tensor)
+
+    def __repr__(self, *, tensor_contents=None) -> str:
+        return repr(self.as_subclass(Tensor))
+
+    def __reduce_ex__(self, protocol):
+        return self.as_subclass(Tensor).__reduce_ex__(protocol)
+
+    def __deepcopy__(self, memo) -> Tensor:
+        return self.as_subclass(Tensor).__deepcopy__(memo)
+
+
+class StructuredDistribution(Distribution):
+    """A distribution over poses for a batch of images: the contract of
+    :class:`PoseDistribution` and of a mixture of such distributions
+    (:class:`~torchparse.core.mixture.MixtureDistribution`).
+
+    A :class:`torch.distributions.Distribution` with ``batch_shape`` ``(B,)`` (one distribution
+    per image) and ``event_shape`` the shape of one pose (``(K, 3)`` for a tree CRF's states
+    ``(t, y, x)``). Every value is computed when first asked for and kept (the inputs do not
+    change). What it gives:
+
+    - :attr:`log_partition` ``(B,)`` log Z, :attr:`marginals`, :attr:`argmax` (the most likely
+      pose; :attr:`mode` is its ``torch.distributions`` name), :attr:`max_score` (its score);
+    - :meth:`score` (unnormalised log-potential) and :meth:`log_prob` ``= score - log Z`` of
+      poses;
+    - :meth:`sample` exact samples, for an int ``n`` (``(n, B, *event)``) or any sample shape;
+    - :attr:`entropy` ``(B,)``: a :class:`CallableTensor`, so that ``d.entropy[b]`` and
+      ``d.entropy()`` (as ``torch.distributions`` calls it) both work.
+
+    An implementation gives :attr:`log_partition`, :attr:`argmax`, :meth:`score`,
+    :meth:`_sample` ``(n, generator) -> (n, B, *event)`` and :meth:`_entropy`, and where it has
+    them :attr:`marginals` and :attr:`max_score`.
+
+    Examples:
+        >>> import torchparse as tp
+        >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+        >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4, stride=2)(torch.randn(2, 1, 8, 8))
+        >>> isinstance(d, torch.distributions.Distribution), d.batch_shape, d.event_shape
+        (True, torch.Size([2]), torch.Size([2, 3]))
+        >>> d.sample().shape, d.sample(5).shape, d.sample((2, 3)).shape
+        (torch.Size([2, 2, 3]), torch.Size([5, 2, 2, 3]), torch.Size([2, 3, 2, 2, 3]))
+        >>> torch.equal(d.mode, d.argmax), torch.equal(d.entropy(), d.entropy), d.entropy[1].shape
+        (True, True, torch.Size([]))
+    """
+
+    arg_constraints: dict = {}  # noqa: RUF012 - torch.distributions reads it; nothing to check
+    has_rsample = False
+
+    def __init__(self, batch_shape: Sequence[int], event_shape: Sequence[int]) -> None:
+        super().__init__(torch.Size(batch_shape), torch.Size(event_shape), validate_args=False)
+
+    @property
+    def log_partition(self) -> Tensor:
+        """``(B,)`` log Z."""
+        raise NotImplementedError
+
+    @property
+    def argmax(self) -> Tensor:
+        """Long ``(B, *event)``: the most likely pose."""
+        raise NotImplementedError
+
+    @property
+    def marginals(self):
+        """The marginal probabilities of each part's states."""
+        raise NotImplementedError(f"{type(self).__name__} keeps no marginals")
+
+    @property
+    def mode(self) -> Tensor:
+        """:attr:`argmax`, under its ``torch.distributions`` name."""
+        return self.argmax
+
+    @property
+    def max_score(self) -> Tensor:
+        """``(B,)`` the score of :attr:`argmax`, the largest of any pose."""
+        return self.score(self.argmax)
+
+    def score(self, value: Tensor) -> Tensor:
+        """``(B,)`` the unnormalised log-potential of poses ``(B, *event)``."""
+        raise NotImplementedError
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        """``log P(value | I)`` = score - log Z of poses ``(*sample_shape, B, *event)``:
+        ``(*sample_shape, B)`` (``-inf`` where nothing is supported)."""
+        extra = value.dim() - 1 - len(self.event_shape) if isinstance(value, Tensor) else 0
+        if extra > 0:  # one score per pose of the batch, each sample in turn
+            flat = value.reshape(-1, *value.shape[extra:])
+            return torch.stack([self.log_prob(v) for v in flat]).view(*value.shape[:extra], -1)
+        log_z = self.log_partition
+        return torch.where(torch.isfinite(log_z), self.score(value) - log_z, torch.full_like(log_z, -math.inf))
+
+    def sample(
+        self, sample_shape: int | Sequence[int] = torch.Size(), generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Exact samples, long ``(*sample_shape, B, *event)`` (no gradient); an int ``n`` is the
+        sample shape ``(n,)``.
+
+        Raises:
+            ValueError: for a count or shape that is not positive.
+        """
+        if isinstance(sample_shape, int) and not isinstance(sample_shape, bool):
+            if sample_shape < 1:
+                raise ValueError(f"the number of samples must be a positive int, got {sample_shape!r}")
+            return self._sample(sample_shape, generator)
+        try:
+            shape = torch.Size(sample_shape)
+        except TypeError:
+            raise ValueError(f"the number of samples must be a positive int or a shape, got {sample_shape!r}") from None
+        if any(size < 1 for size in shape):
+            raise ValueError(f"a sample shape must have positive sizes, got {tuple(shape)}")
+        drawn = self._sample(math.prod(shape), generator)
+        return drawn.view(*shape, *drawn.shape[1:])
+
+    def _sample(self, n: int, generator: torch.Generator | None) -> Tensor:
+        raise NotImplementedError(f"{type(self).__name__} cannot be sampled")
+
+    @cached_property
+    def entropy(self) -> CallableTensor:
+        """``(B,)`` the exact entropy in nats: a :class:`CallableTensor`, also read as
+        ``entropy()``."""
+        return self._entropy().as_subclass(CallableTensor)
+
+    def _entropy(self) -> Tensor:
+        raise NotImplementedError(f"{type(self).__name__} has no entropy")
+
+
+class PoseDistribution(StructuredDistribution):
     """P(L | I) ``= exp(sum_i phi_i(l_i) + sum_i psi_i(l_i, l_parent(i)) - log Z)`` for a batch of images.
+
+    A :class:`StructuredDistribution` (a :class:`torch.distributions.Distribution`) with
+    ``batch_shape`` ``(B,)`` and ``event_shape`` ``(K, 3)``.
 
     Args:
         unaries: ``(B, K, T, H', W')`` log-potentials ``phi`` (``-inf`` forbids a state).
@@ -86,18 +235,7 @@ class PoseDistribution:
         self.pairwise = pairwise
         self.defer_checks = defer_checks
         self.names = None if names is None else list(names)
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        """``(B,)``.
-
-        Examples:
-            >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
-            >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
-            >>> d.batch_shape
-            torch.Size([1])
-        """
-        return self.unaries.shape[:1]
+        super().__init__(unaries.shape[:1], (k, 3))
 
     @property
     def num_parts(self) -> int:
@@ -199,8 +337,9 @@ class PoseDistribution:
 
     @cached_property
     def argmax(self) -> Tensor:
-        """Long ``(B, K, 3)``: the most likely pose (max-product and backtracking). For an image
-        where nothing is supported the pose returned scores ``-inf``.
+        """Long ``(B, K, 3)``: the most likely pose (max-product and backtracking), the MAP pose;
+        :attr:`mode` is the same under its ``torch.distributions`` name. For an image where
+        nothing is supported the pose returned scores ``-inf``.
 
         Examples:
             >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
@@ -226,8 +365,11 @@ class PoseDistribution:
         """
         return self.score(self.argmax)
 
-    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
-        """``n`` exact samples by ancestral sampling: long ``(n, B, K, 3)`` (no gradient).
+    def sample(
+        self, sample_shape: int | Sequence[int] = torch.Size(), generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Exact samples by ancestral sampling: long ``(n, B, K, 3)`` for an int ``n``,
+        ``(*sample_shape, B, K, 3)`` for a shape (one sample ``(B, K, 3)`` by default; no gradient).
 
         The samples descend from the upward beliefs that log Z or the marginals computed, when
         either was asked for first (no upward pass of its own then).
@@ -239,9 +381,16 @@ class PoseDistribution:
             >>> poses = d.sample(5, generator=torch.Generator().manual_seed(0))
             >>> poses.shape, poses.dtype
             (torch.Size([5, 2, 2, 3]), torch.int64)
+            >>> d.sample((2, 3)).shape, d.sample().shape
+            (torch.Size([2, 3, 2, 2, 3]), torch.Size([2, 2, 3]))
+
+        Raises:
+            ValueError: for a count or shape that is not positive, or an image where no pose is
+                supported.
         """
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"the number of samples must be a positive int, got {n!r}")
+        return super().sample(sample_shape, generator)
+
+    def _sample(self, n: int, generator: torch.Generator | None) -> Tensor:
         with torch.no_grad():
             beliefs = self._inside()
             root = beliefs[self.pairwise.root]
@@ -293,17 +442,19 @@ class PoseDistribution:
                 total = total + self.pairwise.score(i, poses[:, i], poses[:, parent], b).to(phi.dtype)
         return total
 
-    def log_prob(self, poses: Tensor) -> Tensor:
-        """``log P(poses | I)`` = score - log Z, ``(B,)`` (``-inf`` where nothing is supported).
+    def log_prob(self, value: Tensor) -> Tensor:
+        """``log P(poses | I)`` = score - log Z of poses ``(B, K, 3)``: ``(B,)``, or of
+        ``(*sample_shape, B, K, 3)``: ``(*sample_shape, B)`` (``-inf`` where nothing is supported).
 
         Examples:
             >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
             >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
             >>> torch.allclose(d.log_prob(torch.tensor([[[1, 2, 3]]])), -torch.tensor(24.0).log())
             True
+            >>> d.log_prob(d.sample(5)).shape
+            torch.Size([5, 1])
         """
-        log_z = self.log_partition
-        return torch.where(torch.isfinite(log_z), self.score(poses) - log_z, torch.full_like(log_z, -math.inf))
+        return super().log_prob(value)
 
     def _check_poses(self, poses: Tensor) -> None:
         batch, k, num_t, height, width = self.unaries.shape
@@ -323,9 +474,11 @@ class PoseDistribution:
     # -- entropy -----------------------------------------------------------------------------------
 
     @cached_property
-    def entropy(self) -> Tensor:
+    def entropy(self) -> CallableTensor:
         """``(B,)`` the exact entropy ``-sum_L P(L | I) log P(L | I)`` in nats, one number for the
-        uncertainty of each image's parse (NaN where nothing is supported).
+        uncertainty of each image's parse (NaN where nothing is supported); a
+        :class:`CallableTensor`: ``d.entropy()`` gives the same numbers, as ``torch.distributions``
+        reads them.
 
         ``H = log Z - E[score]``, the expectation from the gradient of log Z: the marginals for
         the unaries, the expected bin counts for the pairwise weights. Differentiable when a
@@ -338,7 +491,12 @@ class PoseDistribution:
             >>> d = PoseDistribution(torch.zeros(1, 1, 2, 3, 4), pw)  # uniform over 2 * 3 * 4 states
             >>> torch.allclose(d.entropy, torch.tensor([24.0]).log())  # uniform: H = log(number of poses)
             True
+            >>> torch.equal(d.entropy(), d.entropy)
+            True
         """
+        return self._entropy().as_subclass(CallableTensor)
+
+    def _entropy(self) -> Tensor:
         weights = self.pairwise.weights()
         differentiable = records_graph(self.unaries, *weights)
         with nullcontext() if differentiable else _AutogradAllowed():

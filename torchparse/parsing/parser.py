@@ -280,15 +280,15 @@ class IterativeParser(nn.Module):
         """Parse one photo of any size with the person's height a latent variable:
         ``ScaleSearch(self, heights, reparse_scales=reparse_scales)(image, person_height,
         **options)`` (see :class:`~torchparse.ScaleSearch`; ``options``: ``iterations``,
-        ``num_samples``, ``generator``, ``joints``, ``labelled``, ``entropy``); everything in the
-        photo's pixels.
+        ``num_samples``, ``generator``, ``joints``, ``labelled``, ``entropy``); a
+        :class:`~torchparse.ScaleParse` of a batch of one, everything in the photo's pixels.
 
         Examples:
             >>> import numpy as np
             >>> import torchparse as tp
             >>> found = tp.pretrained("people").search_scales(np.zeros((300, 200, 3), np.uint8), iterations=0)
-            >>> found.map_joints.shape, len(found.person_heights) == len(found.scale_posterior)
-            ((14, 2), True)
+            >>> found.joints.shape, found.scale_posterior.shape[-1] == len(found.person_heights)
+            ((1, 14, 2), True)
         """
         return ScaleSearch(self, heights, reparse_scales=reparse_scales)(image, person_height, **options)
 
@@ -300,7 +300,7 @@ class IterativeParser(nn.Module):
         log_prob = None
         if truth is not None:
             log_prob = -model.nll_unaries(posterior.unaries, truth[0], truth[1], posterior.log_partition)
-        return ParseResult(iteration, posterior, model.decode, maps.inside, labels, samples, log_prob, self.repulsion)
+        return ParseResult(iteration, posterior, model, maps.inside, labels, samples, log_prob, self.repulsion)
 
     # -- plain-data form ---------------------------------------------------------------------------
 

@@ -16,10 +16,12 @@ positions. Since every scale's CRF is exact, so is the mixture: ``log Z`` is the
 and the entropy is ``H(s) + sum_s P(s | I) H(L | s)`` (the scales' pose sets are disjoint).
 
 :class:`ScaleMixture` is that distribution over any per-scale distributions (for instance
-:class:`~torchparse.PoseDistribution` objects, as the tests enumerate); :class:`ScaleSearch`
-runs an :class:`~torchparse.IterativeParser` over a photo's pyramid, one scale at a time so that
-memory stays that of the largest scale it parses, and returns a :class:`ScaleParse` in the
-photo's own pixels. By default it is a cascade: the edge model alone scores every scale (its
+:class:`~torchparse.PoseDistribution` objects, as the tests enumerate), a
+:class:`~torchparse.core.mixture.MixtureDistribution` whose members are the scales;
+:class:`ScaleSearch` runs an :class:`~torchparse.IterativeParser` over a photo's pyramid, one
+scale at a time so that memory stays that of the largest scale it parses, and returns a
+:class:`ScaleParse` (a :class:`~torchparse.ParseResult` of the one photo) in the photo's own
+pixels. By default it is a cascade: the edge model alone scores every scale (its
 log Z), and the region model re-parses only the few scales most probable under it; the scales
 left out get weight 0, and the mixture is exact over those kept.
 """
@@ -27,8 +29,7 @@ left out get weight 0, and the mixture is exact over those kept.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from functools import cached_property
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -36,9 +37,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..core.distribution import part_confidence
+from ..core.distribution import StructuredDistribution
+from ..core.mixture import MixtureDistribution, RunningMixture
 from ..core.part_tree import PartTree
-from .pose import PartGeometry, part_axes
+from .pose import PartGeometry
 from .result import ParseResult, shown_parse_maps
 
 __all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
@@ -82,21 +84,22 @@ def figure_height(tree: PartTree, geometry: PartGeometry) -> float:
     return float(reach(root) + max(at_anchor, default=0.0))
 
 
-class ScaleMixture:
-    """``P(L, s | I)``: per-scale distributions joined with log weights ``log w_s`` (see the module).
+class ScaleMixture(MixtureDistribution):
+    """``P(L, s | I)``: per-scale distributions joined with log weights ``log w_s`` (see the
+    module): a :class:`~torchparse.core.mixture.MixtureDistribution` whose members are the scales.
 
     Args:
-        members: ``S`` distributions over the same batch of ``B`` images, one per scale (each with
-            ``log_partition`` ``(B,)``, and for what is asked of the mixture: ``argmax`` and
-            ``max_score``, ``sample``, ``marginals``, ``entropy``, ``score``, as
-            :class:`~torchparse.PoseDistribution` has); their grids may differ.
+        members: ``S`` :class:`~torchparse.core.distribution.StructuredDistribution` objects over
+            the same batch of ``B`` images, one per scale (for instance
+            :class:`~torchparse.PoseDistribution` objects); their grids may differ.
         log_weights: ``(S,)`` or ``(B, S)``: ``log w_s`` (prior and location normalisation).
 
     Every value is computed when first read and kept (the members do not change).
 
     Convention:
-        Scales are indices ``0 .. S-1`` into ``members``; a pose is the ``(B, K, 3)`` states
-        ``(t, y, x)`` on its scale's grid, always given with its scale ``(B,)``.
+        Scales are indices ``0 .. S-1`` into ``members``. A pose of the mixture carries its
+        scale: a long tensor ``(B, K, 4)`` of ``(s, t, y, x)`` per part, ``(t, y, x)`` the state
+        on scale ``s``'s grid (:meth:`split` gives ``(scales (B,), poses (B, K, 3))``).
 
     Examples:
         >>> import torch
@@ -105,97 +108,66 @@ class ScaleMixture:
         >>> crf = tp.TreeCRF(sk, in_channels=1, num_orientations=4, stride=2)
         >>> small, large = crf(torch.randn(1, 1, 8, 8)), crf(torch.randn(1, 1, 12, 12))
         >>> mix = ScaleMixture([small, large], torch.tensor([-math.log(64.0), -math.log(144.0)]))
-        >>> mix.scale_posterior.sum(-1).tolist(), mix.log_partition.shape
-        ([1.0], torch.Size([1]))
-        >>> scale, pose = mix.argmax
-        >>> bool(torch.allclose(mix.log_prob(scale, pose), mix.max_score - mix.log_partition))
+        >>> mix.scale_posterior.sum(-1).tolist(), mix.log_partition.shape, mix.argmax.shape
+        ([1.0], torch.Size([1]), torch.Size([1, 2, 4]))
+        >>> scale, pose = mix.split(mix.argmax)
+        >>> bool(torch.allclose(mix.log_prob(mix.argmax), mix.max_score - mix.log_partition))
         True
     """
 
-    def __init__(self, members: Sequence, log_weights: Tensor) -> None:
-        if len(members) == 0:
-            raise ValueError("a scale mixture needs at least one scale")
-        log_weights = torch.as_tensor(log_weights)
-        if log_weights.shape[-1] != len(members) or log_weights.dim() > 2:
-            raise ValueError(
-                f"log_weights must be (S,) or (B, S) with S = {len(members)}, got {tuple(log_weights.shape)}"
-            )
-        self.members = list(members)
-        first = self.members[0].log_partition
-        self.log_weights = log_weights.to(first.device, first.dtype).expand(first.shape[0], len(self.members))
-
-    def _stacked(self, name: str) -> Tensor:
-        return torch.stack([getattr(m, name) for m in self.members], -1)  # (B, S)
-
-    @cached_property
-    def log_partition(self) -> Tensor:
-        """``(B,)`` log Z over every scale and pose."""
-        return torch.logsumexp(self._stacked("log_partition") + self.log_weights, -1)
-
-    @cached_property
+    @property
     def scale_posterior(self) -> Tensor:
-        """``(B, S)`` P(s | I), each row summing to 1."""
-        return torch.softmax(self._stacked("log_partition") + self.log_weights, -1)
+        """``(B, S)`` P(s | I): :attr:`member_posterior` under the scales' name."""
+        return self.member_posterior
 
-    @cached_property
-    def max_score(self) -> Tensor:
-        """``(B,)`` the largest ``log w_s + score_s(L)`` of any scale and pose."""
-        return (self._stacked("max_score") + self.log_weights).amax(-1)
+    @property
+    def map_scale_and_pose(self) -> tuple[Tensor, Tensor]:
+        """``(scale (B,), pose (B, K, 3))``: :meth:`split` of :attr:`argmax` (the pair that
+        ``argmax`` was; an alias kept for one release)."""
+        return self.split(self.argmax)
 
-    @cached_property
-    def argmax(self) -> tuple[Tensor, Tensor]:
-        """``(scale (B,), pose (B, K, 3))``: the most likely scale and pose together."""
-        best = (self._stacked("max_score") + self.log_weights).argmax(-1)
-        poses = torch.stack([m.argmax for m in self.members])  # (S, B, K, 3)
-        return best, poses[best, torch.arange(best.shape[0], device=best.device)]
-
-    @cached_property
-    def marginals(self) -> list[Tensor]:
-        """``S`` tensors ``(B, K, T, H'_s, W'_s)``: P(l_i, s | I); for each part they sum to 1 over all scales."""
-        weights = self.scale_posterior
-        return [m.marginals * weights[:, s, None, None, None, None] for s, m in enumerate(self.members)]
-
-    @cached_property
-    def entropy(self) -> Tensor:
-        """``(B,)`` the exact entropy ``H(s) + sum_s P(s | I) H(L | s)`` in nats."""
-        p = self.scale_posterior
-        scale_entropy = -(p * torch.where(p > 0, p.log(), torch.zeros_like(p))).sum(-1)
-        conditional = torch.where(p > 0, p * self._stacked("entropy"), torch.zeros_like(p)).sum(-1)
-        return scale_entropy + conditional
-
-    def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-        """``n`` exact samples: ``(scales (n, B), poses (n, B, K, 3))``, the scale drawn first."""
-        scales = torch.multinomial(self.scale_posterior, n, replacement=True, generator=generator).T  # (n, B)
-        poses: Tensor | None = None
-        for s in scales.unique().tolist():  # each scale drawn gives as many poses as it was drawn
-            drawn = scales == s  # (n, B)
-            own = self.members[s].sample(int(drawn.sum(0).max()), generator)  # (count, B, K, 3)
-            rank = (drawn.cumsum(0) - 1).clamp(min=0).to(own.device)  # the j-th draw of s in a column: sample j
-            picked = own.gather(0, rank[..., None, None].expand(n, *own.shape[1:]))
-            # each draw belongs to one scale: a later scale overwrites the first one's picks where it is drawn
-            poses = picked if poses is None else torch.where(drawn[..., None, None].to(own.device), picked, poses)
-        return scales, poses
-
-    def log_prob(self, scales: Tensor, poses: Tensor) -> Tensor:
-        """``(B,)`` log P(L, s | I) of poses ``(B, K, 3)`` at scales ``(B,)``."""
-        scores = torch.stack([m.score(poses) for m in self.members], -1)  # (B, S); a pose off a grid is not read
-        picked = scores.gather(-1, scales.view(-1, 1)).squeeze(-1)
-        return picked + self.log_weights.gather(-1, scales.view(-1, 1)).squeeze(-1) - self.log_partition
+    def sample_scales_and_poses(self, n: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """``(scales (n, B), poses (n, B, K, 3))``: :meth:`split` of ``sample(n)`` (the pair that
+        ``sample`` was; an alias kept for one release)."""
+        return self.split(self.sample(n, generator))
 
 
-class _ScaleSummary:
+class _ScaleSummary(StructuredDistribution):
     """What the mixture needs of one scale's final parse, kept after the parse itself is dropped
-    (its maps are the memory of a whole scale): log Z, the MAP pose and score, the samples drawn."""
+    (its maps are the memory of a whole scale): log Z, the MAP pose and score, the samples drawn,
+    and the entropy when asked for."""
 
     def __init__(self, result: ParseResult, entropy: bool = False) -> None:
         distribution = result.distribution
-        self.entropy = result.entropy.detach() if entropy else None
-        self.log_partition = result.log_partition.detach()
-        self.argmax = result.map_poses
-        self.max_score = distribution.score(self.argmax).detach()
+        self._kept_entropy = result.entropy.detach() if entropy else None
+        self._log_partition = result.log_partition.detach()
+        self._argmax = result.argmax
+        self._max_score = distribution.score(self._argmax).detach()
         self._samples = result.samples
+        super().__init__(self._argmax.shape[:1], self._argmax.shape[1:])
 
-    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+    @property
+    def log_partition(self) -> Tensor:
+        return self._log_partition
+
+    @property
+    def argmax(self) -> Tensor:
+        return self._argmax
+
+    @property
+    def max_score(self) -> Tensor:
+        return self._max_score
+
+    @property
+    def marginals(self):
+        raise NotImplementedError("a scale's marginals are dropped after its parse (the parse maps hold their mixture)")
+
+    def _entropy(self) -> Tensor:
+        if self._kept_entropy is None:
+            raise ValueError("this scale kept no entropy (parse with entropy=True)")
+        return self._kept_entropy
+
+    def _sample(self, n: int, generator: torch.Generator | None) -> Tensor:
         if self._samples is None or self._samples.shape[0] < n:
             raise ValueError(
                 f"this scale kept {0 if self._samples is None else self._samples.shape[0]} samples, not {n}"
@@ -203,51 +175,176 @@ class _ScaleSummary:
         return self._samples[:n]
 
 
-class ScaleParse:
-    """One photo parsed over a pyramid of scales (:class:`ScaleSearch`); everything in the photo's
-    own pixels.
+class _DroppedScale(StructuredDistribution):
+    """A scale the cascade did not re-parse: in the mixture with weight 0 (``log w_s = -inf``)."""
 
-    Attributes:
-        factors: ``(S,)`` the resize factor of each scale (resized size / photo size).
-        person_heights: ``(S,)`` the person height in photo pixels each scale searches.
-        mixture: the :class:`ScaleMixture` of the scales' final parses (batch of one image).
-        scale_posterior: ``(S,)`` P(s | I) (0 at the scales the cascade did not re-parse).
-        reparsed: ``(k,)`` the scales parsed by the whole pipeline (every scale without a cascade).
-        edge_scale_posterior: ``(S,)`` float64 P(s | I) under the edge model alone, which chose
-            the scales re-parsed (``None`` without a cascade).
-        log_partition: log Z over every scale and pose (a 0-dim tensor).
-        map_scale: the scale of the most likely ``(s, L)``.
-        map_joints: ``(J, 2)`` float64 its keypoints ``(x, y)``.
-        map_axes: ``(K, 2, 2)`` each part's anchor and far end ``(x, y)``.
-        confidence: ``(K,)`` each part's posterior mass near its MAP state at the MAP scale
-            (:func:`~torchparse.core.distribution.part_confidence`), times P(map_scale | I): the
-            probability that the part lies there and at that scale.
-        parse_maps: ``(K, h, w)`` P(part covers pixel | I) over every scale, at the photo's size
-            (or its longest side capped by ``maps_side``).
-        sample_scales, sample_joints, sample_axes: ``(n,)``, ``(n, J, 2)`` and ``(n, K, 2, 2)``:
-            poses drawn from P(L, s | I) (``None`` unless asked for).
-        entropy: the exact entropy of P(L, s | I) in nats (``None`` unless asked for).
-        log_prob: log P(L_gt | I) of given ground-truth joints, ``logsumexp_s (log P(s | I) +
-            log P(L_gt at scale s | I, s))``: the pose in photo pixels at any scale (``None``
-            unless given; ``-inf`` where no scale supports it).
-    """
-
-    def __init__(self, **values) -> None:
-        self.__dict__.update(values)
-
-    @property
-    def scale_posterior(self) -> Tensor:
-        return self.mixture.scale_posterior[0]
+    def __init__(self, parts: int, device: torch.device) -> None:
+        self._device = device
+        super().__init__((1,), (parts, 3))
 
     @property
     def log_partition(self) -> Tensor:
-        return self.mixture.log_partition[0]
+        return torch.full((1,), -math.inf, device=self._device)
+
+    @property
+    def max_score(self) -> Tensor:
+        return torch.full((1,), -math.inf, device=self._device)
+
+    @property
+    def argmax(self) -> Tensor:
+        return torch.zeros(1, self.event_shape[0], 3, dtype=torch.long, device=self._device)
+
+    def _entropy(self) -> Tensor:
+        return torch.zeros(1, device=self._device)
+
+    def score(self, value: Tensor) -> Tensor:
+        return torch.full(value.shape[:1], -math.inf, device=value.device)
+
+    def _sample(self, n: int, generator: torch.Generator | None) -> Tensor:
+        raise ValueError("a scale that was not re-parsed has weight 0 and is never drawn")
+
+
+class ScaleParse(ParseResult):
+    """One photo parsed over a pyramid of scales (:class:`ScaleSearch`): a
+    :class:`~torchparse.ParseResult` of a batch of one, everything in the photo's own pixels,
+    with the scales' own values besides. Its distribution is the :class:`ScaleMixture` of the
+    scales' final parses, whose poses carry their scale (``(s, t, y, x)`` per part).
+
+    Attributes:
+        iteration: the number of region re-parses at each scale.
+        distribution: the :class:`ScaleMixture` (``mixture`` is the same).
+        log_partition: ``(1,)`` log Z over every scale and pose.
+        argmax: long ``(1, K, 4)`` the most likely ``(s, L)``, ``(s, t, y, x)`` per part.
+        joints: ``(1, J, 2)`` float64 its keypoints ``(x, y)`` (alias ``map_joints``).
+        axes: ``(1, K, 2, 2)`` each part's anchor and far end ``(x, y)`` (alias ``map_axes``).
+        confidence: ``(1, K)`` each part's posterior mass near its MAP state at the MAP scale
+            (:func:`~torchparse.core.distribution.part_confidence`), times P(map_scale | I): the
+            probability that the part lies there and at that scale.
+        parse_maps: ``(1, K, h, w)`` P(part covers pixel | I) over every scale, at the photo's
+            size (or its longest side capped by ``maps_side``).
+        samples: long ``(n, 1, K, 4)`` draws of ``(s, L)`` from P(L, s | I), ``sample_joints``
+            ``(n, 1, J, 2)`` and ``sample_axes`` ``(n, 1, K, 2, 2)`` their keypoints and axes
+            (``None`` unless asked for).
+        entropy: ``(1,)`` the exact entropy of P(L, s | I) in nats (``None`` unless asked for).
+        log_prob: ``(1,)`` float64 log P(L_gt | I) of given ground-truth joints,
+            ``logsumexp_s (log P(s | I) + log P(L_gt at scale s | I, s))``: the pose in photo
+            pixels at any scale (``None`` unless given; ``-inf`` where no scale supports it).
+        factors: ``(S,)`` the resize factor of each scale of the pyramid (resized size / photo
+            size).
+        person_heights: ``(S,)`` the person height in photo pixels each scale searches.
+        reparsed: ``(k,)`` the scales parsed by the whole pipeline (every scale without a cascade).
+        scale_posterior: ``(1, S)`` P(s | I) (0 at the scales the cascade did not re-parse).
+        edge_scale_posterior: ``(1, S)`` float64 P(s | I) under the edge model alone, which chose
+            the scales re-parsed (``None`` without a cascade).
+        map_scale: long ``(1,)`` the scale of the most likely ``(s, L)``.
+        sample_scales: long ``(n, 1)`` the scales of :attr:`samples` (``None`` without).
+
+    The marginals of the scales are not kept (each scale's parse is dropped once its values are
+    read): :attr:`parse_maps` holds their mixture.
+    """
+
+    def __init__(
+        self,
+        *,
+        mixture: ScaleMixture,
+        iteration: int,
+        joints: np.ndarray,
+        axes: np.ndarray,
+        confidence: Tensor,
+        parse_maps: Tensor,
+        factors: Tensor,
+        person_heights: Tensor,
+        reparsed: Tensor,
+        edge_scale_posterior: Tensor | None,
+        samples: Tensor | None = None,
+        sample_joints: np.ndarray | None = None,
+        sample_axes: np.ndarray | None = None,
+        log_prob: Tensor | None = None,
+        entropy: Tensor | None = None,
+    ) -> None:
+        super().__init__(iteration, mixture, None, None, samples=samples, log_prob=log_prob)
+        self.factors = factors
+        self.person_heights = person_heights
+        self.reparsed = reparsed
+        self.edge_scale_posterior = edge_scale_posterior
+        self._values.update(
+            joints=joints,
+            axes=axes,
+            confidence=confidence,
+            parse_maps=parse_maps,
+            sample_joints=sample_joints,
+            sample_axes=sample_axes,
+            entropy=entropy,
+        )
+
+    @property
+    def mixture(self) -> ScaleMixture:
+        """:attr:`distribution`, the :class:`ScaleMixture` of the scales."""
+        return self.distribution
+
+    @property
+    def scale_posterior(self) -> Tensor:
+        """``(1, S)`` P(s | I)."""
+        return self.mixture.scale_posterior
+
+    @property
+    def map_scale(self) -> Tensor:
+        """Long ``(1,)``: the scale of :attr:`argmax`."""
+        return self.mixture.split(self.argmax)[0]
+
+    @property
+    def sample_scales(self) -> Tensor | None:
+        """Long ``(n, 1)``: the scales of :attr:`samples` (``None`` without)."""
+        return None if self.samples is None else self.mixture.split(self.samples)[0]
+
+    def confidence_within(self, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+        raise NotImplementedError(
+            "the scales' marginals are not kept: the confidence is in the search's window (ScaleSearch's "
+            "confidence_window)"
+        )
+
+    def __getstate__(self) -> dict:
+        """Every value (a pickled result carries no distribution)."""
+        _ = self.log_partition, self.argmax
+        return {**self.__dict__, "distribution": None, "model": None, "_parse_maps": None}
 
     def __repr__(self) -> str:
+        scale = int(self.map_scale[0])
         return (
-            f"ScaleParse(scales={len(self.factors)}, map_scale={self.map_scale}, "
-            f"person_height={self.person_heights[self.map_scale]:.0f} px)"
+            f"ScaleParse(scales={len(self.factors)}, map_scale={scale}, "
+            f"person_height={float(self.person_heights[scale]):.0f} px)"
         )
+
+
+@dataclass(frozen=True)
+class _ScaleRequest:
+    """What each scale of one photo's search is asked for (the same at every scale)."""
+
+    count: int  # scales in the pyramid
+    maps_size: tuple[int, int]
+    iterations: int
+    num_samples: int
+    generator: torch.Generator | None
+    joints: np.ndarray | None  # (J, 2) ground truth in the photo's pixels
+    labelled: np.ndarray | None  # (J,)
+    entropy: bool
+
+
+@dataclass
+class _ScaleRecord:
+    """One scale's parse reduced to what the mixture and the outputs need, in the photo's pixels
+    (batch of one); a dropped scale has its factor, summary and weights alone."""
+
+    factor: tuple[float, float]
+    summary: StructuredDistribution  # a _ScaleSummary or a _DroppedScale
+    log_weight: float
+    truth: float | None  # log P(L_gt | I, s)
+    joints: np.ndarray | None = None  # (1, J, 2)
+    axes: np.ndarray | None = None  # (1, K, 2, 2)
+    confidence: Tensor | None = None  # (1, K)
+    parse_maps: Tensor | None = None  # (1, K, h, w), dropped once added to the running mixture
+    sample_joints: np.ndarray | None = None  # (n, 1, J, 2)
+    sample_axes: np.ndarray | None = None  # (n, 1, K, 2, 2)
 
 
 class ScaleSearch(nn.Module):
@@ -290,9 +387,11 @@ class ScaleSearch(nn.Module):
         >>> search = tp.ScaleSearch(tp.pretrained("people"))
         >>> [round(h) for h in search.person_heights((600, 400))]  # a 600 x 400 photo: 60 .. 600 px people
         [600, 424, 300, 212, 150, 106, 75]
-        >>> found = search(np.zeros((300, 200, 3), np.uint8), iterations=0)
-        >>> found.map_joints.shape, round(float(found.scale_posterior.sum()), 4), found.parse_maps.shape
-        ((14, 2), 1.0, torch.Size([10, 300, 200]))
+        >>> found = search(np.zeros((300, 200, 3), np.uint8), iterations=0)  # a batch of one photo
+        >>> found.joints.shape, round(float(found.scale_posterior.sum()), 4), found.parse_maps.shape
+        ((1, 14, 2), 1.0, torch.Size([1, 10, 300, 200]))
+        >>> found.scale_posterior.shape == (1, len(found.person_heights)), found.map_scale.shape
+        (True, torch.Size([1]))
     """
 
     def __init__(
@@ -362,7 +461,7 @@ class ScaleSearch(nn.Module):
         """Parse one photo ``(H, W, 3)`` over the pyramid (or at ``person_height`` pixels);
         ``joints`` ``(J, 2)`` (and ``labelled`` ``(J,)``): ground truth in photo pixels, for
         ``log_prob``; ``entropy``: also the exact entropy of P(L, s | I) (each scale's costs about
-        three times its marginals)."""
+        three times its marginals). A :class:`ScaleParse`, a batch of one."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
@@ -373,51 +472,44 @@ class ScaleSearch(nn.Module):
         reparsed = sorted(first_pass) if first_pass is not None else list(range(len(heights)))
         maps_scale = min(1.0, self.maps_side / max(size))
         maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
-        scales, maps = [], _RunningMixture()  # the maps summed as they come: one scale's maps in memory
+        request = _ScaleRequest(len(heights), maps_size, iterations, num_samples, generator, joints, labelled, entropy)
+        records: list[_ScaleRecord] = []
+        maps = RunningMixture()  # the maps summed as they come: one scale's maps in memory
         for k, h in enumerate(heights):
             if k not in reparsed:
                 edge = self.parser.edge_model
-                scales.append(_dropped_scale(size, self.reference_height / h, len(edge.tree.parts), edge.device))
+                records.append(_dropped_scale(size, self.reference_height / h, len(edge.tree.parts), edge.device))
                 continue
-            scales.append(
-                self._parse_scale(
-                    image,
-                    h,
-                    len(heights),
-                    maps_size,
-                    iterations,
-                    num_samples,
-                    generator,
-                    joints,
-                    labelled,
-                    entropy,
-                    None if first_pass is None else first_pass.pop(k),
-                )
-            )
-            maps.add(
-                scales[-1]["log_weight"] + float(scales[-1]["summary"].log_partition[0]), scales[-1].pop("parse_maps")
-            )
-        mixture = ScaleMixture([s["summary"] for s in scales], torch.tensor([s["log_weight"] for s in scales]))
+            record = self._parse_scale(image, h, request, None if first_pass is None else first_pass.pop(k))
+            maps.add(record.log_weight + float(record.summary.log_partition[0]), record.parse_maps)
+            record.parse_maps = None
+            records.append(record)
+        mixture = ScaleMixture([r.summary for r in records], torch.tensor([r.log_weight for r in records]))
         posterior = mixture.scale_posterior[0]
-        map_scale = int(mixture.argmax[0][0])
-        best = scales[map_scale]
-        sampled = _mixture_samples(mixture, scales, num_samples, generator) if num_samples else (None, None, None)
+        map_scale = int(mixture.split(mixture.argmax)[0][0])
+        best = records[map_scale]
+        samples, sample_joints, sample_axes = (
+            _mixture_samples(mixture, records, num_samples, generator) if num_samples else (None, None, None)
+        )
+        truth = None
+        if joints is not None:
+            truth = mixture.marginal_log_prob(torch.tensor([[r.truth for r in records]], dtype=torch.float64))
         return ScaleParse(
-            factors=torch.tensor([s["factor"][0] for s in scales]),
-            person_heights=torch.tensor(heights),
             mixture=mixture,
+            iteration=iterations,
+            joints=best.joints,
+            axes=best.axes,
+            confidence=best.confidence * float(posterior[map_scale]),
+            parse_maps=maps.value(),
+            factors=torch.tensor([r.factor[0] for r in records]),
+            person_heights=torch.tensor(heights),
             reparsed=torch.tensor(reparsed),
             edge_scale_posterior=edge_posterior,
-            map_scale=map_scale,
-            map_joints=best["joints"],
-            map_axes=best["axes"],
-            confidence=best["confidence"] * float(posterior[map_scale]),
-            parse_maps=maps.value(),
-            sample_scales=sampled[0],
-            sample_joints=sampled[1],
-            sample_axes=sampled[2],
-            log_prob=None if joints is None else _truth_log_prob([s["truth"] for s in scales], posterior),
-            entropy=mixture.entropy[0] if entropy else None,
+            samples=samples,
+            sample_joints=sample_joints,
+            sample_axes=sample_axes,
+            log_prob=truth,
+            entropy=mixture.entropy() if entropy else None,
         )
 
     def _scales_to_reparse(self, image, heights, iterations) -> tuple[dict | None, Tensor | None]:
@@ -425,21 +517,24 @@ class ScaleSearch(nn.Module):
         scale, its log Z from the upward pass, with the same weights; the ``reparse_scales`` most
         probable scales, each with its prepared inputs and edge responses for the whole pipeline
         (only those are kept: at most ``reparse_scales`` scales' responses in memory), and the
-        edge model's posterior ``(S,)`` over the scales."""
+        edge model's posterior ``(1, S)`` over the scales."""
         if iterations == 0 or self.reparse_scales is None or self.reparse_scales >= len(heights):
             return None, None
         edge = self.parser.edge_model
-        log_posterior, kept = [], {}
+        log_partitions, log_weights, kept = [], [], {}
         for k, h in enumerate(heights):
             resized, features, rgb, sizes = self._inputs(image, h)
             responses = self.parser.edge_responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
-            log_z = edge.crf.distribution(support).log_partition
-            log_posterior.append(float(log_z[0]) + self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
+            log_partitions.append(float(edge.crf.distribution(support).log_partition[0]))
+            log_weights.append(self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
             kept[k] = (resized, features, rgb, sizes, responses)
             if len(kept) > self.reparse_scales:
-                del kept[min(kept, key=lambda j: log_posterior[j])]
-        return kept, torch.softmax(torch.tensor(log_posterior, dtype=torch.float64), 0)
+                del kept[min(kept, key=lambda j: log_partitions[j] + log_weights[j])]
+        posterior = MixtureDistribution.posterior_of(
+            torch.tensor([log_partitions], dtype=torch.float64), torch.tensor([log_weights], dtype=torch.float64)
+        )
+        return kept, posterior
 
     def _inputs(self, image: np.ndarray, height: float) -> tuple[np.ndarray, Tensor, Tensor, list]:
         """The photo resized for people ``height`` pixels tall, and the parser's inputs of it on the
@@ -459,36 +554,41 @@ class ScaleSearch(nn.Module):
             + self.scale_bias * math.log(resized[0] / size[0])
         )
 
-    def _parse_scale(
-        self, image, height, count, maps_size, iterations, num_samples, generator, joints, labelled, entropy, first
-    ) -> dict:
+    def _parse_scale(self, image: np.ndarray, height: float, request: _ScaleRequest, first) -> _ScaleRecord:
         """One scale's parse, reduced to what the mixture and the outputs need (in photo pixels):
         the parse itself, with its maps at the scale's resolution, is dropped on return.
         ``first``: the cascade's first pass at this scale (see :meth:`_scales_to_reparse`)."""
         size = image.shape[:2]
         resized, features, rgb, sizes, responses = (*self._inputs(image, height), None) if first is None else first
         scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
-        truth = None if joints is None else _from_photo(joints, scale)[None]
-        truth_labelled = None if labelled is None else np.asarray(labelled)[None]
+        truth = None if request.joints is None else _from_photo(request.joints, scale)[None]
+        truth_labelled = None if request.labelled is None else np.asarray(request.labelled)[None]
         results = self.parser.parse_features(
-            features, rgb, sizes, iterations, num_samples, truth, truth_labelled, generator, responses
+            features,
+            rgb,
+            sizes,
+            request.iterations,
+            request.num_samples,
+            truth,
+            truth_labelled,
+            request.generator,
+            responses,
         )
         final = results[-1]
         model = self.parser.region_model if len(results) > 1 else self.parser.edge_model
-        samples = None if final.samples is None else final.samples[:, 0]
-        return {
-            "factor": scale,
-            "summary": _ScaleSummary(final, entropy),
-            "log_weight": self._log_weight(count, model, size, resized.shape[:2]),
-            "joints": _to_photo(final.map_joints[0], scale),
-            "axes": _to_photo(_axes(final.map_poses[0], model), scale),
-            "confidence": part_confidence(final.marginals, final.map_poses, *self.confidence_window)[0].float().cpu(),
+        return _ScaleRecord(
+            factor=scale,
+            summary=_ScaleSummary(final, request.entropy),
+            log_weight=self._log_weight(request.count, model, size, resized.shape[:2]),
+            truth=None if final.log_prob is None else float(final.log_prob[0]),
+            joints=_to_photo(final.joints, scale),
+            axes=_to_photo(final.axes, scale),
+            confidence=final.confidence_within(*self.confidence_window).float().cpu(),
             # the final maps are only shown: painted on the coarse grid where there is one
-            "parse_maps": _resized_maps(shown_parse_maps(self.parser, final, resized.shape[:2])[0], maps_size),
-            "sample_joints": None if samples is None else _to_photo(model.decode(samples), scale),
-            "sample_axes": None if samples is None else _to_photo(_axes(samples, model), scale),
-            "truth": None if final.log_prob is None else float(final.log_prob[0]),
-        }
+            parse_maps=_resized_maps(shown_parse_maps(self.parser, final, resized.shape[:2]), request.maps_size),
+            sample_joints=None if final.samples is None else _to_photo(final.sample_joints, scale),
+            sample_axes=None if final.samples is None else _to_photo(final.sample_axes, scale),
+        )
 
 
 def _resized_size(size: tuple[int, int], factor: float) -> tuple[int, int]:
@@ -500,38 +600,15 @@ def _resized(image: np.ndarray, factor: float) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
 
 
-class _DroppedScale:
-    """A scale the cascade did not re-parse: in the mixture with weight 0 (``log w_s = -inf``)."""
-
-    def __init__(self, parts: int, device: torch.device) -> None:
-        self.log_partition = torch.full((1,), -math.inf, device=device)
-        self.max_score = torch.full((1,), -math.inf, device=device)
-        self.argmax = torch.zeros(1, parts, 3, dtype=torch.long, device=device)
-        self.entropy = torch.zeros(1, device=device)
-
-    def score(self, poses: Tensor) -> Tensor:
-        return torch.full(poses.shape[:1], -math.inf, device=poses.device)
-
-    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
-        raise ValueError("a scale that was not re-parsed has weight 0 and is never drawn")
-
-
-def _dropped_scale(size: tuple[int, int], factor: float, parts: int, device: torch.device) -> dict:
+def _dropped_scale(size: tuple[int, int], factor: float, parts: int, device: torch.device) -> _ScaleRecord:
     resized = _resized_size(size, factor)
-    return {
-        "factor": (resized[0] / size[0], resized[1] / size[1]),
-        "summary": _DroppedScale(parts, device),
-        "log_weight": -math.inf,
-        "truth": -math.inf,
-    }
+    factor = (resized[0] / size[0], resized[1] / size[1])
+    return _ScaleRecord(factor, _DroppedScale(parts, device), -math.inf, -math.inf)
 
 
 def _resized_maps(maps: Tensor, size: tuple[int, int]) -> Tensor:
-    return F.interpolate(maps[None].float(), size=size, mode="bilinear", align_corners=False)[0].cpu()
-
-
-def _axes(pose: Tensor, model) -> np.ndarray:
-    return part_axes(pose.cpu().numpy(), model.geometry.lengths, model.num_orientations, model.stride)
+    """Maps ``(B, K, H, W)`` resized to ``size``, float32 on the CPU."""
+    return F.interpolate(maps.float(), size=size, mode="bilinear", align_corners=False).cpu()
 
 
 def _to_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
@@ -546,46 +623,14 @@ def _from_photo(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
     return (points + 0.5) * np.array([scale[1], scale[0]]) - 0.5
 
 
-def _truth_log_prob(per_scale: list[float], posterior: Tensor) -> float:
-    log_posterior = torch.log(posterior.double().cpu())
-    return float(torch.logsumexp(torch.tensor(per_scale, dtype=torch.float64) + log_posterior, 0))
-
-
-def _mixture_samples(mixture: ScaleMixture, scales: list[dict], n: int, generator) -> tuple:
-    """``n`` draws of ``(s, L)`` from the mixture: their scales ``(n,)``, keypoints ``(n, J, 2)``
-    and part axes ``(n, K, 2, 2)`` in the photo's pixels."""
-    drawn = mixture.sample(n, generator)[0][:, 0]
-    picks = list(enumerate(drawn.tolist()))
-    joints = np.stack([scales[s]["sample_joints"][j] for j, s in picks])
-    return drawn, joints, np.stack([scales[s]["sample_axes"][j] for j, s in picks])
-
-
-class _RunningMixture:
-    """``sum_s P(s | I) maps_s`` accumulated one scale at a time, exactly: the running sum is kept
-    relative to the largest log weight seen so far."""
-
-    def __init__(self) -> None:
-        self.top = -math.inf
-        self.total: Tensor | None = None
-        self.norm = 0.0
-
-    def add(self, log_weight: float, maps: Tensor) -> None:
-        if not math.isfinite(log_weight):
-            if self.total is None:
-                self.total = torch.zeros_like(maps)
-            return
-        if log_weight > self.top:
-            shrink = math.exp(self.top - log_weight) if math.isfinite(self.top) else 0.0
-            self.total = maps.clone() if self.total is None else self.total * shrink + maps
-            self.norm = self.norm * shrink + 1.0
-            self.top = log_weight
-        else:
-            weight = math.exp(log_weight - self.top)
-            self.total = self.total + weight * maps
-            self.norm += weight
-
-    def value(self) -> Tensor:
-        return self.total / self.norm if self.norm > 0 else self.total
+def _mixture_samples(mixture: ScaleMixture, records: list[_ScaleRecord], n: int, generator) -> tuple:
+    """``n`` draws of ``(s, L)`` from the mixture: the states ``(n, 1, K, 4)``, keypoints
+    ``(n, 1, J, 2)`` and part axes ``(n, 1, K, 2, 2)`` in the photo's pixels (the j-th draw of
+    scale s is the j-th sample that scale's parse kept)."""
+    drawn = mixture.sample(n, generator)
+    picks = list(enumerate(mixture.split(drawn)[0][:, 0].tolist()))
+    joints = np.stack([records[s].sample_joints[j] for j, s in picks])
+    return drawn, joints, np.stack([records[s].sample_axes[j] for j, s in picks])
 
 
 def evaluate_scale_search(search: ScaleSearch, data, progress=None) -> dict:
@@ -611,6 +656,6 @@ def evaluate_scale_search(search: ScaleSearch, data, progress=None) -> dict:
     joints, log_probs = [], []
     for i in order if progress is None else progress(order, len(data), "parsing over scales"):
         found = search(data.images[i], joints=data.joints[i], labelled=data.labelled[i])
-        joints.append(found.map_joints)
-        log_probs.append(found.log_prob)
+        joints.append(found.joints[0])
+        log_probs.append(float(found.log_prob[0]))
     return {"joints": np.stack(joints), "log_prob": np.array(log_probs)}
