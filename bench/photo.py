@@ -40,7 +40,7 @@ found = search(photo, iterations=iterations)
 seconds = time.perf_counter() - start
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"seconds": seconds, "peak_gib": peak / 2**20, "before_gib": base / 2**20,
-                  "scales": len(found.factors), "size": list(photo.shape[:2]), "map_scale": found.map_scale,
+                  "scales": len(found.factors), "size": list(photo.shape[:2]), "map_scale": int(found.map_scale[0]),
                   "reparsed": found.reparsed.tolist()}))
 """
 

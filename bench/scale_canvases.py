@@ -85,7 +85,7 @@ def main() -> int:
             start = time.perf_counter()
             found = search(image, iterations=args.iterations)
             seconds.append(time.perf_counter() - start)
-            right, valid = strict_pcp(found.map_joints[None], joints[None], labelled=example.labelled[None])
+            right, valid = strict_pcp(found.joints, joints[None], labelled=example.labelled[None])
             correct.setdefault((name, times), []).append((int(right.sum()), int(valid.sum())))
 
     def pcp(counts: list) -> float:

@@ -262,3 +262,98 @@ def test_placed_and_stacked_unary_maps_agree():
     want = torch.stack(maps, 1)
     assert torch.equal(stacked(4, ((i, maps[i]) for i in order), differentiable=False), want)
     assert torch.equal(stacked(4, ((i, maps[i]) for i in order), differentiable=True), want)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_pose_distributions_and_mixtures_are_torch_distributions_with_their_shapes(dtype):
+    from torchparse.core.distribution import CallableTensor, StructuredDistribution
+    from torchparse.core.mixture import MixtureDistribution
+
+    crf = make_crf("branch", 3, 1, num_bins=3, bin_size=1, seed=8, mu_scale=0.7, dtype=dtype)
+    g = torch.Generator().manual_seed(8)
+    d = crf(torch.randn(2, 2, 3, 3, generator=g, dtype=dtype))
+    other = crf(torch.randn(2, 2, 4, 3, generator=g, dtype=dtype))
+    mix = tp.ScaleMixture([d, other], torch.tensor([0.0, -0.5]))
+    for dist, event in ((d, (4, 3)), (mix, (4, 4))):
+        assert isinstance(dist, torch.distributions.Distribution) and isinstance(dist, StructuredDistribution)
+        assert dist.batch_shape == (2,) and dist.event_shape == event
+        assert dist.argmax.shape == (2, *event) and torch.equal(dist.mode, dist.argmax)
+        assert dist.sample().shape == (2, *event) and dist.sample(3).shape == (3, 2, *event)
+        assert dist.sample(torch.Size([2, 3])).shape == (2, 3, 2, *event)
+        drawn = dist.sample((5,), torch.Generator().manual_seed(0))
+        assert dist.log_prob(drawn).shape == (5, 2) and bool(torch.isfinite(dist.log_prob(drawn)).all())
+        torch.testing.assert_close(dist.log_prob(drawn[1]), dist.log_prob(drawn)[1], rtol=0, atol=0)
+        assert isinstance(dist.entropy, CallableTensor) and dist.entropy.dtype == dtype
+        assert type(dist.entropy()) is torch.Tensor and torch.equal(dist.entropy(), dist.entropy)
+        assert type(dist.entropy[0]) is torch.Tensor and type(dist.entropy + 1) is torch.Tensor
+        torch.testing.assert_close(dist.perplexity(), dist.entropy.exp())  # torch.distributions calls entropy()
+        with pytest.raises(ValueError, match="positive"):
+            dist.sample((2, 0))
+    assert isinstance(mix, MixtureDistribution) and isinstance(mix.marginals, tuple)
+    assert torch.equal(pickle.loads(pickle.dumps(d.entropy)), d.entropy)  # pickles as a plain tensor
+
+
+def test_a_mixture_of_one_member_is_that_member_and_weights_of_zero_are_left_out():
+    from torchparse.core.mixture import MixtureDistribution
+
+    crf, feats = _setup(seed=9)
+    d = crf(feats)
+    one = MixtureDistribution([d], torch.zeros(1, dtype=F64))
+    torch.testing.assert_close(one.log_partition, d.log_partition, rtol=0, atol=0)
+    torch.testing.assert_close(one.marginals[0], d.marginals, rtol=0, atol=0)
+    torch.testing.assert_close(one.entropy, d.entropy, rtol=1e-12, atol=1e-12)
+    assert torch.equal(one.split(one.argmax)[1], d.argmax) and bool((one.split(one.argmax)[0] == 0).all())
+    # a member of weight 0 (log w = -inf): never the MAP, never drawn, nothing of the entropy
+    other = crf(feats.flip(-1))
+    mix = MixtureDistribution([other, d], torch.tensor([-float("inf"), 0.0], dtype=F64))
+    torch.testing.assert_close(mix.log_partition, d.log_partition, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(mix.entropy, d.entropy, rtol=1e-10, atol=1e-10)
+    assert bool((mix.split(mix.sample(50))[0] == 1).all()) and bool((mix.split(mix.argmax)[0] == 1).all())
+    with pytest.raises(ValueError, match=r"outside 0\.\.1"):
+        mix.log_prob(mix.join(torch.tensor([2, 0]), d.argmax))
+    with pytest.raises(ValueError, match=r"\(\.\.\., K, 4\)"):
+        mix.log_prob(d.argmax)
+
+
+def test_the_marginal_log_prob_and_the_running_mixture_are_the_posterior_weighted_sums():
+    from torchparse.core.mixture import MixtureDistribution, RunningMixture
+
+    crf, feats = _setup(seed=10)
+    members = [crf(feats), crf(feats * 0.5), crf(feats.flip(-2))]
+    mix = MixtureDistribution(members, torch.tensor([0.3, -1.0, 0.2], dtype=F64))
+    posterior = mix.member_posterior
+    # a pose's probability at each member, marginalised over members
+    pose = members[0].argmax
+    conditional = torch.stack([m.log_prob(pose) for m in members], -1)
+    torch.testing.assert_close(
+        mix.marginal_log_prob(conditional), (posterior * conditional.exp()).sum(-1).log(), rtol=1e-12, atol=1e-12
+    )
+    # maps summed one member at a time, each with its unnormalised log posterior (image 0's)
+    running = RunningMixture()
+    scores = (torch.stack([m.log_partition for m in members], -1) + mix.log_weights).detach()
+    order = [1, 0, 2]  # the largest weight neither first nor last
+    for s in order:
+        running.add(float(scores[0, s]), members[s].marginals[0])
+    expected = sum(posterior[0, s] * members[s].marginals[0] for s in range(3))
+    torch.testing.assert_close(running.value(), expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(mix.posterior_of(scores - mix.log_weights, mix.log_weights), posterior, rtol=0, atol=0)
+
+
+def test_a_parse_result_gives_joints_axes_confidence_and_samples_in_pixels():
+    from torchparse.core.distribution import part_confidence
+    from torchparse.parsing.pose import part_axes
+    from torchparse.testing import toy_parser
+
+    parser = toy_parser()
+    image = (torch.rand(24, 20, 3, generator=torch.Generator().manual_seed(0)) * 255).to(torch.uint8).numpy()
+    last = parser([image, image[:, ::-1].copy()], num_samples=4, generator=torch.Generator().manual_seed(0))[-1]
+    model = last.model
+    axes = part_axes(last.argmax.numpy(), model.geometry.lengths, model.num_orientations, model.stride)
+    assert last.axes.shape == (2, 2, 2, 2) and (last.axes == axes).all() and last.map_axes is last.axes
+    assert last.map_poses is last.argmax and last.map_joints is last.joints and last.joints.shape == (2, 3, 2)
+    torch.testing.assert_close(last.confidence, part_confidence(last.marginals, last.argmax, 1, 1))
+    assert last.sample_joints.shape == (4, 2, 3, 2) and last.sample_axes.shape == (4, 2, 2, 2, 2)
+    for n in range(4):
+        assert (last.sample_joints[n] == model.decode(last.samples[n])).all()
+    again = pickle.loads(pickle.dumps(last))
+    assert again.model is None and (again.axes == last.axes).all() and (again.sample_joints == last.sample_joints).all()

@@ -4,6 +4,7 @@ gradient, and ScaleSearch on a PARSE photo resized by 0.5 .. 8."""
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -151,6 +152,10 @@ def test_the_pyramid_covers_the_asked_heights_and_a_known_height_is_one_scale():
     found = search(np.zeros((200, 150, 3), np.uint8), person_height=140, iterations=0)
     assert found.scale_posterior.tolist() == [[1.0]] and found.map_axes.shape == (1, 10, 2, 2)
     assert found.axes is found.map_axes and found.joints.shape == (1, 14, 2) and found.map_joints is found.joints
+    again = pickle.loads(pickle.dumps(found))  # the values, without the distribution
+    assert again.distribution is None and again.scale_posterior.tolist() == [[1.0]]
+    assert torch.equal(again.map_scale, found.map_scale) and (again.joints == found.joints).all()
+    torch.testing.assert_close(again.parse_maps, found.parse_maps, rtol=0, atol=0)
 
 
 def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():

@@ -16,7 +16,8 @@ Examples:
 
 from .allocator import keep_freed_memory
 from .core.crf import TreeCRF
-from .core.distribution import PoseDistribution
+from .core.distribution import PoseDistribution, StructuredDistribution
+from .core.mixture import MixtureDistribution
 from .core.pairwise import BinnedPairwise
 from .core.part import Part
 from .core.part_tree import PartSpec, PartTree
@@ -46,6 +47,7 @@ __all__ = [
     "IterativeParser",
     "LogSemiring",
     "MaxSemiring",
+    "MixtureDistribution",
     "OrientedFilterBank",
     "OrientedGradients",
     "ParseResult",
@@ -61,6 +63,7 @@ __all__ = [
     "ScaleParse",
     "ScaleSearch",
     "Skeleton",
+    "StructuredDistribution",
     "TreeCRF",
     "UnsupportedPoseError",
     "clear_caches",

@@ -68,7 +68,7 @@ class IterativeParser(nn.Module):
         >>> from torchparse.data import SyntheticFigures
         >>> parser = tp.pretrained("parse")  # the shipped 10-part human
         >>> results = parser([SyntheticFigures(1, image_size=(150, 120))[0].image])  # one RGB uint8 image
-        >>> len(results), results[-1].map_joints.shape, results[-1].parse_maps.shape  # edge parse + 1 re-parse
+        >>> len(results), results[-1].joints.shape, results[-1].parse_maps.shape  # edge parse + 1 re-parse
         (2, (1, 14, 2), torch.Size([1, 10, 150, 120]))
     """
 

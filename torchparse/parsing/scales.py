@@ -241,6 +241,15 @@ class ScaleParse(ParseResult):
 
     The marginals of the scales are not kept (each scale's parse is dropped once its values are
     read): :attr:`parse_maps` holds their mixture.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> found = tp.ScaleSearch(tp.pretrained("parse"))(np.zeros((300, 200, 3), np.uint8), person_height=150.0)
+        >>> isinstance(found, tp.ParseResult), found.joints.shape, found.axes.shape, found.confidence.shape
+        (True, (1, 14, 2), (1, 10, 2, 2), torch.Size([1, 10]))
+        >>> found.argmax.shape, found.map_scale.tolist(), found.scale_posterior.tolist()  # (s, t, y, x) per part
+        (torch.Size([1, 10, 4]), [0], [[1.0]])
     """
 
     def __init__(
@@ -285,17 +294,17 @@ class ScaleParse(ParseResult):
     @property
     def scale_posterior(self) -> Tensor:
         """``(1, S)`` P(s | I)."""
-        return self.mixture.scale_posterior
+        return self._value("scale_posterior", lambda: self.mixture.scale_posterior)
 
     @property
     def map_scale(self) -> Tensor:
         """Long ``(1,)``: the scale of :attr:`argmax`."""
-        return self.mixture.split(self.argmax)[0]
+        return ScaleMixture.split(self.argmax)[0]
 
     @property
     def sample_scales(self) -> Tensor | None:
         """Long ``(n, 1)``: the scales of :attr:`samples` (``None`` without)."""
-        return None if self.samples is None else self.mixture.split(self.samples)[0]
+        return None if self.samples is None else ScaleMixture.split(self.samples)[0]
 
     def confidence_within(self, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
         raise NotImplementedError(
@@ -305,7 +314,7 @@ class ScaleParse(ParseResult):
 
     def __getstate__(self) -> dict:
         """Every value (a pickled result carries no distribution)."""
-        _ = self.log_partition, self.argmax
+        _ = self.log_partition, self.argmax, self.scale_posterior
         return {**self.__dict__, "distribution": None, "model": None, "_parse_maps": None}
 
     def __repr__(self) -> str:
