@@ -218,7 +218,7 @@ class MixtureDistribution(StructuredDistribution):
             >>> crf = tp.TreeCRF(sk, in_channels=1, num_orientations=4, stride=2)
             >>> mix = MixtureDistribution([crf(torch.randn(1, 1, 8, 8)), crf(torch.randn(1, 1, 8, 8))], torch.zeros(2))
             >>> equal = mix.marginal_log_prob(torch.full((1, 2), -3.0, dtype=torch.float64))
-            >>> round(float(equal[0]), 6)  # the same at every member: that value
+            >>> round(float(equal[0].detach()), 6)  # the same at every member: that value
             -3.0
         """
         conditional = torch.as_tensor(conditional, dtype=torch.float64)
