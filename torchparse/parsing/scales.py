@@ -584,11 +584,10 @@ class ScaleSearch(nn.Module):
             responses,
         )
         final = results[-1]
-        model = self.parser.region_model if len(results) > 1 else self.parser.edge_model
         return _ScaleRecord(
             factor=scale,
             summary=_ScaleSummary(final, request.entropy),
-            log_weight=self._log_weight(request.count, model, size, resized.shape[:2]),
+            log_weight=self._log_weight(request.count, final.model, size, resized.shape[:2]),
             truth=None if final.log_prob is None else float(final.log_prob[0]),
             joints=_to_photo(final.joints, scale),
             axes=_to_photo(final.axes, scale),
