@@ -1,12 +1,151 @@
-"""Gradients change what is kept and what runs in place, not the numbers (to float32 rounding)."""
+"""Gradients change what is kept, what runs in place and how the backward pass works, never the
+forward numbers: bit for bit the same under ``torch.no_grad``, ``torch.inference_mode`` and with
+gradients recorded."""
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import pytest
 import torch
 
 import torchparse as tp
+from torchparse.caching import Cache, clear_caches, tensor_version
+from torchparse.core.semiring import LogSemiring, Stage
+from torchparse.gradmode import records_graph, values_with_gradient_of
+
+MODES = {"grad": torch.enable_grad, "no_grad": torch.no_grad, "inference": torch.inference_mode}
+
+
+def _crf(sizes, dtype, stride=2):
+    """A three-part chain whose filters are random, of the given sizes."""
+    sk = tp.Skeleton(["a", "b", "c"], [-1, 0, 1], sizes)
+    crf = tp.TreeCRF(sk, in_channels=2, num_orientations=6, stride=stride, num_bins=3, bin_size=2).to(dtype)
+    g = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        for p in crf.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=dtype) * (0.3 if p.dim() == 3 else 1.0))
+    return crf
+
+
+def _values(crf, feats, mode):
+    with MODES[mode]():
+        phi = crf.unaries(feats.requires_grad_(mode == "grad") if mode == "grad" else feats)
+        d = crf.distribution(phi)
+        out = [phi, d.log_partition, d.marginals]
+        if mode == "grad":
+            assert all(t.requires_grad for t in out), "no graph was recorded"
+        return [t.detach().clone() for t in out]
+
+
+# At stride 1, boxes of 3 x 3 filters are below every threshold (conv2d), those of 27 x 21 ones
+# above both (the FFT).
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("sizes,fft", [([(3, 3), (3, 2), (2, 3)], False), ([(27, 21), (25, 21), (27, 19)], True)])
+def test_unaries_log_z_and_marginals_are_bitwise_the_same_in_every_grad_mode(dtype, sizes, fft):
+    crf = _crf(sizes, dtype, stride=1)
+    assert [crf.filter_bank.uses_fft(i) for i in range(3)] == [fft] * 3
+    feats = torch.randn(2, 2, 37, 33, generator=torch.Generator().manual_seed(1), dtype=dtype)
+    feats[:, :, :, 20:] -= 60.0  # maps whose far sums need the fused message's headroom in float32
+    for calls in (1, 2):  # a first call at this size, and one that keeps the spectra
+        found = {}
+        for mode in MODES:
+            model = copy.deepcopy(crf)  # the same model, with the same history
+            for _ in range(calls):
+                found[mode] = _values(model, feats.detach().clone(), mode)
+        for mode in ("no_grad", "inference"):
+            for name, a, b in zip(("unaries", "log Z", "marginals"), found[mode], found["grad"], strict=True):
+                assert torch.equal(a, b), f"{name} differ between {mode} and grad ({calls} calls)"
+
+
+@pytest.mark.parametrize("sizes", [[(3, 3), (3, 2), (2, 3)], [(27, 21), (25, 21), (27, 19)]])
+def test_the_gradients_of_the_forward_values_are_those_of_the_plain_computation(sizes):
+    """The directly correlated unaries are differentiated through the FFT and the fused messages
+    unscaled: the gradients must be those of autograd through the plain operations."""
+    crf = _crf(sizes, torch.float64)
+    plain = copy.deepcopy(crf)
+    plain.filter_bank.method = "fft"
+    feats = torch.randn(1, 2, 21, 19, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    grads = []
+    for model in (crf, plain):
+        x = feats.clone().requires_grad_(True)
+        params = list(model.parameters())
+        log_z = model.distribution(model.unaries(x)).log_partition.sum()
+        grads.append(torch.autograd.grad(log_z, [x, *params], allow_unused=True))
+    for a, b in zip(*grads, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_a_fused_message_gives_the_same_values_and_a_checked_gradient_with_a_graph():
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(1, 4, 9, 8, generator=g, dtype=torch.float64)
+    kernels = [torch.randn(4, generator=g, dtype=torch.float64), torch.randn(3, generator=g, dtype=torch.float64)]
+
+    def message(x, a, b):
+        return LogSemiring.message(x, [Stage(1, a), Stage(2, b, -1)])
+
+    with torch.no_grad():
+        without = message(x, *kernels)
+    inputs = [t.clone().requires_grad_(True) for t in (x, *kernels)]
+    assert torch.equal(message(*inputs).detach(), without)
+    assert torch.autograd.gradcheck(message, inputs)
+    assert torch.autograd.gradgradcheck(message, inputs)  # the entropy differentiates a gradient
+
+
+def test_values_with_gradient_of_runs_the_values_without_a_graph_and_differentiates_the_other():
+    x = torch.tensor([0.5, -1.0], dtype=torch.float64, requires_grad=True)
+    seen = []
+
+    def values(t):
+        seen.append(torch.is_grad_enabled())
+        return t * 3.0
+
+    y = values_with_gradient_of(values, lambda t: t * 2.0, x)  # a deliberately other gradient
+    (grad,) = torch.autograd.grad(y.sum(), x)
+    assert seen == [False] and torch.equal(y.detach(), x.detach() * 3) and torch.equal(grad, torch.full((2,), 2.0))
+    with torch.no_grad():
+        assert not values_with_gradient_of(values, lambda t: t, x).requires_grad
+
+
+def test_a_cache_follows_its_tensors_and_keeps_nothing_with_a_graph_or_across_inference_mode():
+    cache, w = Cache(), torch.zeros(3)
+    made = []
+
+    def get():
+        return cache.get("slot", lambda: made.append(1) or w * 2, [w], key="k")
+
+    first = get()
+    assert get() is first and len(made) == 1
+    w.add_(1.0)  # in place: a new version
+    assert get() is not first and len(made) == 2
+    w.data = torch.ones(3)  # new storage, the same version
+    assert torch.equal(get(), torch.full((3,), 2.0)) and len(made) == 3
+    with torch.inference_mode():
+        inside = get()
+        assert inside.is_inference() and get() is inside
+    assert not get().is_inference()  # never an inference tensor outside the mode
+    p = torch.zeros(2, requires_grad=True)
+    assert cache.get("graph", lambda: p + 1, [p]).requires_grad and "graph" not in cache
+    with torch.no_grad():
+        assert cache.get("graph", lambda: p + 1, [p]) is cache.get("graph", lambda: p + 1, [p])
+    with torch.inference_mode():
+        assert tensor_version(torch.zeros(1)) is None
+
+
+def test_the_models_own_their_caches_and_clear_caches_empties_them():
+    crf = _crf([(3, 3), (3, 2), (2, 3)], torch.float32)
+    feats = torch.randn(1, 2, 17, 15, generator=torch.Generator().manual_seed(5))
+    with torch.inference_mode():
+        d = crf(feats)
+        tp.parse_maps(d.marginals, crf, (17, 15))
+    assert len(crf.cache) and len(crf.filter_bank.cache)
+    clear_caches(crf)
+    assert not len(crf.cache) and not len(crf.filter_bank.cache)
+    with pytest.raises(ValueError, match="takes modules"):
+        clear_caches("crf")
 
 
 @pytest.mark.parametrize("name", ["people", "parse"])
@@ -16,6 +155,8 @@ def test_the_same_numbers_with_and_without_gradients(name):
     features, _, sizes = parser.prepare([image])
     model = parser.edge_model
     values = {}
+    with torch.no_grad():  # the first call at this size; the next ones keep the filter spectra
+        model.unaries(features, sizes)
     for mode in ("grad", "no_grad", "inference"):
         context = {"grad": torch.enable_grad, "no_grad": torch.no_grad, "inference": torch.inference_mode}[mode]
         with context():
@@ -24,15 +165,11 @@ def test_the_same_numbers_with_and_without_gradients(name):
             values[mode] = [t.detach() for t in (phi, d.log_partition, d.marginals, d.argmax)]
     for mode in ("no_grad", "inference"):
         phi, log_z, marginals, argmax = values[mode]
-        assert torch.allclose(phi, values["grad"][0], rtol=1e-5, atol=1e-4)
-        assert torch.allclose(log_z, values["grad"][1], rtol=1e-6)
-        assert torch.allclose(marginals, values["grad"][2], atol=1e-5)
-        assert torch.equal(argmax, values["grad"][3])
+        for got, want in zip((phi, log_z, marginals, argmax), values["grad"], strict=True):
+            assert torch.equal(got, want)
 
 
 def test_records_graph_is_the_one_test():
-    from torchparse.gradmode import records_graph
-
     w = torch.zeros(2, requires_grad=True)
     assert records_graph(w) and not records_graph(torch.zeros(2))
     with torch.no_grad():

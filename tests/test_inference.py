@@ -221,13 +221,13 @@ def test_kept_message_stages_follow_every_change_of_the_parameters():
     def both() -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
             kept = crf.distribution(phi).log_partition
-            crf._kept.clear()  # built anew
+            crf.cache.clear()  # built anew
             return kept, crf.distribution(phi).log_partition
 
     kept, fresh = both()
     torch.testing.assert_close(kept, fresh, rtol=0, atol=0)
     part = crf.parts[2]
-    assert crf._kept, "stages were not kept under no_grad"
+    assert "pairwise" in crf.cache, "stages were not kept under no_grad"
     with torch.no_grad():
         part.alpha_x[0] += 2.0
     changed, fresh = both()

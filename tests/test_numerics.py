@@ -127,7 +127,7 @@ def test_parts_sharing_a_canvas_are_correlated_together_with_the_same_numbers(st
     crfs["fft"].load_state_dict(crfs["direct"].state_dict())
     merged = []
     original = tp.OrientedFilterBank._direct
-    monkeypatch.setattr(tp.OrientedFilterBank, "_direct", lambda self, m, f: merged.append(m) or original(self, m, f))
+    monkeypatch.setattr(tp.OrientedFilterBank, "_direct", lambda self, m, *a: merged.append(m) or original(self, m, *a))
     feats = torch.randn(2, 3, 21, 17, generator=g, dtype=torch.float64)
     weights = torch.randn(2, 4, 6, -(-21 // stride), -(-17 // stride), generator=g, dtype=torch.float64)
     _assert_same_unaries_and_gradients(crfs, feats, weights)
@@ -169,7 +169,7 @@ def test_kept_filter_spectra_follow_the_filters_and_the_image_size(stride):
 
     small = torch.randn(1, 2, 13, 11, generator=g, dtype=torch.float64)  # smaller than the filter canvases
     check(small)
-    assert fft.filter_bank._kept, "spectra were not kept under no_grad"
+    assert ("spectrum", 0) in fft.filter_bank.cache, "spectra were not kept under no_grad"
     with torch.no_grad():
         fft.filter_bank.filters[1][0, 2, 1] += 3.0
     check(small)
@@ -194,7 +194,7 @@ def test_kept_filter_banks_follow_the_filters_dtype_and_device():
 
     with torch.no_grad():
         torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
-        assert all(("bank", i) in crf.filter_bank._kept for i in range(3)), "banks were not kept under no_grad"
+        assert all(("bank", i) in crf.filter_bank.cache for i in range(3)), "banks were not kept under no_grad"
         crf.filter_bank.filters[1][1, 3, 1] += 2.0  # part 1 shares a conv2d with part 0
         torch.testing.assert_close(crf.unaries(feats), fresh(), rtol=1e-12, atol=1e-12)
     crf.float()
@@ -304,9 +304,9 @@ def test_auto_turns_to_the_fft_when_the_size_repeats_and_gives_the_same_numbers(
     first, second = (torch.randn(1, 2, 40, 36, generator=g, dtype=torch.float64) for _ in range(2))
     with torch.no_grad():
         direct = bank(first)
-        assert not any(key[0] == "spectrum" for key in bank._kept)
+        assert not any(key[0] == "spectrum" for key in bank.cache.slots())
         by_fft = bank(second)
-        assert ("spectrum", 0) in bank._kept and ("spectrum", 1) not in bank._kept
+        assert ("spectrum", 0) in bank.cache and ("spectrum", 1) not in bank.cache
         bank.method = "direct"
         torch.testing.assert_close(by_fft, bank(second), rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(direct, bank(first), rtol=1e-10, atol=1e-10)

@@ -14,7 +14,6 @@ from torchparse.core import passing
 from torchparse.core.semiring import MaxSemiring
 from torchparse.data import SyntheticFigures
 from torchparse.learning.learn import prepare
-from torchparse.parsing import region
 from torchparse.parsing.model import PoseModel, RegionModel, clamp_unary
 from torchparse.parsing.parser import IterativeParser
 from torchparse.parsing.pose import PartTree, fit_geometry
@@ -360,13 +359,19 @@ def test_models_train_after_parsing_under_inference_mode():
     assert region.edge_weight.grad is not None
 
 
-def test_the_process_wide_caches_are_bounded_and_cleared():
+def test_the_rectangles_spectra_are_kept_on_the_model_one_grid_per_run_of_parts_and_cleared():
     crf = _crf(4, 2)
     marginals = torch.rand(1, 3, 4, *crf.grid_size(9, 8), dtype=torch.float64)
-    parse_maps(marginals, crf, (9, 8))
-    assert region._mask_spectra.cache_info().currsize > 0 and region._mask_spectra.cache_info().maxsize == 8
-    tp.clear_caches()
-    assert region._mask_spectra.cache_info().currsize == 0 and region._group_index.cache_info().currsize == 0
+    first = parse_maps(marginals, crf, (9, 8))
+    slots = [s for s in crf.cache.slots() if s[0] == "mask spectra"]
+    assert slots, "the rectangles' spectra were not kept on the model"
+    assert torch.equal(parse_maps(marginals, crf, (9, 8)), first)  # from the kept spectra
+    for size in ((19, 18), (31, 27), (9, 8)):  # other grids replace the values: a slot per run of parts
+        parse_maps(torch.rand(1, 3, 4, *crf.grid_size(*size), dtype=torch.float64), crf, size)
+        assert len([s for s in crf.cache.slots() if s[0] == "mask spectra"]) <= crf.num_parts
+    tp.clear_caches(crf)
+    assert len(crf.cache) == 0
+    assert torch.equal(parse_maps(marginals, crf, (9, 8)), first)
 
 
 def test_a_feature_module_s_coarse_parse_maps_land_on_their_own_pixels(monkeypatch):

@@ -178,13 +178,15 @@ def test_exp_normal_is_exp_except_below_the_normal_range(dtype):
 def test_fused_float32_message_stays_accurate_far_below_the_maximum():
     """Each map's maximum is put e^headroom above 1: sums 100 nats below it are still normal
     floats (without that they underflowed at about 58 nats and were recomputed in float64)."""
-    from torchparse.core.fastpaths import _fused_message
+    from torchparse.core.fastpaths import _fused_message, _headroom
 
     g = torch.Generator().manual_seed(11)
     x = torch.randn(1, 4, 30, 28, generator=g, dtype=torch.float64)
     x[:, :, :, 14:] -= 100.0  # half the map 100 nats down
     stages = [Stage(*s) for s in _stages(g, 4)]
-    fused = _fused_message(x.float(), [Stage(s.dim, s.kernel.float(), s._start) for s in stages], False)
+    single = [Stage(s.dim, s.kernel.float(), s._start) for s in stages]
+    assert _fused_message(x.float(), single, 0.0, False) is None  # unscaled, the far sums underflow
+    fused = _fused_message(x.float(), single, _headroom(torch.float32, single), False)
     assert fused is not None
     want = x
     for stage in stages:

@@ -10,7 +10,8 @@ public names, stands above every layer. ``tests/test_layers.py`` checks all of i
 LAYERS = (
     "_layers",  # this declaration
     "allocator",  # the process's memory allocator setting
-    "gradmode",  # the one test of whether an operation records a graph
+    "gradmode",  # the one test of whether an operation records a graph; forward values in every grad mode
+    "caching",  # the one cache a module keeps its derived values in
     "unary",  # image -> features -> unaries; the orientations and the state grid
     "core",  # the tree CRF over unaries: semirings, message passing, PoseDistribution, TreeCRF
     "data",  # data sets of images with keypoints, prepared batches

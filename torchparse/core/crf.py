@@ -10,7 +10,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ..unary.filters import OrientedFilterBank, kept_while_unchanged
+from ..caching import Cache
+from ..unary.filters import OrientedFilterBank
 from .distribution import PoseDistribution
 from .pairwise import BinnedPairwise
 from .part import Part
@@ -45,6 +46,8 @@ class TreeCRF(nn.Module):
         filter_bank: the unary term, an :class:`~torchparse.OrientedFilterBank` of one filter per part.
         parts: the pairwise term of each part, a :class:`Part` (the root's holds no weights).
         defer_checks: passed to every :class:`~torchparse.PoseDistribution` (see there).
+        cache: the :class:`~torchparse.caching.Cache` of the pairwise terms (see :meth:`pairwise`)
+            and of what :func:`~torchparse.parse_maps` derives from the parts' rectangles.
 
     Convention:
         A pose is a long tensor ``(..., K, 3)`` of ``(t, y, x)`` on the state grid, part order as
@@ -93,7 +96,7 @@ class TreeCRF(nn.Module):
         )
         self.angle_bin_size = int(angle_bin_size)
         self.defer_checks: bool | None = None
-        self._kept: dict = {}
+        self.cache = Cache()
         self._register_load_state_dict_pre_hook(_filters_of_old_checkpoints)
 
     @property
@@ -193,9 +196,9 @@ class TreeCRF(nn.Module):
             raise ValueError("the additive unary contains NaN or +inf (use -inf to forbid states)")
 
     def pairwise(self) -> BinnedPairwise:
-        """The pairwise terms of the parts' parameters; under ``torch.no_grad`` or
-        ``torch.inference_mode`` kept (with the message stages derived from it) until a weight or
-        mean offset changes.
+        """The pairwise terms of the parts' parameters; where no graph is recorded kept in
+        :attr:`cache` (with the message stages derived from it) until a weight or mean offset
+        changes.
 
         Examples:
             >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
@@ -205,7 +208,7 @@ class TreeCRF(nn.Module):
             ([-1, 0], 4, [torch.Size([9]), torch.Size([9]), torch.Size([4])])
         """
         tensors = [t for part in self.parts for t in (*part.parameters(), part.mu)]
-        return kept_while_unchanged(self._kept, "pairwise", tensors, self._pairwise)
+        return self.cache.get("pairwise", self._pairwise, tensors)
 
     def _pairwise(self) -> BinnedPairwise:
         terms = [part.term() for part in self.parts]

@@ -7,7 +7,10 @@ semirings of :mod:`torchparse.core.semiring`, whose operations call this module:
 - the log semiring's message fused in the exponential domain, the stages as banded matrix
   products (blocks of outputs, or one dense matrix per orientation for short lines), with
   exactness checks that fall back to float64 and then to exact stage-by-stage sums;
-- without gradients the same steps in place (fewer passes over memory);
+- without gradients the same steps in place (fewer passes over memory), with the same numbers:
+  where the differentiable step is computed otherwise (the fused message's scaling), the
+  forward values come from the path without gradients and only the backward pass takes the
+  other (:func:`~torchparse.gradmode.values_with_gradient_of`);
 - the max semiring's correlations as loops of whole-map operations, or, on the CPU, the compiled
   ``torchparse::window_max`` operator (:mod:`torchparse.core.native`);
 - kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference (a
@@ -28,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..gradmode import records_graph
+from ..gradmode import records_graph, values_with_gradient_of
 from ..unary.filters import stacked  # the filter bank's stacking of per-part maps, kept beside it
 from . import native
 from .logspace import (
@@ -138,7 +141,7 @@ def plus_product(x: Tensor, weight: Tensor, y: Tensor) -> Tensor:
         [3.0, 7.0]
     """
     if records_graph(x, weight, y):
-        return x + weight * y
+        return torch.addcmul(x, weight, y)  # the kernel of the in-place step: the same numbers
     return x.addcmul_(weight, y)
 
 
@@ -217,6 +220,23 @@ def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
 
 
 def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
+    """The fused message: its values by :func:`_log_message_values` in every grad mode, its
+    gradient (where one is recorded) by differentiating :func:`_log_message_graph`, which
+    scales the sums for the backward pass (see :func:`_headroom`)."""
+    num_t = x.shape[1]
+
+    def graph(x: Tensor, *kernels: Tensor) -> Tensor:
+        # fresh stages around the kernels the gradient is taken for: nothing derived from them
+        # (exponentiated weights, matrices) is shared with another backward pass
+        fresh = [Stage(s.dim, k, s.starts(num_t) if s.dim != 1 else 0) for s, k in zip(stages, kernels, strict=True)]
+        return _log_message_graph(semiring, x, fresh)
+
+    return values_with_gradient_of(
+        lambda *_: _log_message_values(semiring, x, stages, checks), graph, x, *(s.kernel for s in stages)
+    )
+
+
+def _log_message_values(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
     """All stages in the exponential domain at once, each map's maximum shifted to near the top
     of the float range (:func:`_headroom`): one ``exp`` and one ``log`` for the message.
     Where some output came out too small to be accurate (a window more than about 130 nats
@@ -228,13 +248,29 @@ def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks 
     Inside :class:`~torchparse.core.semiring.DeferredChecks` the fused result is returned as it is and whether it is
     accurate is recorded on the device instead (no value is read back)."""
     if checks is not None:
-        total, offset, threshold = _fused_total(x, stages)
+        total, offset, threshold = _fused_total(x, stages, _headroom(x.dtype, stages))
         checks.record(_underflowed(x, stages, total, threshold))
         return _logged(total, offset)
+    return _checked_message(semiring, x, stages, scaled=True)
+
+
+def _log_message_graph(semiring: type, x: Tensor, stages: list[Stage]) -> Tensor:
+    """The fused message as the backward pass differentiates it: the sums unscaled (headroom
+    0), so that the gradients, which divide by them, stay in the float's normal range (scaled
+    up, they made intermediate gradients subnormal, and a training step ran 4x slower); each
+    fused attempt's accuracy is tested, whether or not the forward values deferred theirs."""
+    return _checked_message(semiring, x, stages, scaled=False)
+
+
+def _checked_message(semiring: type, x: Tensor, stages: list[Stage], scaled: bool) -> Tensor:
+    """The fused message in the map's dtype, where it is inaccurate in float64, and stage by
+    stage where that is inaccurate too; ``scaled``: with :func:`_headroom`, else unscaled."""
     wider = x.dtype != torch.float64
-    out = _fused_message(x, stages, zeros_may_be_exact=not wider)
+    headroom = _headroom(x.dtype, stages) if scaled else 0.0
+    out = _fused_message(x, stages, headroom, zeros_may_be_exact=not wider)
     if out is None and wider:
-        wide = _fused_message(x.double(), stages, zeros_may_be_exact=True)
+        headroom = _headroom(torch.float64, stages) if scaled else 0.0
+        wide = _fused_message(x.double(), stages, headroom, zeros_may_be_exact=True)
         out = None if wide is None else wide.to(x.dtype)
     return _exact_stages(semiring, x, stages) if out is None else out
 
@@ -243,13 +279,13 @@ def _differentiable(x: Tensor, stages: list[Stage]) -> bool:
     return records_graph(x, *(stage.kernel for stage in stages))
 
 
-def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]:
+def _fused_total(x: Tensor, stages: list[Stage], headroom: float) -> tuple[Tensor, Tensor, float]:
     """The fused message's sums in the exponential domain, their log-offset and their accuracy
     threshold: the message is ``_logged(total, offset)``; a sum at or above the threshold is
     accurate, one below it only if it has no finite term at all (then it is 0, the message
     exactly ``-inf``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
-    shift = torch.where(torch.isfinite(peak), peak - _headroom(x, stages), torch.zeros_like(peak))
+    shift = torch.where(torch.isfinite(peak), peak - headroom, torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
     threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
     offset = shift
@@ -267,17 +303,14 @@ def _fused_total(x: Tensor, stages: list[Stage]) -> tuple[Tensor, Tensor, float]
     return total, offset, threshold
 
 
-def _headroom(x: Tensor, stages: list[Stage]) -> float:
-    """How far above 1 (in nats) the fused message puts each map's maximum: without gradients as
-    far as the largest float allows for a sum of all the terms of a window (each at most that
+def _headroom(dtype: torch.dtype, stages: list[Stage]) -> float:
+    """How far above 1 (in nats) the fused message's values put each map's maximum: as far as
+    the largest float allows for a sum of all the terms of a window (each at most that
     maximum), so that the sums of values far below it underflow as late as possible (about 130
-    nats below the maximum in float32 instead of 58). With gradients 0: the backward pass divides
-    by these sums, and scaled up they made its intermediate gradients subnormal (a training step
-    ran 4x slower)."""
-    if _differentiable(x, stages):
-        return 0.0
+    nats below the maximum in float32 instead of 58). The same in every grad mode; only the
+    backward pass works unscaled (:func:`_log_message_graph`)."""
     terms = math.prod(len(stage) for stage in stages)
-    return max(0.0, math.log(torch.finfo(x.dtype).max) - math.log(terms) - 2.0)
+    return max(0.0, math.log(torch.finfo(dtype).max) - math.log(terms) - 2.0)
 
 
 def _logged(total: Tensor, offset: Tensor) -> Tensor:
@@ -297,21 +330,23 @@ def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float
     return ((total.detach() < threshold) & (count > 0)).any()
 
 
-def _fused_message(x: Tensor, stages: list[Stage], zeros_may_be_exact: bool) -> Tensor | None:
+def _fused_message(x: Tensor, stages: list[Stage], headroom: float, zeros_may_be_exact: bool) -> Tensor | None:
     """:meth:`~torchparse.core.semiring.LogSemiring.message` in one pass, or ``None`` where some output is not accurate
     (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
-    total, offset, threshold = _fused_total(x, stages)
-    return _logged(total, offset) if _accurate(x, stages, total, threshold, zeros_may_be_exact) else None
+    total, offset, threshold = _fused_total(x, stages, headroom)
+    return _logged(total, offset) if _accurate(x, stages, total, threshold, headroom, zeros_may_be_exact) else None
 
 
-def _accurate(x: Tensor, stages: list[Stage], total: Tensor, threshold: float, zeros_may_be_exact: bool) -> bool:
+def _accurate(
+    x: Tensor, stages: list[Stage], total: Tensor, threshold: float, headroom: float, zeros_may_be_exact: bool
+) -> bool:
     """Whether every sum ``total`` of the fused message is accurate (see :func:`_fused_message`)."""
     if bool(total.detach().amin() >= threshold):  # the usual case: every sum accurate
         return True
     # Every term is at least exp(headroom - spread): if that is above the threshold nothing
     # underflowed, a zero sum has no finite term (exactly -inf) and every other sum is accurate.
     spread = finite_range(x, (1, 2, 3)).amax() + sum(_spread(stage) for stage in stages)
-    if bool(spread <= _headroom(x, stages) + math.log(1 / threshold)):
+    if bool(spread <= headroom + math.log(1 / threshold)):
         return True
     return zeros_may_be_exact and not bool(_underflowed(x, stages, total, threshold))
 

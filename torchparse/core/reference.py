@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..caching import Cache
+from ..gradmode import records_graph
 from .logspace import exp_normal, finite_shift, log_norm
 
 __all__ = ["Stage", "aligned", "extend", "marginals_of", "reference_message", "reference_stage"]
@@ -31,7 +33,7 @@ class Stage:
     exponentiated weights, band matrices, gather indices) is computed once and kept on the
     object (:meth:`cached`, a value per key, the last map size's only), so pairwise terms that
     keep their stages rebuild none of it, and message passing reads no value back from the
-    device.
+    device. The kernel is taken as fixed: a stage is built anew for new weights.
 
     Examples:
         >>> s = Stage(2, torch.zeros(3), start=-1)  # along y over the window -1 .. 1
@@ -43,7 +45,7 @@ class Stage:
         self.dim = 1 if dim % 4 == 1 else _check_dim(dim)
         self.kernel = kernel
         self._start = start
-        self._cache: dict = {}
+        self.cache = Cache()
 
     @classmethod
     def of(cls, stage: Stage | tuple) -> Stage:
@@ -71,7 +73,10 @@ class Stage:
 
     def cached(self, key: tuple, make, size: tuple = ()):
         """``make()``, computed once per ``key``; for values that depend on a map's ``size`` only
-        the last size's is kept (images of many sizes would otherwise pile them up).
+        the last size's is kept (images of many sizes would otherwise pile them up). Values
+        made while autograd records a graph for the kernel are kept apart from those made
+        without (a value without a graph would lose the kernel's gradient); the stage, built
+        for one forward pass, holds its graph no longer than the pass does.
 
         Examples:
             >>> s = Stage(1, torch.zeros(4))
@@ -80,10 +85,8 @@ class Stage:
             >>> s.cached(("grid",), lambda: 1, (4, 4)), s.cached(("grid",), lambda: 2, (8, 8))
             (1, 2)
         """
-        kept = self._cache.get(key)
-        if kept is None or kept[0] != size:
-            kept = self._cache[key] = (size, make())
-        return kept[1]
+        # the kernel is fixed (see the class): it is not watched for in-place changes
+        return self.cache.get((key, records_graph(self.kernel)), make, key=size)
 
     def starts(self, num_t: int) -> tuple[int, ...]:
         """The first offset of every orientation's window, host ints.

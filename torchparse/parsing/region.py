@@ -15,7 +15,6 @@ Convention:
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -23,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..caching import Cache, clear_caches
 from ..core.crf import TreeCRF
 from ..core.skeleton import Skeleton
 from ..unary.filters import fast_length
@@ -119,7 +119,8 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
         # a run of consecutive parts is a view, not a copy
         run = members == list(range(members[0], members[0] + len(members)))
         chosen = marginals[:, members[0] : members[-1] + 1] if run else marginals[:, members]
-        painted = _painted(chosen, tuple(rotators[i].size for i in members), step, size)
+        kept = crf.cache, ("mask spectra", members[0])  # a slot per run's first part: at most K
+        painted = _painted(chosen, tuple(rotators[i].size for i in members), step, size, kept)
         for j, i in enumerate(members):
             ay, ax = rotators[i].anchor
             # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
@@ -128,9 +129,11 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     return torch.stack(maps, 1).clamp(0.0, 1.0)
 
 
-def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) -> Tensor:
+def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int], kept: tuple[Cache, tuple]) -> Tensor:
     """Marginals ``(B, K, T, H', W')`` scattered through their parts' rectangles (``sizes``) on the
-    circular grid ``size`` = ``(P, Q)``: ``(B, K, s*P, s*Q)``, anchors at the origin.
+    circular grid ``size`` = ``(P, Q)``: ``(B, K, s*P, s*Q)``, anchors at the origin. The
+    rectangles' spectra depend on nothing learned: they are kept in ``kept``, a cache (the
+    model's) and its slot, for the next call on the same grid.
 
     Polyphase: pixel ``(s*u + a, s*v + b)`` sees the marginals convolved with the mask's ``(a, b)``
     phase ``mask[s*m + a, s*n + b]``, so every transform runs on the state grid, not the ``s^2``
@@ -138,7 +141,12 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) 
     """
     batch, parts, num_t = marginals.shape[:3]
     spectrum = torch.fft.rfft2(marginals, s=size)  # (B, K, T, P, Q')
-    masks = _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device)  # (T, K, s*s, P, Q')
+    cache, slot = kept
+    masks = cache.get(  # (T, K, s*s, P, Q')
+        slot,
+        lambda: _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device),
+        key=(sizes, num_t, step, size, marginals.dtype, marginals.device),
+    )
     # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
     # spectra; a batched product per frequency is slower, with a permuted copy of the spectrum)
     phases = spectrum[:, :, 0, None] * masks[0]  # (B, K, s*s, P, Q')
@@ -148,41 +156,18 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int]) 
     return painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
 
 
-@functools.lru_cache(maxsize=8)  # 67 MB for the 3 grids of the human at PARSE size
 def _mask_spectra(
     parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
 ) -> Tensor:
-    """Spectra of the polyphase components of every part's rectangles: ``(T, K, s*s, P, Q//2 + 1)``.
-
-    ``parts`` holds each part's ``(h, w)``; the rectangles depend on nothing learned, so
-    their spectra are kept for the next call with the same sizes (as ordinary tensors, even when
-    first made under inference_mode, so that a differentiated parse map may use them)."""
+    """Spectra of the polyphase components of every part's rectangles: ``(T, K, s*s, P, Q//2 + 1)``;
+    ``parts`` holds each part's ``(h, w)``."""
     spectra = []
-    with torch.inference_mode(False), torch.no_grad():
+    with torch.no_grad():
         for part_size in parts:
             mask = rectangle_masks(part_size, num_t, dtype, device)
             phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
             spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
         return torch.stack(spectra, 1).contiguous()
-
-
-def clear_caches() -> None:
-    """Empty the two process-wide caches of this module: the rectangles' spectra (at most 8
-    grids, about 22 MB each for the human at PARSE size in float32) and the parts' group indices
-    (at most 16 small tensors). They hold nothing learned; they are refilled when next needed.
-
-    Examples:
-        >>> import torch
-        >>> import torchparse as tp
-        >>> crf = tp.TreeCRF(tp.Skeleton(["torso", "head"], [-1, 0], [(5, 3), (3, 3)]), 1, 4, stride=2)
-        >>> marginals = torch.full((1, 2, 4, 6, 5), 1 / 120)
-        >>> before = tp.parse_maps(marginals, crf, (12, 10))
-        >>> tp.clear_caches()
-        >>> bool(torch.equal(tp.parse_maps(marginals, crf, (12, 10)), before))  # the same maps, recomputed
-        True
-    """
-    _mask_spectra.cache_clear()
-    _group_index.cache_clear()
 
 
 def part_groups(skeleton: Skeleton) -> list[int]:
@@ -352,11 +337,8 @@ def colour_models(
     if len(groups) != maps.shape[1]:
         raise ValueError(f"{len(groups)} groups given for {maps.shape[1]} parts")
     num_groups, colours = max(groups) + 1, settings.bins**3
-    index = _group_index(tuple(groups), maps.device)
     weight = torch.ones_like(maps[:, :1]) if valid is None else valid[:, None].to(maps.dtype)
-    shape = (maps.shape[0], num_groups, *maps.shape[2:])
-    fg = maps.new_zeros(shape).index_add_(1, index, maps * weight)
-    bg = maps.new_zeros(shape).index_add_(1, index, (1 - maps) * weight)
+    fg, bg = _group_sums(maps * weight, groups, num_groups), _group_sums((1 - maps) * weight, groups, num_groups)
     flat = codes.flatten(1)[:, None].expand(-1, num_groups, -1)
 
     def histogram(w: Tensor) -> Tensor:
@@ -374,12 +356,15 @@ def colour_models(
     return ColourModels(posterior(fg), posterior(bg))
 
 
-@functools.lru_cache(maxsize=16)
-def _group_index(groups: tuple[int, ...], device: torch.device) -> Tensor:
-    """The group of each part as a long tensor on ``device``, copied there once (each copy from
-    the host would make a GPU wait); an ordinary tensor even when first made under inference_mode."""
-    with torch.inference_mode(False):
-        return torch.tensor(groups, device=device)
+def _group_sums(maps: Tensor, groups: Sequence[int], num_groups: int) -> Tensor:
+    """``(B, K, H, W)`` summed over the parts of each group, in part order: ``(B, G, H, W)``.
+    Slices, not an index tensor, which would be copied from the host to the maps' device on
+    every call."""
+    sums: list[Tensor | None] = [None] * num_groups
+    for part, group in enumerate(groups):
+        one = maps[:, part]
+        sums[group] = one if sums[group] is None else sums[group] + one
+    return torch.stack([maps.new_zeros(maps.shape[2:]).expand_as(maps[:, 0]) if s is None else s for s in sums], 1)
 
 
 def label_images(codes: Tensor, models: ColourModels, settings: ColourSettings, valid: Tensor | None = None) -> Tensor:

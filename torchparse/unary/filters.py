@@ -8,8 +8,11 @@ the same without a module, for filters that come from elsewhere (another network
 
 Two methods compute the same numbers (to rounding): ``"direct"`` (``conv2d`` with each rotation
 cropped to the box its pixels fill; parts sharing a box size and their channels in one call) and
-``"fft"`` (a polyphase FFT on the state grid); ``"auto"`` picks the FFT for large canvases and
-whenever a gradient will be taken.
+``"fft"`` (a polyphase FFT on the state grid); ``"auto"`` picks the FFT for large support boxes
+(:meth:`OrientedFilterBank.uses_fft`). The choice is the same whether or not gradients are
+recorded, so the unaries are too, bit for bit; with gradients recorded, ``"auto"`` differentiates
+the filters it correlates directly through the FFT all the same (the weight gradient of a
+strided ``conv2d`` is several times slower), by :func:`~torchparse.gradmode.values_with_gradient_of`.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..gradmode import records_graph
+from ..caching import Cache
+from ..gradmode import records_graph, values_with_gradient_of
 from .rotation import FilterRotator
 
-__all__ = ["OrientedFilterBank", "fast_length", "kept_while_unchanged", "oriented_filter_responses", "stacked"]
+__all__ = ["OrientedFilterBank", "fast_length", "oriented_filter_responses", "stacked"]
 
 # Under method="auto", filters whose support boxes (see FilterRotator.support_boxes) hold at least
 # _FFT_MIN_BOX * stride ** 1.5 pixels are correlated through the (polyphase) FFT. At T = 12 with
@@ -63,6 +67,8 @@ class OrientedFilterBank(nn.Module):
     Attributes:
         filters: ``K`` parameters ``(C_i, h_i, w_i)``, initialised to zero.
         rotators: one :class:`~torchparse.unary.rotation.FilterRotator` per filter.
+        cache: the :class:`~torchparse.caching.Cache` of the rotated banks, their crops and
+            their spectra (kept while the filters are unchanged) and of the support boxes.
 
     Convention:
         Angles, anchors and canvases as in :class:`~torchparse.unary.rotation.FilterRotator`
@@ -110,7 +116,7 @@ class OrientedFilterBank(nn.Module):
         )
         for i, ch in enumerate(self.part_channels):
             self.register_buffer(f"_channels_{i}", torch.tensor(ch, dtype=torch.long), persistent=False)
-        self._kept: dict = {}  # rotated banks and filter spectra, one of each per filter
+        self.cache = Cache()
         self._last_size: tuple[int, ...] | None = None  # the features' (H, W) at the previous call
 
     def __len__(self) -> int:
@@ -138,20 +144,20 @@ class OrientedFilterBank(nn.Module):
     def bank(self, i: int) -> Tensor:
         """Filter ``i`` rotated to every orientation, ``(T, C_i, Hc, Wc)`` (anchor at ``rotators[i].anchor``).
 
-        Under ``torch.no_grad`` or ``torch.inference_mode`` it is kept until the filter changes
-        (rotating ten filters cost a quarter of the direct unaries of small parts).
+        Where no graph is recorded it is kept until the filter changes (rotating ten filters
+        cost a quarter of the direct unaries of small parts).
 
         Examples:
             >>> bank = OrientedFilterBank([(3, 1)], in_channels=2, num_orientations=4)
             >>> bank.bank(0).shape, bank.rotators[0].anchor
             (torch.Size([4, 2, 5, 5]), (2, 2))
         """
-        return kept_while_unchanged(
-            self._kept, ("bank", i), (self.filters[i],), lambda: self._rotated(i), extra=(self.channel_span,)
-        )
+        filt = self.filters[i]
+        return self.cache.get(("bank", i), lambda: self._turned(i, filt), (filt,), key=self.channel_span)
 
-    def _rotated(self, i: int) -> Tensor:
-        bank = self.rotators[i](self.filters[i])
+    def _turned(self, i: int, filt: Tensor) -> Tensor:
+        """``filt``, filter ``i``'s weights, rotated to every orientation: ``(T, C_i, Hc, Wc)``."""
+        bank = self.rotators[i](filt)
         if self.channel_span is None:
             return bank
         # the filter's channels are orientation bins over channel_span: turning the filter by
@@ -166,22 +172,20 @@ class OrientedFilterBank(nn.Module):
             turned.append(rolled if frac == 0.0 else (1 - frac) * rolled + frac * torch.roll(bank[t], low + 1, 0))
         return torch.stack(turned)
 
-    def uses_fft(self, i: int, backward: bool = False, repeated: bool = False) -> bool:
-        """Whether filter ``i`` is correlated by FFT (``backward``: a gradient will be taken;
-        ``repeated``: the features have the size of the previous call, so that filter spectra
-        computed now are kept for the next).
+    def uses_fft(self, i: int, repeated: bool = False) -> bool:
+        """Whether filter ``i``'s unaries are computed by FFT (``repeated``: the features have the
+        size of the previous call, so that filter spectra computed now are kept for the next).
+        The answer does not depend on whether gradients are recorded.
 
         Examples:
             >>> bank = OrientedFilterBank([(3, 1), (16, 8)], in_channels=1, num_orientations=4)  # method "auto"
-            >>> bank.uses_fft(0), bank.uses_fft(0, backward=True)  # a small filter: conv2d, unless for a gradient
-            (False, True)
+            >>> bank.uses_fft(0), bank.uses_fft(0, repeated=True)  # a small filter: conv2d
+            (False, False)
             >>> bank.uses_fft(1), bank.uses_fft(1, repeated=True)  # a larger one: the FFT once its spectra are kept
             (False, True)
         """
         if self.method != "auto":
             return self.method == "fft"
-        if backward:  # the weight gradient of a strided conv2d is several times slower than the FFT's
-            return True
         h, w = self._support_boxes(i)[1]
         return h * w >= (_FFT_MIN_BOX_KEPT if repeated else _FFT_MIN_BOX) * self.stride**1.5
 
@@ -208,7 +212,7 @@ class OrientedFilterBank(nn.Module):
         """Each filter's response ``(B, T, H', W')`` with its index, as it is computed."""
         size = tuple(features.shape[2:])
         repeated, self._last_size = size == self._last_size, size
-        fft = [i for i in range(len(self)) if self.uses_fft(i, backward, repeated)]
+        fft = [i for i in range(len(self)) if self.uses_fft(i, repeated)]
         spectra: dict[tuple, tuple[Tensor, tuple[int, int]]] = {}  # shared by filters of one reach and channels
         for i in fft:
             key = (self.reach(i), self.part_channels[i])
@@ -222,7 +226,7 @@ class OrientedFilterBank(nn.Module):
                 box = self._support_boxes(i)[1]
                 direct.setdefault((box, self.part_channels[i]), []).append(i)
         for members in direct.values():
-            yield from zip(members, self._direct(members, features), strict=True)
+            yield from zip(members, self._direct(members, features, backward and self.method == "auto"), strict=True)
 
     def _check_features(self, features: Tensor, check_values: bool) -> None:
         if not isinstance(features, Tensor) or features.dim() != 4:
@@ -253,22 +257,39 @@ class OrientedFilterBank(nn.Module):
             return x
         return x.index_select(1, getattr(self, f"_channels_{i}"))
 
-    def _direct(self, members: list[int], features: Tensor) -> list[Tensor]:
+    def _direct(self, members: list[int], features: Tensor, fft_gradient: bool) -> list[Tensor]:
         """Responses of filters sharing a support box and their channels by one conv2d: each
         orientation of each rotated bank cropped to the box that holds its pixels (the canvas,
         which holds every rotation about the anchor, is 2.7-5x larger for the human's limbs),
         the responses read at each crop's offset from the anchor. Filters reading different
-        channels as one grouped conv2d gained nothing, so they are not merged."""
-        kernels, offsets = self._boxed_kernels(members)
+        channels as one grouped conv2d gained nothing, so they are not merged. With
+        ``fft_gradient`` (a graph recorded, method ``"auto"``) the gradient is that of the FFT's
+        responses."""
         grid = self.grid_size(*features.shape[2:])
-        responses = _boxed_response(self.own_channels(members[0], features), kernels, offsets, self.stride, grid)
+
+        def values(features: Tensor, *_filters: Tensor) -> Tensor:
+            kernels, offsets = self._boxed_kernels(members)
+            return _boxed_response(self.own_channels(members[0], features), kernels, offsets, self.stride, grid)
+
+        def graph(features: Tensor, *filters: Tensor) -> Tensor:
+            spectra: dict[int, tuple[Tensor, tuple[int, int]]] = {}  # the members read the same channels
+            out = []
+            for i, filt in zip(members, filters, strict=True):
+                reach = self.reach(i)
+                if reach not in spectra:
+                    spectra[reach] = _feature_spectrum(self.own_channels(i, features), reach, self.stride)
+                own, size = spectra[reach]
+                kernel = _filter_spectrum(self._turned(i, filt), self.rotators[i].anchor, self.stride, size)
+                out.append(_fft_response(own, kernel, grid))
+            return torch.cat(out, 1)
+
+        if not fft_gradient:
+            return list(values(features).split(self.num_orientations, 1))
+        responses = values_with_gradient_of(values, graph, features, *(self.filters[i] for i in members))
         return list(responses.split(self.num_orientations, 1))
 
     def _support_boxes(self, i: int) -> tuple[list[tuple[int, int]], tuple[int, int]]:
-        key = ("boxes", i)
-        if key not in self._kept:  # geometry alone: kept for good
-            self._kept[key] = self.rotators[i].support_boxes(self.stride)
-        return self._kept[key]
+        return self.cache.get(("boxes", i), lambda: self.rotators[i].support_boxes(self.stride))  # geometry alone
 
     def _boxed_kernels(self, members: list[int]) -> tuple[Tensor, list[tuple[int, int]]]:
         """The members' banks cropped to their support boxes, ``(len(members) * T, C, h, w)``, and
@@ -286,21 +307,19 @@ class OrientedFilterBank(nn.Module):
         for i in members:
             ay, ax = self.rotators[i].anchor
             offsets += [(y - ay, x - ax) for y, x in self._support_boxes(i)[0]]
-        filters = tuple(self.filters[i] for i in members)
-        kept = kept_while_unchanged(self._kept, ("boxed", tuple(members)), filters, crop, extra=(self.channel_span,))
-        return kept, offsets
+        filters = [self.filters[i] for i in members]
+        return self.cache.get(("boxed", tuple(members)), crop, filters, key=self.channel_span), offsets
 
     def _filter_spectrum(self, i: int, size: tuple[int, int]) -> Tensor:
         """Conjugate polyphase spectra of filter ``i``'s rotated bank on the circular grid ``size``,
-        ``(T, C, s, s, P, Q//2 + 1)``; without gradients kept for the next call at the same size
-        (the region passes of a parse, images of one size) until the filter changes."""
+        ``(T, C, s, s, P, Q//2 + 1)``; where no graph is recorded kept for the next call at the
+        same size (the region passes of a parse, images of one size) until the filter changes."""
         rot = self.rotators[i]
-        return kept_while_unchanged(
-            self._kept,
+        return self.cache.get(
             ("spectrum", i),
-            (self.filters[i],),
             lambda: _filter_spectrum(self.bank(i), rot.anchor, self.stride, size),
-            extra=(size, self.channel_span),
+            (self.filters[i],),
+            key=(size, self.channel_span),
         )
 
 
@@ -491,30 +510,3 @@ def stacked(count: int, maps: Iterable[tuple[int, Tensor]], differentiable: bool
             buffer = one.new_empty(one.shape[0], count, *one.shape[1:])
         buffer[:, part] = one
     return buffer  # type: ignore[return-value]
-
-
-def kept_while_unchanged(store: dict, slot, tensors: Sequence[Tensor], make, extra: tuple = ()):
-    """``make()``, kept in ``store[slot]`` under ``torch.no_grad`` or ``torch.inference_mode`` and
-    reused while ``tensors`` are unchanged (version counter, storage, dtype, device) and ``extra``
-    is the same; one value per slot. With gradients enabled it is made afresh (a kept value may
-    be an inference tensor, which autograd cannot save), and so it is for tensors that keep no
-    version counter (made under inference_mode).
-
-    Examples:
-        >>> store, w = {}, torch.zeros(3)
-        >>> twice = lambda: kept_while_unchanged(store, "twice", [w], lambda: w * 2)
-        >>> with torch.no_grad():
-        ...     first, again, _, changed = twice(), twice(), w.add_(1.0), twice()
-        >>> first is again, changed is first, changed.tolist()
-        (True, False, [2.0, 2.0, 2.0])
-    """
-    if torch.is_grad_enabled():
-        return make()
-    try:
-        key = (extra, tuple((t._version, t.data_ptr(), t.dtype, t.device) for t in tensors))
-    except RuntimeError:
-        return make()
-    kept = store.get(slot)
-    if kept is None or kept[0] != key:
-        kept = store[slot] = (key, make())
-    return kept[1]
