@@ -222,7 +222,7 @@ def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
 def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
     """The fused message: its values by :func:`_log_message_values` in every grad mode, its
     gradient (where one is recorded) by differentiating :func:`_log_message_graph`, which
-    scales the sums for the backward pass (see :func:`_headroom`)."""
+    leaves the sums unscaled for the backward pass (see :func:`_headroom`)."""
     num_t = x.shape[1]
 
     def graph(x: Tensor, *kernels: Tensor) -> Tensor:
