@@ -94,19 +94,23 @@ class Cache:
             >>> cache.get("grid", lambda: "4 x 4", key=(4, 4)), cache.get("grid", lambda: "8 x 8", key=(8, 8))
             ('4 x 4', '8 x 8')
         """
-        versions: tuple = ()
-        if tensors:
-            if records_graph(*tensors):
-                return make()
-            found = []
-            for t in tensors:
-                version = tensor_version(t)
-                if version is None:
-                    return make()
-                found.append((version, t.data_ptr(), t.dtype, t.device))
-            versions = tuple(found)
-        full = (key, torch.is_inference_mode_enabled(), versions)
         kept = self._slots.get(slot)
+        if not tensors:  # the common case of the message stages: nothing to watch
+            full = (key, torch.is_inference_mode_enabled())
+            if kept is not None and kept[0] == full:
+                return kept[2]
+            value = make()
+            self._slots[slot] = (full, [], value)
+            return value
+        if records_graph(*tensors):
+            return make()
+        found = []
+        for t in tensors:
+            version = tensor_version(t)
+            if version is None:
+                return make()
+            found.append((version, t.data_ptr(), t.dtype, t.device))
+        full = (key, torch.is_inference_mode_enabled(), tuple(found))
         if kept is not None and kept[0] == full and all(ref() is t for ref, t in zip(kept[1], tensors, strict=True)):
             return kept[2]
         value = make()
