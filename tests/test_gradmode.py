@@ -5,6 +5,8 @@ gradients recorded."""
 from __future__ import annotations
 
 import copy
+import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ import torch
 
 import torchparse as tp
 from torchparse.caching import Cache, clear_caches, tensor_version
+from torchparse.core import fastpaths
+from torchparse.core.reference import reference_message
 from torchparse.core.semiring import LogSemiring, Stage
 from torchparse.gradmode import records_graph, values_with_gradient_of
 
@@ -93,6 +97,122 @@ def test_a_fused_message_gives_the_same_values_and_a_checked_gradient_with_a_gra
     assert torch.equal(message(*inputs).detach(), without)
     assert torch.autograd.gradcheck(message, inputs)
     assert torch.autograd.gradgradcheck(message, inputs)  # the entropy differentiates a gradient
+
+
+def _served_by(monkeypatch):
+    """The answers of the fused message's written backward pass (``None``: the graph was rerun)."""
+    seen = []
+    written = fastpaths._fused_gradient
+
+    def spy(*args):
+        found = written(*args)
+        seen.append(found is not None)
+        return found
+
+    monkeypatch.setattr(fastpaths, "_fused_gradient", spy)
+    return seen
+
+
+def _three_stages(g, dtype, num_t=4):
+    kernels = [torch.randn(num_t, generator=g, dtype=dtype), torch.randn(3, generator=g, dtype=dtype)]
+    kernels.append(torch.randn(5, generator=g, dtype=dtype))
+
+    def stages(a, b, c):  # every window meets the grid (no -inf output, which gradcheck cannot difference)
+        return [Stage(1, a), Stage(2, b, [-1, 0, -2, -1][:num_t]), Stage(3, c, -2)]
+
+    return kernels, stages
+
+
+def test_the_written_backward_of_a_fused_message_passes_gradcheck_and_serves(monkeypatch):
+    seen = _served_by(monkeypatch)
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(2, 4, 9, 8, generator=g, dtype=torch.float64)
+    kernels, stages = _three_stages(g, torch.float64)
+
+    def message(x, *kernels):
+        return LogSemiring.message(x, stages(*kernels))
+
+    inputs = [t.clone().requires_grad_(True) for t in (x, *kernels)]
+    assert torch.autograd.gradcheck(message, inputs)
+    assert seen and all(seen)
+    some = [inputs[0].detach(), inputs[1], inputs[2].detach(), inputs[3]]  # not every input wants one
+    assert torch.autograd.gradcheck(message, some)
+    assert torch.autograd.gradgradcheck(message, inputs)  # with create_graph: the rerun graph
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_written_backward_of_a_fused_message_matches_the_reference_with_minus_inf(monkeypatch, dtype):
+    """-inf in the map and in a kernel, windows off the grid (-inf outputs), a map part 60 nats
+    below its maximum (the forward's headroom): the gradients are those of autograd through
+    the reference, computed in float64."""
+    seen = _served_by(monkeypatch)
+    g = torch.Generator().manual_seed(7)
+    x = torch.randn(2, 6, 30, 28, generator=g, dtype=torch.float64)
+    x[:, :, :, 14:] -= 60.0
+    x[0, :, 3:6, 2] = -math.inf
+    x[1] = -math.inf  # a map with nothing supported
+    kernels = [torch.randn(6, generator=g, dtype=torch.float64), torch.randn(5, generator=g, dtype=torch.float64)]
+    kernels.append(torch.randn(7, generator=g, dtype=torch.float64))
+    kernels[2][1] = -math.inf
+
+    def stages(a, b, c):
+        return [Stage(1, a), Stage(2, b, [-2, 0, 1, -4, 3, -2]), Stage(3, c, -3)]
+
+    weights = torch.rand(2, 6, 30, 28, generator=g, dtype=torch.float64)
+    found = []
+    for run, message in ((dtype, LogSemiring.message), (torch.float64, partial(reference_message, LogSemiring))):
+        inputs = [t.to(run).requires_grad_(True) for t in (x, *kernels)]
+        out = message(inputs[0], stages(*inputs[1:]))
+        found.append(torch.autograd.grad(out, inputs, weights.to(run).masked_fill(out.isinf(), 0.0)))
+    assert seen == [True]
+    tol = 1e-9 if dtype == torch.float64 else 1e-5
+    for got, want in zip(*found, strict=True):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got.double(), want, rtol=tol, atol=tol * float(want.abs().amax()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_written_backward_serves_lines_longer_than_the_dense_matrices(monkeypatch, dtype):
+    """Lines of more than ``_DENSE_LINE`` cells run as banded products in blocks: gradcheck in
+    float64, and the reference's gradients in float32 too."""
+    seen = _served_by(monkeypatch)
+    g = torch.Generator().manual_seed(9)
+    long = fastpaths._DENSE_LINE + 20
+    kernels, stages = _three_stages(g, torch.float64, num_t=2)
+    for shape in ((1, 2, long, 2), (1, 2, 2, long)):  # the long line along y (dim 2), then along x (dim 3)
+        x = torch.randn(shape, generator=g, dtype=torch.float64)
+        if dtype == torch.float64:
+            inputs = [t.clone().requires_grad_(True) for t in (x, *kernels)]
+            assert torch.autograd.gradcheck(lambda x, *k: LogSemiring.message(x, stages(*k)), inputs)
+            continue
+        found = []
+        for run, message in ((dtype, LogSemiring.message), (torch.float64, partial(reference_message, LogSemiring))):
+            inputs = [t.to(run).requires_grad_(True) for t in (x, *kernels)]
+            found.append(torch.autograd.grad(message(inputs[0], stages(*inputs[1:])).sum(), inputs))
+        for got, want in zip(*found, strict=True):
+            torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().amax()))
+    assert seen and all(seen)
+
+
+def test_where_a_sum_is_too_small_unscaled_the_rerun_graph_gives_the_gradient(monkeypatch):
+    """float32 sums 100 nats below the map's maximum: the forward's headroom holds them, the
+    unscaled backward could not (its graph takes float64 there); the written backward declines
+    and the gradients are still the reference's."""
+    seen = _served_by(monkeypatch)
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(1, 4, 12, 28, generator=g, dtype=torch.float64)
+    x[:, :, :, 14:] -= 100.0
+    kernels, stages = _three_stages(g, torch.float64)
+    found = []
+    for run, message in (
+        (torch.float32, LogSemiring.message),
+        (torch.float64, partial(reference_message, LogSemiring)),
+    ):
+        inputs = [t.to(run).requires_grad_(True) for t in (x, *kernels)]
+        found.append(torch.autograd.grad(message(inputs[0], stages(*inputs[1:])).sum(), inputs))
+    assert seen == [False]
+    for got, want in zip(*found, strict=True):
+        torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().amax()))
 
 
 def test_values_with_gradient_of_runs_the_values_without_a_graph_and_differentiates_the_other():

@@ -8,9 +8,9 @@ semirings of :mod:`torchparse.core.semiring`, whose operations call this module:
   products (blocks of outputs, or one dense matrix per orientation for short lines), with
   exactness checks that fall back to float64 and then to exact stage-by-stage sums;
 - without gradients the same steps in place (fewer passes over memory), with the same numbers:
-  where the differentiable step is computed otherwise (the fused message's scaling), the
-  forward values come from the path without gradients and only the backward pass takes the
-  other (:func:`~torchparse.gradmode.values_with_gradient_of`);
+  with gradients the fused message's forward values come from the path without gradients too
+  (:func:`~torchparse.gradmode.values_with_gradient_of`), and its backward pass is written
+  for it, from the maps that pass kept, unscaled (:func:`_fused_gradient`);
 - the max semiring's correlations as loops of whole-map operations, or, on the CPU, the compiled
   ``torchparse::window_max`` operator (:mod:`torchparse.core.native`);
 - kernels with a batch dimension ``(B, L)``, and any other semiring, take the reference (a
@@ -193,21 +193,75 @@ def _stage_band(stage: Stage, kind: str, dtype: torch.dtype, rows: int, cols: in
     return stage.cached(("band", kind, dtype), lambda: _band(_weights(stage, kind, dtype), rows, cols), (rows, cols))
 
 
+def _banded_gradient(
+    stage: Stage, e: Tensor | None, back: Tensor, further: bool, weights: bool
+) -> tuple[Tensor | None, Tensor | None]:
+    """:func:`_stage_gradient` for a line longer than ``_DENSE_LINE``: ``out`` is, block by
+    block, the band matrix times a window of the aligned line (see :func:`_linear_stage`)."""
+    dim, n, length = stage.dim, back.shape[stage.dim], len(stage)
+    count = -(-n // _LINEAR_BLOCK)
+    block = -(-n // count)
+    window = block + length - 1
+    extent = (count - 1) * block + window
+    band = _stage_band(stage, "exp", back.dtype, block, window)
+    pad = [0, 0] * (3 - dim) + [0, count * block - n]
+    blocks = F.pad(back, pad).split(block, dim)  # the gradient of each block of outputs
+    earlier = None
+    if further:
+        spread = [band.t() @ a if dim == 2 else a @ band for a in blocks]  # each block's window
+        ext_back = back.new_zeros(*back.shape[:dim], extent, *back.shape[dim + 1 :])
+        for j, piece in enumerate(spread):
+            ext_back.narrow(dim, j * block, window).add_(piece)
+        with torch.enable_grad():  # the alignment is a gather: its transpose by autograd, on no values
+            line = torch.zeros_like(back).requires_grad_()
+            (earlier,) = torch.autograd.grad(aligned(line, stage, extent, 0.0), line, ext_back)
+    if not weights:
+        return earlier, None
+    ext = aligned(e, stage, extent, 0.0)
+    per_entry = back.new_zeros(block, window)
+    for j, a in enumerate(blocks):
+        piece = ext.narrow(dim, j * block, window)
+        per_entry += (a @ piece.transpose(2, 3) if dim == 2 else a.transpose(2, 3) @ piece).sum((0, 1))
+    make = lambda: _band_taps(block, window, length, back.device)  # noqa: E731
+    entries, taps = stage.cached(("band taps", back.device), make, (block, window))
+    return earlier, per_entry.new_zeros(length).index_add_(0, taps, per_entry.flatten()[entries])
+
+
+def _band_taps(rows: int, cols: int, length: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Where the weights sit in :func:`_band`'s ``(rows, cols)`` matrix, flattened: the entries
+    that hold one and the tap each holds."""
+    q = (torch.arange(cols, device=device)[None, :] - torch.arange(rows, device=device)[:, None]).flatten()
+    entries = ((q >= 0) & (q < length)).nonzero().squeeze(1)
+    return entries, q[entries]
+
+
 def _line_matrix(stage: Stage, kind: str, dtype: torch.dtype, n: int, num_t: int) -> Tensor:
     """The correlation along a line of ``n`` cells as one matrix per orientation, ``(T, n, n)``:
     ``[t, p, r] = weights[r - p - start_t]`` for dim 2 (left-multiplies the line), its
-    transpose for dim 3 (right-multiplies); 0 off the kernel."""
+    transpose for dim 3 (right-multiplies); 0 off the kernel (see :func:`_line_taps`)."""
 
     def make() -> Tensor:
         weights = _weights(stage, kind, dtype)
-        starts = torch.tensor(stage.starts(num_t), device=weights.device)
-        cells = torch.arange(n, device=weights.device)
-        q = cells[None, None, :] - cells[None, :, None] - starts[:, None, None]  # (T, p, r)
-        inside = (q >= 0) & (q < len(stage))
-        matrix = torch.where(inside, weights[q.clamp(0, len(stage) - 1)], torch.zeros_like(weights[:1]))
-        return matrix if stage.dim == 2 else matrix.transpose(1, 2).contiguous()
+        entries, taps = _line_taps(stage, n, num_t, weights.device)
+        matrix = weights.new_zeros(num_t * n * n)
+        return matrix.index_put_((entries,), weights[taps]).view(num_t, n, n)
 
     return stage.cached(("line", kind, dtype), make, (n, num_t))
+
+
+def _line_taps(stage: Stage, n: int, num_t: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Where the weights sit in :func:`_line_matrix`'s matrix, flattened: the entries that hold
+    one and the tap each holds (only ``n * L`` of the ``n * n`` entries per orientation)."""
+
+    def make() -> tuple[Tensor, Tensor]:
+        starts = torch.tensor(stage.starts(num_t), device=device)
+        cells = torch.arange(n, device=device)
+        q = cells[None, None, :] - cells[None, :, None] - starts[:, None, None]  # (T, p, r)
+        q = (q if stage.dim == 2 else q.transpose(1, 2)).flatten()
+        entries = ((q >= 0) & (q < len(stage))).nonzero().squeeze(1)
+        return entries, q[entries]
+
+    return stage.cached(("line taps", device), make, (n, num_t))
 
 
 def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
@@ -221,9 +275,14 @@ def _circulant_matrix(stage: Stage, kind: str, dtype: torch.dtype) -> Tensor:
 
 def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
     """The fused message: its values by :func:`_log_message_values` in every grad mode, its
-    gradient (where one is recorded) by differentiating :func:`_log_message_graph`, which
-    leaves the sums unscaled for the backward pass (see :func:`_headroom`)."""
+    gradient (where one is recorded) by :func:`_fused_gradient` from the sums the values kept,
+    or, where that does not serve (see there) and for a gradient of the gradient, by
+    differentiating :func:`_log_message_graph`, which leaves the sums unscaled for the backward
+    pass (see :func:`_headroom`)."""
     num_t = x.shape[1]
+    kernels = [s.kernel for s in stages]
+    if not records_graph(x, *kernels):
+        return _log_message_values(semiring, x, stages, checks)
 
     def graph(x: Tensor, *kernels: Tensor) -> Tensor:
         # fresh stages around the kernels the gradient is taken for: nothing derived from them
@@ -231,12 +290,19 @@ def _log_message(semiring: type, x: Tensor, stages: list[Stage], checks: Checks 
         fresh = [Stage(s.dim, k, s.starts(num_t) if s.dim != 1 else 0) for s, k in zip(stages, kernels, strict=True)]
         return _log_message_graph(semiring, x, fresh)
 
-    return values_with_gradient_of(
-        lambda *_: _log_message_values(semiring, x, stages, checks), graph, x, *(s.kernel for s in stages)
-    )
+    def values(*_: Tensor) -> tuple[Tensor, list[Tensor]]:
+        kept: list[Tensor] = []
+        return _log_message_values(semiring, x, stages, checks, kept), kept
+
+    def gradient(kept: tuple[Tensor, ...], grad: Tensor, wanted: tuple[bool, ...]) -> list[Tensor | None] | None:
+        return _fused_gradient(x.dtype, stages, kept, grad, wanted)
+
+    return values_with_gradient_of(values, graph, x, *kernels, gradient=gradient)
 
 
-def _log_message_values(semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None) -> Tensor:
+def _log_message_values(
+    semiring: type, x: Tensor, stages: list[Stage], checks: Checks | None, kept: list[Tensor] | None = None
+) -> Tensor:
     """All stages in the exponential domain at once, each map's maximum shifted to near the top
     of the float range (:func:`_headroom`): one ``exp`` and one ``log`` for the message.
     Where some output came out too small to be accurate (a window more than about 130 nats
@@ -246,12 +312,15 @@ def _log_message_values(semiring: type, x: Tensor, stages: list[Stage], checks: 
     the stages on the indicator of finite values).
 
     Inside :class:`~torchparse.core.semiring.DeferredChecks` the fused result is returned as it is and whether it is
-    accurate is recorded on the device instead (no value is read back)."""
+    accurate is recorded on the device instead (no value is read back).
+
+    ``kept``, where given, receives the fused pass's sums (see :func:`_fused_total`) where its
+    values are the fused pass's in the map's dtype, and stays empty otherwise."""
     if checks is not None:
-        total, offset, threshold = _fused_total(x, stages, _headroom(x.dtype, stages))
+        total, offset, threshold = _fused_total(x, stages, _headroom(x.dtype, stages), kept)
         checks.record(_underflowed(x, stages, total, threshold))
-        return _logged(total, offset)
-    return _checked_message(semiring, x, stages, scaled=True)
+        return _logged(total, offset, kept is not None)
+    return _checked_message(semiring, x, stages, scaled=True, kept=kept)
 
 
 def _log_message_graph(semiring: type, x: Tensor, stages: list[Stage]) -> Tensor:
@@ -262,12 +331,99 @@ def _log_message_graph(semiring: type, x: Tensor, stages: list[Stage]) -> Tensor
     return _checked_message(semiring, x, stages, scaled=False)
 
 
-def _checked_message(semiring: type, x: Tensor, stages: list[Stage], scaled: bool) -> Tensor:
+def _fused_gradient(
+    dtype: torch.dtype, stages: list[Stage], kept: tuple[Tensor, ...], grad: Tensor, wanted: tuple[bool, ...]
+) -> list[Tensor | None] | None:
+    """The gradient of the fused message for ``x`` and the stages' kernels (``wanted`` says
+    which), from what its values kept (:func:`_fused_total`): the maps ``e_0 = exp(x - shift)``,
+    ``e_k = stage_k(e_{k-1})`` and the sums ``total = e_n``, of the message
+    ``m = log(total) + offset``. The gradient ``grad`` of ``m`` is ``grad / total`` for the sums;
+    each stage, a linear map with matrix entries ``w[q] = exp(kernel[q] - shift_k)``, passes it
+    back by its transposed matrix, and its kernel's gradient is ``w[q]`` times the sum of the
+    products of that gradient and the stage's input over the matrix entries that hold ``w[q]``;
+    ``x``'s is ``e_0`` times the gradient of ``e_0``.
+
+    The values are scaled by ``e^headroom`` (:func:`_headroom`), which cancels between the
+    maps and the sums' reciprocals; the gradient works unscaled, every map multiplied by
+    ``e^-headroom`` and flushed to 0 below ``finfo.tiny`` there (as :func:`_log_message_graph`
+    computes them), so that no factor is subnormal (subnormal gradients made a training step
+    4x slower) and none overflows. ``None`` where this does not serve: nothing was kept (the
+    values came from float64 or stage by stage), or a sum that is not 0 is too small for the
+    unscaled threshold (there the differentiated graph takes float64)."""
+    if not kept or not any(wanted):
+        return None
+    *inputs, total = kept
+    info = torch.finfo(dtype)
+    scale = math.exp(-_headroom(dtype, stages))
+    threshold = _FLUSH * math.prod(len(stage) for stage in stages) * info.tiny / info.eps
+    if bool(((total > 0) & (total < threshold / scale)).any()):
+        return None
+
+    def unscaled(e: Tensor) -> Tensor:
+        return F.threshold(e, info.tiny / scale, 0.0).mul_(scale)
+
+    # a sum of 0 has no finite term (the values checked that): its message is -inf, its gradient 0
+    back = (grad / (total * scale)).masked_fill_(total == 0, 0.0)
+    want_x, want_kernels = wanted[0], wanted[1:]
+    found: list[Tensor | None] = [None] * (1 + len(stages))
+    first = None
+    for k in range(len(stages) - 1, -1, -1):
+        further = want_x or any(want_kernels[:k])  # whether an earlier step needs this one's gradient
+        if not (further or want_kernels[k]):
+            break
+        e = unscaled(inputs[k]) if want_kernels[k] or (k == 0 and want_x) else None
+        stage = stages[k]
+        back, weights = _stage_gradient(stage, e, back, further, want_kernels[k])
+        if weights is not None:
+            found[1 + k] = (weights * _weights(stage, "exp", dtype)).to(stage.kernel.dtype)
+        first = e
+    if want_x:
+        found[0] = first * back
+    return found
+
+
+def _stage_gradient(
+    stage: Stage, e: Tensor | None, back: Tensor, further: bool, weights: bool
+) -> tuple[Tensor | None, Tensor | None]:
+    """For ``out = _linear_stage(e, stage, "exp")`` and ``back`` the gradient of ``out``: the
+    gradient of ``e`` (where ``further``) and that of the stage's exponentiated weights (where
+    ``weights``; it reads ``e``)."""
+    dtype, num_t = back.dtype, back.shape[1]
+    if stage.dim == 1:  # out = C @ e per pixel, C[j, i] = w[(i - j) mod T]
+        matrix = _circulant_matrix(stage, "exp", dtype)
+        earlier = (matrix.t() @ back.flatten(2)).view(back.shape) if further else None
+        if not weights:
+            return earlier, None
+        per_entry = (back.flatten(2) @ e.flatten(2).transpose(1, 2)).sum(0)
+        taps = _circulant_index(num_t, back.device).flatten()
+        return earlier, per_entry.new_zeros(len(stage)).index_add_(0, taps, per_entry.flatten())
+    n = back.shape[stage.dim]
+    if n > _DENSE_LINE:
+        return _banded_gradient(stage, e, back, further, weights)
+    matrix = _line_matrix(stage, "exp", dtype, n, num_t)
+    if stage.dim == 2:  # out = M @ e
+        earlier = matrix.transpose(1, 2) @ back if further else None
+        per_entry = (back @ e.transpose(2, 3)).sum(0) if weights else None
+    else:  # out = e @ M
+        earlier = back @ matrix.transpose(1, 2) if further else None
+        per_entry = (e.transpose(2, 3) @ back).sum(0) if weights else None
+    if per_entry is None:
+        return earlier, None
+    entries, taps = _line_taps(stage, n, num_t, back.device)
+    return earlier, per_entry.new_zeros(len(stage)).index_add_(0, taps, per_entry.flatten()[entries])
+
+
+def _checked_message(
+    semiring: type, x: Tensor, stages: list[Stage], scaled: bool, kept: list[Tensor] | None = None
+) -> Tensor:
     """The fused message in the map's dtype, where it is inaccurate in float64, and stage by
-    stage where that is inaccurate too; ``scaled``: with :func:`_headroom`, else unscaled."""
+    stage where that is inaccurate too; ``scaled``: with :func:`_headroom`, else unscaled.
+    ``kept`` receives the sums of the first (see :func:`_log_message_values`)."""
     wider = x.dtype != torch.float64
     headroom = _headroom(x.dtype, stages) if scaled else 0.0
-    out = _fused_message(x, stages, headroom, zeros_may_be_exact=not wider)
+    out = _fused_message(x, stages, headroom, zeros_may_be_exact=not wider, kept=kept)
+    if out is None and kept is not None:
+        kept.clear()
     if out is None and wider:
         headroom = _headroom(torch.float64, stages) if scaled else 0.0
         wide = _fused_message(x.double(), stages, headroom, zeros_may_be_exact=True)
@@ -279,11 +435,14 @@ def _differentiable(x: Tensor, stages: list[Stage]) -> bool:
     return records_graph(x, *(stage.kernel for stage in stages))
 
 
-def _fused_total(x: Tensor, stages: list[Stage], headroom: float) -> tuple[Tensor, Tensor, float]:
+def _fused_total(
+    x: Tensor, stages: list[Stage], headroom: float, kept: list[Tensor] | None = None
+) -> tuple[Tensor, Tensor, float]:
     """The fused message's sums in the exponential domain, their log-offset and their accuracy
     threshold: the message is ``_logged(total, offset)``; a sum at or above the threshold is
     accurate, one below it only if it has no finite term at all (then it is 0, the message
-    exactly ``-inf``)."""
+    exactly ``-inf``). ``kept`` (without gradients only) receives every stage's input and the
+    sums, ``1 + len(stages)`` maps, none of them changed afterwards (``_logged`` with ``keep``)."""
     peak = x.detach().amax((1, 2, 3), keepdim=True)
     shift = torch.where(torch.isfinite(peak), peak - headroom, torch.zeros_like(peak))
     info = torch.finfo(x.dtype)
@@ -294,7 +453,11 @@ def _fused_total(x: Tensor, stages: list[Stage], headroom: float) -> tuple[Tenso
     if not _differentiable(x, stages):  # the same steps in place: fewer passes over memory
         total = exp_normal_(x - shift)
         for stage in stages:
+            if kept is not None:
+                kept.append(total)
             total = F.threshold_(_linear_stage(total, stage, "exp"), info.tiny, 0.0)
+        if kept is not None:
+            kept.append(total)
         return total, offset, threshold
     total = exp_normal(x - shift)
     for stage in stages:
@@ -313,11 +476,12 @@ def _headroom(dtype: torch.dtype, stages: list[Stage]) -> float:
     return max(0.0, math.log(torch.finfo(dtype).max) - math.log(terms) - 2.0)
 
 
-def _logged(total: Tensor, offset: Tensor) -> Tensor:
-    """``log(total) + offset``; without gradients in place (``total`` is then used up)."""
+def _logged(total: Tensor, offset: Tensor, keep: bool = False) -> Tensor:
+    """``log(total) + offset``; without gradients in place (``total`` is then used up, unless
+    ``keep``: the same kernels, the same numbers, into a new tensor)."""
     if records_graph(total):
         return safe_log(total) + offset
-    return total.log_().add_(offset)
+    return (torch.log(total) if keep else total.log_()).add_(offset)
 
 
 def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float) -> Tensor:
@@ -330,11 +494,16 @@ def _underflowed(x: Tensor, stages: list[Stage], total: Tensor, threshold: float
     return ((total.detach() < threshold) & (count > 0)).any()
 
 
-def _fused_message(x: Tensor, stages: list[Stage], headroom: float, zeros_may_be_exact: bool) -> Tensor | None:
+def _fused_message(
+    x: Tensor, stages: list[Stage], headroom: float, zeros_may_be_exact: bool, kept: list[Tensor] | None = None
+) -> Tensor | None:
     """:meth:`~torchparse.core.semiring.LogSemiring.message` in one pass, or ``None`` where some output is not accurate
-    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term)."""
-    total, offset, threshold = _fused_total(x, stages, headroom)
-    return _logged(total, offset) if _accurate(x, stages, total, threshold, headroom, zeros_may_be_exact) else None
+    (any output too small, unless ``zeros_may_be_exact`` and those outputs have no finite term);
+    ``kept``: see :func:`_fused_total`."""
+    total, offset, threshold = _fused_total(x, stages, headroom, kept)
+    if not _accurate(x, stages, total, threshold, headroom, zeros_may_be_exact):
+        return None
+    return _logged(total, offset, kept is not None)
 
 
 def _accurate(
