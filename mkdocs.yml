@@ -13,6 +13,7 @@ nav:
   - Performance: performance.md
   - What the tests check: testing.md
   - API reference:
+      - Grad mode and caches: api/gradmode.md
       - Tree CRF core: api/core.md
       - Unary terms and features: api/unary.md
       - Models and parsing: api/parsing.md

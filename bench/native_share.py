@@ -1,4 +1,4 @@
-"""What the compiled max-plus operator (torchparse/native.py) buys in a full parse, timed interleaved.
+"""What the compiled max-plus operator (torchparse/core/native.py) buys in a full parse, timed interleaved.
 
 Each round parses the same batch with the operator and with it switched off (the torch loop
 runs instead), in alternating order; the median time of each arm is printed with the median of

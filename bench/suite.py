@@ -345,11 +345,13 @@ class Bench:
 
     def unary_methods(self, parser: IterativeParser, images: list[np.ndarray]) -> None:
         """The filter responses of one image by every exact method: the polyphase FFT, the
-        library's direct path (one conv2d per canvas for the parts sharing it and their
-        channels), a conv2d per part, the same on channels-last tensors, and a grouped conv2d per
-        canvas; on the shipped human and on random trees of human-sized and of small parts
-        (canvases below the FFT crossover) over 1 or 6 channels, or one channel of their own. Each
-        note gives the largest difference from the FFT's responses."""
+        library's direct path (one conv2d per group of parts sharing a support box size and
+        their channels, each rotation cropped to its box), a conv2d per part on its whole
+        canvas, the same on channels-last tensors, and a grouped conv2d per canvas; on the
+        shipped human and on random trees of human-sized and of small parts (support boxes below
+        the FFT crossover) over 1 or 6 channels, or one channel of their own. Each note gives the
+        largest difference from the FFT's responses and, on the FFT's row, which method "auto"
+        picks."""
         feats, _, _ = parser.prepare(images[:1])
         cases = [("human", parser.edge_model.crf, feats.to(self.device))]
         # built outside inference_mode: parameters made under it keep no version counter, and the

@@ -296,3 +296,15 @@ def test_records_graph_is_the_one_test():
         assert not records_graph(w)
     with torch.inference_mode():
         assert not records_graph(torch.zeros(2))
+
+
+def test_the_pairwise_terms_keep_their_stages_in_their_cache_per_inference_mode():
+    crf = _crf([(3, 3), (3, 2), (2, 3)], torch.float32)
+    with torch.no_grad():
+        pw = crf.pairwise()
+    kept = pw.stages(1, "up")
+    assert pw.stages(1, "up") is kept and ("stages", 1, "up") in pw.cache.slots()
+    with torch.inference_mode():
+        inside = pw.stages(1, "up")
+        assert inside is not kept and inside[0].kernel.is_inference()
+    assert pw.stages(1, "up")[0].kernel.is_inference() is False

@@ -273,7 +273,7 @@ class TreeCRF(nn.Module):
             >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
             >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
             >>> x = torch.ones(1, 1, 6, 5)
-            >>> torch.allclose(crf.score(x, crf.map(x)), crf(x).max_score)
+            >>> torch.allclose(crf.score(x, crf.argmax(x)), crf(x).max_score)
             True
         """
         return self(features, unary).score(poses)
@@ -290,18 +290,31 @@ class TreeCRF(nn.Module):
         """
         return self(features, unary).log_prob(poses)
 
-    def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
-        """The most likely pose by max-product: long ``(B, K, 3)``.
+    def argmax(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
+        """The most likely pose by max-product, the MAP pose: long ``(B, K, 3)``
+        (:attr:`PoseDistribution.argmax <torchparse.core.distribution.PoseDistribution.argmax>`
+        of ``self(features, unary)``, without a graph).
 
         Examples:
             >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
             >>> crf = TreeCRF(sk, in_channels=1, num_orientations=4)
-            >>> pose = crf.map(torch.ones(2, 1, 6, 5))
+            >>> pose = crf.argmax(torch.ones(2, 1, 6, 5))
             >>> pose.shape, pose.dtype
             (torch.Size([2, 2, 3]), torch.int64)
         """
         with torch.no_grad():
             return self(features, unary).argmax
+
+    def map(self, features: Tensor, unary: Tensor | None = None) -> Tensor:
+        """:meth:`argmax` under another name (an alias, kept for code that calls it so).
+
+        Examples:
+            >>> sk = Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> crf, x = TreeCRF(sk, in_channels=1, num_orientations=4), torch.ones(1, 1, 6, 5)
+            >>> torch.equal(crf.map(x), crf.argmax(x))
+            True
+        """
+        return self.argmax(features, unary)
 
     def sample(
         self, features: Tensor, n: int, unary: Tensor | None = None, generator: torch.Generator | None = None

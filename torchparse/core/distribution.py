@@ -273,7 +273,7 @@ class PoseDistribution(StructuredDistribution):
         whose root sum is log Z, and no upward pass is run twice for them."""
         kept = self.__dict__.get("_beliefs")
         # beliefs made without a graph cannot serve a call that records one
-        if kept is not None and (kept[self.pairwise.root].requires_grad or not self._records_grad()):
+        if kept is not None and (records_graph(kept[self.pairwise.root]) or not self._records_grad()):
             return kept
         beliefs, _ = self._checked(lambda log: upward(self.unaries, self.pairwise, log))
         self._beliefs = beliefs
@@ -509,8 +509,8 @@ class PoseDistribution(StructuredDistribution):
         phi = self.unaries[b : b + 1]
         own = [a if a.dim() == 1 else a[b] for a in weights]
         # gradients are needed with respect to each: a tensor outside the graph enters as a leaf
-        phi = phi if differentiable and phi.requires_grad else _leaf(phi)
-        own = [a if differentiable and a.requires_grad else _leaf(a) for a in own]
+        phi = phi if differentiable and records_graph(phi) else _leaf(phi)
+        own = [a if differentiable and records_graph(a) else _leaf(a) for a in own]
         pairwise = self._with_weights(own)
         beliefs, _ = upward(phi, pairwise, LogSemiring)
         log_z = LogSemiring.sum(beliefs[pairwise.root], _STATE_DIMS)[0]

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ..caching import Cache
 from .semiring import Semiring, Stage
 
 __all__ = ["BinnedPairwise"]
@@ -76,7 +77,9 @@ class BinnedPairwise:
         self.children = [[c for c in range(k) if self.parents[c] == i] for i in range(k)]
         self.order = _root_first(self.root, self.children, k)
         self.batch_size = self._check()
-        self._stages: dict[tuple[int, str], list[Stage]] = {}  # what the semirings derive is kept on them
+        # the message stages, kept (what the semirings derive is kept on them); the weights are
+        # taken as fixed, as a stage takes its kernel (with_weights makes new terms)
+        self.cache = Cache()
 
     @property
     def num_parts(self) -> int:
@@ -184,10 +187,7 @@ class BinnedPairwise:
         """
         if direction not in ("up", "down"):
             raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
-        key = (i, direction)
-        if key not in self._stages:
-            self._stages[key] = self._build_stages(i, direction)
-        return self._stages[key]
+        return self.cache.get(("stages", i, direction), lambda: self._build_stages(i, direction))
 
     def _build_stages(self, i: int, direction: str) -> list[Stage]:
         (ky, sy), (kx, sx) = self.spatial_kernels(i)

@@ -1,5 +1,5 @@
 // Max-plus window sums for torchparse's most likely pose on the CPU: the operator
-// torchparse::window_max (see torchparse/native.py, which builds and loads it).
+// torchparse::window_max (see torchparse/core/native.py, which builds and loads it).
 //
 // For every plane c < planes, row r < rows, output p < n and inner index i < inner:
 //     out[c, r, p, i] = max_q taps[q] + ext[c, r, p + offsets[c % period] + q, i],  q < length

@@ -537,19 +537,32 @@ class PoseModel(nn.Module):
         return self.crf.distribution(self.unaries(features, sizes, unary))
 
     @torch.no_grad()
-    def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
-        """MAP poses, long ``(B, K, 3)``.
+    def argmax(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
+        """MAP poses, long ``(B, K, 3)``: :attr:`PoseDistribution.argmax
+        <torchparse.core.distribution.PoseDistribution.argmax>` of :meth:`posterior`.
 
         Examples:
             >>> import torch
             >>> import torchparse as tp
             >>> from torchparse.testing import toy_model
             >>> model = toy_model()
-            >>> poses = model.predict(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
+            >>> poses = model.argmax(torch.zeros(2, 1, 16, 12), sizes=[(16, 12), (8, 12)])
             >>> poses.shape, poses.dtype, bool((poses[1, :, 1] < 4).all())  # (t, y, x); image 1 has 4 rows of states
             (torch.Size([2, 2, 3]), torch.int64, True)
         """
         return self.posterior(features, sizes, unary).argmax
+
+    def predict(self, features: Tensor, sizes: Sequence[tuple[int, int]], unary: Tensor | None = None) -> Tensor:
+        """:meth:`argmax` under another name (an alias, kept for code that calls it so).
+
+        Examples:
+            >>> import torch
+            >>> from torchparse.testing import toy_model
+            >>> model, x = toy_model(), torch.zeros(1, 1, 16, 12)
+            >>> torch.equal(model.predict(x, [(16, 12)]), model.argmax(x, [(16, 12)]))
+            True
+        """
+        return self.argmax(features, sizes, unary)
 
     def with_support(
         self, unary: Tensor | None, sizes: Sequence[tuple[int, int]], shape: tuple[int, int]

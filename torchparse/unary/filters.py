@@ -8,8 +8,11 @@ the same without a module, for filters that come from elsewhere (another network
 
 Two methods compute the same numbers (to rounding): ``"direct"`` (``conv2d`` with each rotation
 cropped to the box its pixels fill; parts sharing a box size and their channels in one call) and
-``"fft"`` (a polyphase FFT on the state grid); ``"auto"`` picks the FFT for large support boxes
-(:meth:`OrientedFilterBank.uses_fft`). The choice is the same whether or not gradients are
+``"fft"`` (a polyphase FFT on the state grid); ``"auto"`` decides per filter by its support box
+(the box that holds every rotation's pixels): the FFT where the box's area reaches a threshold
+that grows with the stride (``stride ** 1.5``) and is lower when the features have the previous
+call's size, so that the filter spectra are kept (:meth:`OrientedFilterBank.uses_fft`); the
+feature map's size plays no other part. The choice is the same whether or not gradients are
 recorded, so the unaries are too, bit for bit; with gradients recorded, ``"auto"`` differentiates
 the filters it correlates directly through the FFT all the same (the weight gradient of a
 strided ``conv2d`` is several times slower), by :func:`~torchparse.gradmode.values_with_gradient_of`.
