@@ -348,9 +348,56 @@ class PoseDistribution(StructuredDistribution):
             >>> PoseDistribution(phi, pw).argmax.tolist()
             [[[1, 2, 3]]]
         """
+        return descend(self._max_beliefs, self.pairwise, MaxSemiring)[0]
+
+    @cached_property
+    def _max_beliefs(self) -> list[Tensor]:
+        """The max-product upward beliefs per part ``(B, T, H', W')`` (no gradient), shared by the
+        MAP pose, the root's max-scores and the best poses at given roots."""
         with torch.no_grad():
-            beliefs, _ = upward(self.unaries, self.pairwise, MaxSemiring)
-            return descend(beliefs, self.pairwise, MaxSemiring)[0]
+            return upward(self.unaries, self.pairwise, MaxSemiring)[0]
+
+    @property
+    def root_max_scores(self) -> Tensor:
+        """``(B, T, H', W')``: for each state of the root part, the largest score of any pose with
+        the root there (the root's max-marginal, unnormalised; ``-inf`` where no pose is
+        supported; no gradient). Its peaks are where whole figures fit best: the detection
+        scores of part-based detectors, one per root placement.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4)(torch.randn(1, 1, 6, 6))
+            >>> d.root_max_scores.shape, bool(torch.isclose(d.root_max_scores.amax(), d.max_score[0]))
+            (torch.Size([1, 4, 6, 6]), True)
+        """
+        return self._max_beliefs[self.pairwise.root]
+
+    def best_poses(self, roots: Tensor) -> Tensor:
+        """The best pose with the root part at each of the given states, by backtracking from it:
+        roots long ``(n, B, 3)`` ``(t, y, x)`` -> poses long ``(n, B, K, 3)``; pose ``[j, b]``
+        scores ``root_max_scores[b]`` at ``roots[j, b]`` (no gradient).
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4)(torch.randn(1, 1, 6, 6))
+            >>> roots = torch.tensor([[[0, 1, 1]], [[2, 4, 3]]])  # two placements of the torso
+            >>> poses = d.best_poses(roots)
+            >>> poses.shape, poses[:, 0, 0].tolist()
+            (torch.Size([2, 1, 2, 3]), [[0, 1, 1], [2, 4, 3]])
+        """
+        batch, _, num_t, height, width = self.unaries.shape
+        well_formed = isinstance(roots, Tensor) and roots.dtype == torch.long and roots.dim() == 3
+        if not well_formed or roots.shape[1:] != (batch, 3):
+            shape = tuple(roots.shape) if isinstance(roots, Tensor) else type(roots).__name__
+            raise ValueError(f"roots must be a long tensor (n, B={batch}, 3) of states (t, y, x), got {shape}")
+        for axis, (name, limit) in enumerate(zip("tyx", (num_t, height, width), strict=True)):
+            values = roots[..., axis]
+            if bool(((values < 0) | (values >= limit)).any()):
+                span = f"{values.min().item()}..{values.max().item()}"
+                raise ValueError(f"roots have {name} outside 0..{limit - 1}: {span}")
+        return descend(self._max_beliefs, self.pairwise, MaxSemiring, roots=roots.to(self.unaries.device))
 
     @property
     def max_score(self) -> Tensor:

@@ -84,12 +84,14 @@ def descend(
     semiring: type[Semiring],
     n: int = 1,
     generator: torch.Generator | None = None,
+    roots: Tensor | None = None,
 ) -> Tensor:
     """Poses chosen root first from the upward ``beliefs``: long ``(n, B, K, 3)`` as ``(t, y, x)``.
 
-    The root's state by ``semiring.select`` on its belief, every other part's by ``select`` on
-    ``psi + a_i`` given its parent's state (max: backtracking of the most likely pose; log:
-    ancestral sampling, ``n`` independent draws).
+    The root's state by ``semiring.select`` on its belief, or the given ``roots`` (long
+    ``(n, B, 3)`` states), every other part's by ``select`` on ``psi + a_i`` given its parent's
+    state (max: backtracking of the most likely pose, or of the best pose with its root at each
+    given state; log: ancestral sampling, ``n`` independent draws).
 
     Examples:
         >>> from torchparse.core.semiring import LogSemiring
@@ -101,9 +103,14 @@ def descend(
     """
     root = beliefs[pairwise.root]
     batch_size = root.shape[0]
-    flat = semiring.select(root.flatten(1), n, generator).t().reshape(-1)  # (n*B,), sample-major
+    if roots is None:
+        flat = semiring.select(root.flatten(1), n, generator).t().reshape(-1)  # (n*B,), sample-major
+        root_states = _unravel(flat, root.shape[1:])
+    else:
+        n = roots.shape[0]
+        root_states = roots.reshape(n * batch_size, 3)
     batch = torch.arange(batch_size, device=root.device).repeat(n)
-    states: list[Tensor] = [_unravel(flat, root.shape[1:])] * pairwise.num_parts
+    states: list[Tensor] = [root_states] * pairwise.num_parts
     for i in pairwise.order[1:]:
         scores, origin = pairwise.conditional(i, beliefs[i], batch, states[pairwise.parents[i]])
         local = _unravel(semiring.select(scores.flatten(1), 1, generator).squeeze(1), scores.shape[1:])
