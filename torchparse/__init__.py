@@ -26,6 +26,7 @@ from .core.semiring import LogSemiring, MaxSemiring
 from .core.skeleton import HUMAN10_NAMES, Skeleton
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
 from .parsing.parser import IterativeParser, ParseResult, load_parser
+from .parsing.people import Detection, detect_people
 from .parsing.pose import PartGeometry, fit_geometry
 from .parsing.pretrained import PRETRAINED, pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
@@ -42,6 +43,7 @@ __all__ = [
     "BinnedPairwise",
     "ColourSettings",
     "ConvFeatures",
+    "Detection",
     "EdgeFeatures",
     "FilterRotator",
     "IterativeParser",
@@ -67,6 +69,7 @@ __all__ = [
     "TreeCRF",
     "UnsupportedPoseError",
     "clear_caches",
+    "detect_people",
     "feature_module",
     "feature_module_config",
     "figure_height",
