@@ -317,7 +317,14 @@ class PoseDistribution(StructuredDistribution):
         self.__dict__.setdefault("_beliefs", beliefs)
         if "log_partition" not in self.__dict__:
             self.log_partition = LogSemiring.sum(beliefs[self.pairwise.root], _STATE_DIMS)
-        return fastpaths.marginals(beliefs, outside)
+        probs, logs = fastpaths.marginals(beliefs, outside)
+        # each part's map is normalised by its own total; where log Z is -inf (nothing supported,
+        # or float32 sums that vanish at the root but not at every part) the contract is zeros
+        unsupported = ~torch.isfinite(self.log_partition).view(-1, 1, 1, 1, 1)
+        if bool(unsupported.any()):
+            probs = probs.masked_fill(unsupported, 0.0)
+            logs = logs.masked_fill(unsupported, -math.inf)
+        return probs, logs
 
     def _checked(self, run):
         """``run(semiring)`` in the log semiring; with deferred checks (see the class) reading
