@@ -1,7 +1,9 @@
-"""Labelled images: PARSE, LSP, COCO keypoints and synthetic figures, with mirroring."""
+"""Labelled images: PARSE, LSP, COCO keypoints and synthetic figures, with mirroring; canvases of
+several people made from them."""
 
 from .base import PARSE_JOINTS, PARSE_MIRROR, Example, JointDataset
 from .coco import CocoKeypoints
+from .crowds import Crowd, CrowdCanvases, joint_boxes
 from .images import ImageFiles, ImageReadError, image_paths, read_rgb
 from .lsp import LSPDataset, LSPExtendedDataset
 from .matfile import load_mat
@@ -24,6 +26,8 @@ __all__ = [
     "PARSE_MIRROR",
     "CocoKeypoints",
     "CroppedToJoints",
+    "Crowd",
+    "CrowdCanvases",
     "Example",
     "FirstImages",
     "ImageFiles",
@@ -38,6 +42,7 @@ __all__ = [
     "SyntheticFigures",
     "crop_to_joints",
     "image_paths",
+    "joint_boxes",
     "load_mat",
     "mirror_example",
     "mirror_map_from_names",

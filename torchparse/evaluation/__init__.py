@@ -1,1 +1,1 @@
-"""Evaluation: the paper's score, PCP and PCK, and pictures of parses and filters."""
+"""Evaluation: the paper's score, PCP and PCK, detection of several people, and pictures of parses and filters."""

@@ -9,6 +9,10 @@ Each per-item score comes back as two boolean arrays of the same shape, ``correc
 and ``correct`` is False wherever ``valid`` is. Percentages are then ``correct.sum() / valid.sum()``
 over whatever the caller groups by; :func:`summarize_pcp` and :func:`summarize_pck` do that per
 stick / joint and overall.
+
+For images of several people, :func:`match_detections` matches a detector's boxes to the true
+people's, and :func:`score_crowds` gives detection recall, precision and average precision and
+the strict PCP of each person, per number of people per image.
 """
 
 from __future__ import annotations
@@ -27,12 +31,19 @@ from ..core.skeleton import PARSE_JOINTS
 
 __all__ = [
     "PARSE_STICKS",
+    "Detections",
     "Stick",
+    "average_precision",
+    "box_iou",
     "double_counting",
     "limb_end_pairs",
+    "match_detections",
+    "matched_pcp",
     "mirror_pairs",
     "pck",
     "perplexity_score",
+    "precision_recall",
+    "score_crowds",
     "sticks_from_part_tree",
     "strict_pcp",
     "summarize_double_counting",
@@ -524,3 +535,350 @@ def perplexity_score(log_probs: ArrayLike) -> dict[str, float | int]:
         logger.warning("some log_probs are positive (up to %.3g): not log probabilities?", float(lp[finite].max()))
     mean = float(-lp[finite].mean()) if scored else math.nan
     return {"mean_neg_log_prob": mean, "num_images": len(lp), "num_scored": scored, "num_unsupported": unsupported}
+
+
+# -- several people per image: detection and the pose of each person found ----------------------------
+
+
+def _boxes(x: ArrayLike, what: str) -> np.ndarray:
+    boxes = _as_float(x, what)
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError(f"{what} must have shape (N, 4) holding (x0, y0, x1, y1), got {boxes.shape}")
+    with np.errstate(invalid="ignore"):
+        flipped = (boxes[:, 2] < boxes[:, 0]) | (boxes[:, 3] < boxes[:, 1])
+    if bool(flipped.any()):
+        raise ValueError(f"{what} must have x0 <= x1 and y0 <= y1, not so in rows {np.flatnonzero(flipped).tolist()}")
+    return boxes
+
+
+def box_iou(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """The intersection over union of every box of ``a`` with every box of ``b``.
+
+    Args:
+        a: ``(N, 4)`` boxes ``(x0, y0, x1, y1)``.
+        b: ``(M, 4)`` boxes.
+
+    Returns:
+        ``(N, M)`` float64 IoU in ``[0, 1]``; 0 where the union is empty (two empty boxes), and
+        ``nan`` wherever a box has a ``nan`` coordinate.
+
+    Convention:
+        Boxes are continuous: a box's area is ``(x1 - x0) * (y1 - y0)``, no pixel added (boxes
+        from :func:`torchparse.data.joint_boxes` run over the pixel edges of the people).
+
+    Examples:
+        >>> from torchparse.evaluation.metrics import box_iou
+        >>> box_iou([[0, 0, 2, 2]], [[1, 0, 3, 2], [5, 5, 6, 6]]).tolist()  # overlap 2 of union 6
+        [[0.3333333333333333, 0.0]]
+    """
+    a, b = _boxes(a, "a"), _boxes(b, "b")
+    across = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    down = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    inter = np.clip(across, 0, None) * np.clip(down, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / np.where(union > 0, union, 1.0), np.where(np.isnan(union), np.nan, 0.0))
+
+
+def _scores(x: ArrayLike, length: int) -> np.ndarray:
+    scores = _as_float(x, "scores")
+    if scores.shape != (length,):
+        raise ValueError(f"scores must have shape (D,) = ({length},), one per detection, got {scores.shape}")
+    if bool(np.isnan(scores).any()):
+        raise ValueError("scores contain nan: every detection needs a comparable score")
+    return scores
+
+
+def match_detections(
+    pred_boxes: ArrayLike, scores: ArrayLike, true_boxes: ArrayLike, iou_threshold: float = 0.5
+) -> np.ndarray:
+    """Detections of one image matched to its true people, greedily by score.
+
+    Detections are taken by decreasing score (equal scores in their given order); each is matched
+    to the not yet matched true person its box overlaps most (box IoU, :func:`box_iou`; equal
+    IoUs: the lower index), if that IoU is at least ``iou_threshold``; otherwise it is a false
+    detection. A true person is matched once at most, so a second detection of a person is a
+    false one. Because the order is by score, the matches of the detections scoring at least any
+    ``t`` are those that matching them alone would give: one matching serves every threshold.
+
+    The match is on boxes only, not on the pose: whether a detection found a person is kept apart
+    from how well it parsed it (strict PCP of the matched people, :func:`score_crowds`).
+
+    Args:
+        pred_boxes: ``(D, 4)`` the detections' boxes ``(x0, y0, x1, y1)``.
+        scores: ``(D,)`` their scores, higher is more confident (no ``nan``).
+        true_boxes: ``(P, 4)`` the true people's boxes.
+        iou_threshold: the least IoU of a match, in ``(0, 1]``.
+
+    Returns:
+        ``(D,)`` int64: the index of the true person each detection is matched to, or -1.
+
+    Examples:
+        >>> from torchparse.evaluation.metrics import match_detections
+        >>> truth = [[0, 0, 10, 10], [20, 0, 30, 10]]
+        >>> found = [[0, 0, 10, 9], [1, 0, 10, 10], [20, 0, 29, 10]]  # two on person 0, one on 1
+        >>> match_detections(found, [0.5, 0.9, 0.2], truth).tolist()  # the higher score wins person 0
+        [-1, 0, 1]
+    """
+    if not 0 < iou_threshold <= 1:
+        raise ValueError(f"iou_threshold must lie in (0, 1], got {iou_threshold}")
+    pred_boxes, true_boxes = _boxes(pred_boxes, "pred_boxes"), _boxes(true_boxes, "true_boxes")
+    scores = _scores(scores, len(pred_boxes))
+    iou = np.nan_to_num(box_iou(pred_boxes, true_boxes), nan=-1.0)
+    matched = np.full(len(pred_boxes), -1, dtype=np.int64)
+    free = np.ones(len(true_boxes), dtype=bool)
+    for d in np.argsort(-scores, kind="stable"):
+        if not free.any():
+            break
+        overlap = np.where(free, iou[d], -1.0)
+        best = int(np.argmax(overlap))
+        if overlap[best] >= iou_threshold:
+            matched[d] = best
+            free[best] = False
+    return matched
+
+
+def precision_recall(scores: ArrayLike, hits: ArrayLike, num_true: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The precision-recall curve of detections pooled over images, one point per distinct score.
+
+    At threshold ``t`` the detections scoring ``>= t`` are kept: recall is their true matches
+    over ``num_true`` and precision their true matches over their number. Detections of equal
+    score are kept or dropped together.
+
+    Args:
+        scores: ``(D,)`` every detection's score (no ``nan``).
+        hits: ``(D,)`` bool, True for a detection matched to a true person
+            (:func:`match_detections` ``>= 0``).
+        num_true: the number of true people, ``>= 0``.
+
+    Returns:
+        ``thresholds``, ``precision`` and ``recall``, each ``(m,)`` float64 over the ``m``
+        distinct scores, the thresholds decreasing (so recall never decreases); recall is
+        ``nan`` when ``num_true`` is 0. Empty arrays without detections.
+
+    Examples:
+        >>> from torchparse.evaluation.metrics import precision_recall
+        >>> t, p, r = precision_recall([0.9, 0.8, 0.8, 0.1], [True, False, True, True], num_true=4)
+        >>> t.tolist(), p.tolist(), r.tolist()  # the two 0.8 detections enter together
+        ([0.9, 0.8, 0.1], [1.0, 0.6666666666666666, 0.75], [0.25, 0.5, 0.75])
+    """
+    hits = _as_bool(hits, "hits")
+    if hits.ndim != 1:
+        raise ValueError(f"hits must have shape (D,), got {hits.shape}")
+    scores = _scores(scores, len(hits))
+    if int(num_true) != num_true or num_true < 0:
+        raise ValueError(f"num_true must be a non-negative integer, got {num_true}")
+    order = np.argsort(-scores, kind="stable")
+    scores, hits = scores[order], hits[order]
+    true_positives = np.cumsum(hits)
+    kept = np.arange(1, len(hits) + 1)
+    last = np.r_[scores[1:] != scores[:-1], True] if len(hits) else np.zeros(0, bool)  # each score's last
+    tp, n = true_positives[last].astype(np.float64), kept[last].astype(np.float64)
+    recall = tp / num_true if num_true else np.full(len(tp), np.nan)
+    return scores[last], tp / n, recall
+
+
+def average_precision(scores: ArrayLike, hits: ArrayLike, num_true: int) -> float:
+    """The area under the precision-recall curve of :func:`precision_recall`, precision made
+    monotone: at each recall the best precision at that recall or beyond (the all-point
+    interpolated average precision of PASCAL VOC 2010 on).
+
+    ``AP = sum_k (r_k - r_{k-1}) max_{j >= k} p_j`` over the curve's points, ``r_0 = 0``. Recall
+    that no threshold reaches adds nothing, so missed people lower it.
+
+    Returns:
+        AP in ``[0, 1]``; 0 without detections, ``nan`` when ``num_true`` is 0.
+
+    Examples:
+        >>> from torchparse.evaluation.metrics import average_precision
+        >>> # points (recall, precision): (1/4, 1), (2/4, 2/3), (3/4, 3/4); the 2/3 is raised to 3/4
+        >>> average_precision([0.9, 0.8, 0.8, 0.1], [True, False, True, True], num_true=4)
+        0.625
+    """
+    _, precision, recall = precision_recall(scores, hits, num_true)
+    if not num_true:
+        return math.nan
+    if not len(recall):
+        return 0.0
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * envelope))
+
+
+@dataclass
+class Detections:
+    """What a detector gives for one image: ``D`` people, each a box, a score and (for the pose
+    scores) its joints.
+
+    Attributes:
+        boxes: ``(D, 4)`` ``(x0, y0, x1, y1)`` in the image's pixels.
+        scores: ``(D,)`` higher is more confident.
+        joints: ``(D, J, 2)`` ``(x, y)`` each detection's pose, or ``None`` (no pose scores).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import Detections
+        >>> Detections(np.zeros((0, 4)), np.zeros(0)).boxes.shape  # nothing found
+        (0, 4)
+    """
+
+    boxes: ArrayLike
+    scores: ArrayLike
+    joints: ArrayLike | None = None
+
+
+def matched_pcp(
+    pred_joints: ArrayLike,
+    matched: ArrayLike,
+    true_joints: ArrayLike,
+    labelled: ArrayLike | None = None,
+    sticks: Sequence[Stick] = PARSE_STICKS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Strict PCP of every true person of one image, by the detection matched to it.
+
+    Args:
+        pred_joints: ``(D, J, 2)`` the detections' joints ``(x, y)``.
+        matched: ``(D,)`` int, each detection's true person or -1 (:func:`match_detections`).
+        true_joints: ``(P, J, 2)`` the true people's joints; ``nan`` marks an unlabelled one.
+        labelled: optional ``(P, J)`` bool, False for unlabelled true joints.
+        sticks: the ``S`` sticks (default: the ten PARSE / LSP sticks).
+
+    Returns:
+        ``correct`` and ``valid``, both ``(P, S)`` bool as from :func:`strict_pcp`, and
+        ``found`` ``(P,)`` bool. A true person no detection matched has all its sticks wrong
+        (``correct`` False, ``valid`` as labelled): missing a person costs its sticks.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.metrics import matched_pcp
+        >>> truth = np.arange(56.0).reshape(2, 14, 2) * 10  # two people
+        >>> correct, valid, found = matched_pcp(truth[1:], [1], truth)  # one detection, on person 1
+        >>> correct.sum(1).tolist(), valid.sum(1).tolist(), found.tolist()
+        ([0, 10], [10, 10], [False, True])
+    """
+    truth = _as_float(true_joints, "true_joints")
+    if truth.ndim != 3 or truth.shape[-1] != 2:
+        raise ValueError(f"true_joints must have shape (P, J, 2) holding (x, y), got {truth.shape}")
+    pred = _as_float(pred_joints, "pred_joints")
+    if pred.ndim != 3 or pred.shape[1:] != truth.shape[1:]:
+        raise ValueError(f"pred_joints must have shape (D, {truth.shape[1]}, 2), got {pred.shape}")
+    matched = np.asarray(matched)
+    if matched.shape != (len(pred),) or not np.issubdtype(matched.dtype, np.integer):
+        raise ValueError(f"matched must be an integer array of shape (D,) = ({len(pred)},), got {matched.shape}")
+    people = matched[matched >= 0]
+    if bool((matched < -1).any()) or bool((people >= len(truth)).any()) or len(set(people.tolist())) != len(people):
+        raise ValueError(f"matched must hold distinct true people in 0..{len(truth) - 1} or -1, got {matched.tolist()}")
+    posed = np.full(truth.shape, np.nan)
+    posed[people] = pred[matched >= 0]
+    found = np.zeros(len(truth), dtype=bool)
+    found[people] = True
+    correct, valid = strict_pcp(posed, truth, sticks, labelled)
+    return correct, valid, found
+
+
+def score_crowds(
+    truths: Sequence,
+    detections: Sequence[Detections],
+    iou_threshold: float = 0.5,
+    score_threshold: float = -math.inf,
+    sticks: Sequence[Stick] = PARSE_STICKS,
+) -> dict[str, dict[str, float]]:
+    """Detection and pose scores of images of several people, per number of people per image.
+
+    In each image the detections are matched to the true people by :func:`match_detections`.
+    Recall, precision and strict PCP count the detections scoring at least ``score_threshold``;
+    average precision runs over every threshold. The images are grouped by their number of true
+    people; each group's figures pool its images' people and detections.
+
+    Args:
+        truths: per image, the true people: anything with ``boxes`` ``(P, 4)``, ``joints``
+            ``(P, J, 2)`` and ``labelled`` ``(P, J)`` (a :class:`torchparse.data.Crowd`).
+        detections: per image, its :class:`Detections` (``joints`` needed for the PCP figures).
+        iou_threshold: the least box IoU of a match.
+        score_threshold: the detections kept for recall, precision and PCP.
+        sticks: the sticks of strict PCP.
+
+    Returns:
+        ``{group: figures}``, the groups ``"1"``, ``"2"``, ... (people per image) and ``"all"``;
+        each group's figures: ``images``, ``people`` and ``detections`` (counts, the detections
+        kept), ``recall`` (% of the people matched), ``precision`` (% of the detections kept
+        matched, ``nan`` with none kept), ``ap`` (:func:`average_precision` in %), ``pcp`` (strict
+        PCP % over every valid stick of every true person, a missed person's sticks wrong) and
+        ``pcp_found`` (the same over the people found only; ``nan`` with none found); both PCP
+        figures are ``nan`` when some detection has no joints.
+
+    Raises:
+        ValueError: for a different number of truths and detections, or inconsistent shapes.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.data import joint_boxes
+        >>> from torchparse.evaluation.metrics import Detections, score_crowds
+        >>> class Truth:  # one image of two people, the second 100 pixels right of the first
+        ...     joints = np.stack([np.arange(28.0).reshape(14, 2), np.arange(28.0).reshape(14, 2) + [100, 0]])
+        ...     labelled = np.ones((2, 14), bool)
+        ...     boxes = joint_boxes(joints)
+        >>> found = Detections(Truth.boxes[:1], [1.0], Truth.joints[:1])  # the first person found, exactly
+        >>> figures = score_crowds([Truth], [found])["2"]
+        >>> figures["recall"], figures["precision"], figures["ap"], figures["pcp"], figures["pcp_found"]
+        (50.0, 100.0, 50.0, 50.0, 100.0)
+    """
+    if len(truths) != len(detections):
+        raise ValueError(f"need one Detections per image: {len(truths)} truths, {len(detections)} detections")
+    if math.isnan(score_threshold):
+        raise ValueError("score_threshold must not be nan")
+    per_image = []
+    for i, (truth, found) in enumerate(zip(truths, detections, strict=True)):
+        if not isinstance(found, Detections):
+            raise TypeError(f"detections[{i}] must be a Detections, got {type(found).__name__}")
+        true_boxes = _boxes(truth.boxes, f"truths[{i}].boxes")
+        true_joints = _as_float(truth.joints, f"truths[{i}].joints")
+        if true_joints.ndim != 3 or len(true_joints) != len(true_boxes):
+            raise ValueError(
+                f"truths[{i}] must have joints (P, J, 2) for its {len(true_boxes)} boxes, got {true_joints.shape}"
+            )
+        boxes = _boxes(found.boxes, f"detections[{i}].boxes")
+        scores = _scores(found.scores, len(boxes))
+        matched = match_detections(boxes, scores, true_boxes, iou_threshold)
+        kept = scores >= score_threshold
+        entry = {"people": len(true_boxes), "scores": scores, "hits": matched >= 0, "kept": kept}
+        if found.joints is None:
+            entry["pcp"] = None
+        else:
+            joints = _as_float(found.joints, f"detections[{i}].joints")
+            if joints.shape[0] != len(boxes):
+                raise ValueError(f"detections[{i}] has {len(boxes)} boxes but {joints.shape[0]} poses")
+            entry["pcp"] = matched_pcp(joints, np.where(kept, matched, -1), true_joints, truth.labelled, sticks)
+        per_image.append(entry)
+    groups = sorted({e["people"] for e in per_image})
+    out = {str(n): _crowd_figures([e for e in per_image if e["people"] == n]) for n in groups}
+    out["all"] = _crowd_figures(per_image)
+    return out
+
+
+def _crowd_figures(entries: list[dict]) -> dict[str, float]:
+    people = sum(e["people"] for e in entries)
+    scores = np.concatenate([e["scores"] for e in entries]) if entries else np.zeros(0)
+    hits = np.concatenate([e["hits"] for e in entries]) if entries else np.zeros(0, bool)
+    kept = np.concatenate([e["kept"] for e in entries]) if entries else np.zeros(0, bool)
+    matched_kept = int((hits & kept).sum())
+    figures = {
+        "images": float(len(entries)),
+        "people": float(people),
+        "detections": float(kept.sum()),
+        "recall": 100.0 * matched_kept / people if people else math.nan,
+        "precision": 100.0 * matched_kept / int(kept.sum()) if kept.any() else math.nan,
+        "ap": 100.0 * average_precision(scores, hits, people),
+        "pcp": math.nan,
+        "pcp_found": math.nan,
+    }
+    if entries and all(e["pcp"] is not None for e in entries):
+        correct = np.concatenate([e["pcp"][0] for e in entries])
+        valid = np.concatenate([e["pcp"][1] for e in entries])
+        found = np.concatenate([e["pcp"][2] for e in entries])
+        if valid.any():
+            figures["pcp"] = 100.0 * float(correct.sum()) / float(valid.sum())
+        if valid[found].any():
+            figures["pcp_found"] = 100.0 * float(correct[found].sum()) / float(valid[found].sum())
+    return figures
