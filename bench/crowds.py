@@ -150,8 +150,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"--limit must be >= 1, got {args.limit}", file=sys.stderr)
         return 1
     logging.basicConfig(level=logging.WARNING)
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
     sets = validation_canvases(args.data, args.limit, seed=args.seed)
     if args.write_canvases:
         args.write_canvases.mkdir(parents=True, exist_ok=True)
@@ -166,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         found = {name: truth_detections(c) for _, _, canvases in sets for name, c in canvases}
         title = "the true people (a check: every figure 100)"
     else:
+        # process-wide settings: only where the model runs (the scoring alone leaves torch as it is)
+        torch.set_num_threads(args.threads)
+        torch.set_flush_denormal(True)
         search = tp.ScaleSearch(tp.pretrained(args.pretrained))
         found = {}
         # the sets and counts interleaved, so that a run stopped early has seen every one

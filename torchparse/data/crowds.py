@@ -153,7 +153,9 @@ class CrowdCanvases:
     kept, centred), blurred by a Gaussian of ``background_blur`` times the canvas's longer side
     (its colours without its edges, so that the background adds no figure-like structure). Each
     crop is blended into it over ``feather`` pixels at its border, so that no crop's rectangle
-    leaves a straight edge; people are pasted in order, a later one over an earlier one.
+    leaves a straight edge; people are pasted in order, a later one over an earlier one. A crop
+    keeps whatever else its margin shows: a bystander of the source photo there is no labelled
+    person of the canvas, and a detector that finds it scores a false detection.
 
     Args:
         source: the single-person :class:`~torchparse.data.JointDataset` (e.g. an
@@ -171,6 +173,9 @@ class CrowdCanvases:
         tries: layouts drawn per canvas before giving up.
         seed: the seed of every draw; canvas ``i`` depends on ``seed`` and ``i`` only (and on
             the source assignment, which depends on ``seed``, ``count`` and ``people``).
+
+    Attributes:
+        assignments: per canvas, ``(n,)`` int64 the source indices of its people.
 
     Raises:
         ValueError: for bad arguments, a source smaller than the largest number of people, and
