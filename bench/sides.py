@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from decoding import DATA, validation_sets
+from facing import signed_facing
 
 import torchparse as tp
 from torchparse.core.skeleton import PARSE_MIRROR
@@ -30,10 +31,8 @@ from torchparse.evaluation.metrics import PARSE_STICKS, strict_pcp
 
 def facing(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(sign, strength)`` per pose ``(N, 14, 2)``: +1 facing the camera, -1 away."""
-    side = (joints[:, 9] - joints[:, 8]) + (joints[:, 3] - joints[:, 2])  # right to left
-    axis = (joints[:, 8] + joints[:, 9]) / 2 - (joints[:, 2] + joints[:, 3]) / 2  # hips to shoulders
-    cross = axis[:, 0] * side[:, 1] - axis[:, 1] * side[:, 0]
-    return np.sign(cross), np.abs(cross) / (np.linalg.norm(axis, axis=1) ** 2 + 1e-9)
+    signed = signed_facing(joints)
+    return np.sign(signed), np.abs(signed)
 
 
 def main() -> int:

@@ -321,7 +321,8 @@ class PoseDistribution(StructuredDistribution):
         # each part's map is normalised by its own total; where log Z is -inf (nothing supported,
         # or float32 sums that vanish at the root but not at every part) the contract is zeros
         unsupported = ~torch.isfinite(self.log_partition).view(-1, 1, 1, 1, 1)
-        if bool(unsupported.any()):
+        # on the CPU reading the test back is free; elsewhere mask without a device sync
+        if self.unaries.device.type != "cpu" or bool(unsupported.any()):
             probs = probs.masked_fill(unsupported, 0.0)
             logs = logs.masked_fill(unsupported, -math.inf)
         return probs, logs
