@@ -9,9 +9,22 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from ..evaluation.calibration import (
+    Calibration,
+    PCPConfidence,
+    calibration_report,
+    load_calibration,
+    posterior_pcp_confidence,
+    sticks_of,
+)
+from ..evaluation.metrics import strict_pcp
+from ..evaluation.viz import reliability_diagram, save_rgb
 from ..learning.config import PipelineConfig
 from ..parsing.parser import IterativeParser
-from ..parsing.pretrained import PRETRAINED
+from ..parsing.pretrained import PRETRAINED, pretrained_path
 from ..parsing.scales import ScaleSearch, evaluate_scale_search
 from ..unary.features import EdgeFeatures
 from .common import (
@@ -70,6 +83,18 @@ def _parser() -> argparse.ArgumentParser:
         "command does; default: at the image's own scale, as the model was trained)",
     )
     add_scale_search_options(p)
+    p.add_argument(
+        "--calibration",
+        action="store_true",
+        help="also measure the confidences of the final iteration: expected calibration error of each stick's and "
+        "the person's probability of being right, before and after the model's calibration (the file beside its "
+        "weights), and the precision and recall of the low_confidence flag",
+    )
+    p.add_argument(
+        "--reliability",
+        help="with --calibration: write the reliability diagram (pooled, person, each part) to this PNG",
+    )
+    p.add_argument("--seed", type=int, default=0, help="with --calibration: random seed of the posterior samples")
     p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
     p.add_argument("--verbose", action="store_true", help="log debugging detail")
     return p
@@ -103,6 +128,87 @@ def _scale_search_report(model, data, args: argparse.Namespace) -> list[dict]:
         raise UsageError(f"error: --heights / --reparse-scales: {err}") from None
     found = evaluate_scale_search(search, data, progress_bar)
     return [metrics_of(model.edge_model.tree, data, found["joints"], found["log_prob"])]
+
+
+def _calibration_of(args: argparse.Namespace, model: IterativeParser) -> Calibration:
+    """The calibration beside the model's weights, else the identity (the model's own probabilities)."""
+    weights = Path(args.checkpoint) if args.checkpoint else pretrained_path(args.pretrained)
+    found = load_calibration(weights)
+    if found is None:
+        print(f"no calibration beside {weights}: 'calibrated' below is the model's own probabilities")
+        return Calibration.identity([s.name for s in sticks_of(model.edge_model.tree)])
+    return found
+
+
+def _collector(collected: dict, calibration: Calibration, device, seed: int):
+    """A hook of :func:`~torchparse.parsing.parser.evaluate_parser` that keeps the raw confidences
+    of every final parse, at the model's own temperature and at the calibration's."""
+    generator = torch.Generator(device).manual_seed(seed)
+
+    def collect(final, index: list[int]) -> None:
+        n = calibration.num_samples
+        own = posterior_pcp_confidence(final, n, generator)
+        tempered = (
+            own
+            if calibration.temperature == 1
+            else posterior_pcp_confidence(final, n, generator, temperature=calibration.temperature)
+        )
+        for b, i in enumerate(index):
+            collected[i] = (own.parts[b], own.person[b], tempered.parts[b], tempered.person[b])
+
+    return collect
+
+
+def _calibration_figures(model, data, predictions, collected: dict, calibration: Calibration, args) -> dict:
+    """Print (and draw) the calibration of the final iteration's confidences; their figures."""
+    sticks = sticks_of(model.edge_model.tree)
+    names = [s.name for s in sticks]
+    rows = [collected[i] for i in range(len(data))]
+    own = PCPConfidence(np.stack([r[0] for r in rows]), np.array([r[1] for r in rows]))
+    tempered = PCPConfidence(np.stack([r[2] for r in rows]), np.array([r[3] for r in rows]))
+    correct, valid = strict_pcp(predictions, data.joints, sticks, data.labelled)
+    calibrated = calibration(tempered, names)
+    raw = Calibration.identity(names, flag_threshold=calibration.flag_threshold)
+    found = {
+        "raw": calibration_report(own, correct, valid, raw, names),
+        "calibrated": calibration_report(calibrated, correct, valid, calibration, names),
+        "temperature": calibration.temperature,
+        "num_samples": calibration.num_samples,
+        "fitted_on": calibration.fitted_on,
+    }
+    print(
+        f"calibration of the final iteration's confidences ({calibration.num_samples} posterior samples an image; "
+        f"calibrated: temperature {calibration.temperature:g} and the maps beside the weights)"
+    )
+    print(f"{'expected calibration error':<28}{'raw':>9}{'calibrated':>12}")
+    r, c = found["raw"], found["calibrated"]
+    print(f"{'  sticks pooled':<28}{r['part_ece']:>9.3f}{c['part_ece']:>12.3f}   ({r['sticks']} sticks)")
+    for name in names:
+        print(f"{'  ' + name:<28}{r['per_part_ece'][name]:>9.3f}{c['per_part_ece'][name]:>12.3f}")
+    print(f"{'  person (>= 80 % right)':<28}{r['person_ece']:>9.3f}{c['person_ece']:>12.3f}   ({r['images']} images)")
+    print(
+        f"low_confidence (expected share of right sticks < {calibration.flag_threshold:g}): {c['flagged']} flagged, "
+        f"{c['bad']} images with fewer than half their sticks right; precision {100 * c['flag_precision']:.0f} %, "
+        f"recall {100 * c['flag_recall']:.0f} %"
+    )
+    if args.reliability:
+        panels = {
+            "sticks pooled": {"raw": (own.parts, correct, valid), "calibrated": (calibrated.parts, correct, valid)},
+            "person": {
+                "raw": (own.person, c["person_correct"], None),
+                "calibrated": (calibrated.person, c["person_correct"], None),
+            },
+        }
+        for s, name in enumerate(names):
+            panels[name] = {
+                "raw": (own.parts[:, s], correct[:, s], valid[:, s]),
+                "calibrated": (calibrated.parts[:, s], correct[:, s], valid[:, s]),
+            }
+        save_rgb(reliability_diagram(panels), args.reliability, "the reliability diagram")
+        print(f"reliability diagram written to {args.reliability}")
+    for side in (found["raw"], found["calibrated"]):
+        side.pop("person_correct")
+    return found
 
 
 def _data_root(args: argparse.Namespace, config: PipelineConfig) -> str | None:
@@ -152,12 +258,21 @@ def _eval_run(args: argparse.Namespace) -> int:
         args.split,
     )
     title = f"{config.data.dataset} {args.split} ({len(data)} images)"
+    calibration, collected = None, None
+    if args.calibration or args.reliability:
+        if args.scale_search or not isinstance(model, IterativeParser):
+            raise UsageError("error: --calibration needs a pipeline model parsed at the images' own scale")
+        calibration, collected = _calibration_of(args, model), {}
     if args.scale_search:
         metrics = _scale_search_report(model, data, args)
         title += f", over scales {args.heights[0]}..{args.heights[1]}"
     else:
-        metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar)
+        hook = None if collected is None else _collector(collected, calibration, model.edge_model.device, args.seed)
+        metrics = report(model, data, evaluation_batch(args.device, args.batch_size), progress_bar, hook)
     print_report(metrics, title)
+    if collected is not None:
+        found = _calibration_figures(model, data, metrics[-1]["predictions"], collected, calibration, args)
+        metrics[-1]["calibration"] = found
     if args.metrics:
         Path(args.metrics).write_text(json.dumps(metrics_json(metrics), indent=1))
     if args.predictions:

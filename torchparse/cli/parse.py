@@ -17,10 +17,17 @@ import torch
 from torch.utils.data import DataLoader
 
 from ..data.images import ImageFiles, image_paths
+from ..evaluation.calibration import (
+    Calibration,
+    PCPConfidence,
+    load_calibration,
+    posterior_pcp_confidence,
+    sticks_of,
+)
 from ..evaluation.viz import figure_scale, parse_figure, save_rgb
 from ..parsing.parser import IterativeParser, ParseResult, shown_parse_maps
 from ..parsing.pose import angle_of, part_axes
-from ..parsing.pretrained import PRETRAINED, pretrained
+from ..parsing.pretrained import PRETRAINED, pretrained, pretrained_path
 from ..parsing.scales import ScaleParse, ScaleSearch
 from .common import (
     HelpFormatter,
@@ -37,14 +44,13 @@ __all__ = ["parse_main"]
 
 logger = logging.getLogger(__name__)
 
-# The window of a part's confidence (see part_confidence): its anchor within this many pixels of
-# the MAP pose's (rounded to grid cells), its orientation within this many degrees.
+# The window of ScaleParse.confidence (see part_confidence): its anchor within this many pixels
+# of the MAP pose's (rounded to grid cells), its orientation within this many degrees.
 CONFIDENCE_PIXELS = 8.0
 CONFIDENCE_DEGREES = 30.0
-# Below this mean part confidence a parse is flagged. With the people model, PARSE 101..130 parse
-# at 0.14-0.73 (median 0.45; 2 of 30 below it), Animal-Pose horses ho101..110 at 0.05-0.42
-# (median 0.10; 8 of 10 below it).
-LOW_CONFIDENCE = 0.2
+# A model without a calibration file (see load_calibration) reports its own probabilities and
+# flags a parse whose expected share of right sticks is below this.
+LOW_CONFIDENCE = 0.3
 # --scale-search auto searches photos taller than this many times the model's figure height.
 AUTO_SEARCH = 2.5
 
@@ -114,11 +120,46 @@ def _window(model) -> tuple[int, int | None]:
     return cells, steps
 
 
-def _pose_record(tree, joints: np.ndarray, axes: np.ndarray, angles, confidence: np.ndarray) -> dict:
+def _model_calibration(args: argparse.Namespace, parser: IterativeParser) -> Calibration:
+    """The calibration stored beside the model's weights, else its own probabilities."""
+    weights = Path(args.checkpoint) if args.checkpoint else pretrained_path(args.pretrained)
+    found = load_calibration(weights)
+    if found is None:
+        names = [s.name for s in sticks_of(parser.edge_model.tree)]
+        return Calibration.identity(names, flag_threshold=LOW_CONFIDENCE, fitted_on="")
+    return found
+
+
+def _confidences(
+    found: ParseResult, tree, calibration: Calibration, generator, tempered: bool
+) -> tuple[PCPConfidence, bool]:
+    """The calibrated probabilities that each stick of ``tree`` and the person are right, and the flag."""
+    temperature = calibration.temperature if tempered else 1.0
+    sticks = sticks_of(tree)
+    raw = posterior_pcp_confidence(found, calibration.num_samples, generator, sticks=sticks, temperature=temperature)
+    calibrated = calibration(raw, [s.name for s in sticks])
+    return calibrated, bool(calibration.flag(calibrated)[0])
+
+
+def _uncertainty(calibration: Calibration, tempered: bool) -> str:
+    """What the JSON's confidences promise."""
+    temperature = calibration.temperature if tempered else 1.0
+    source = f"calibrated on {calibration.fitted_on}" if calibration.fitted_on else "not calibrated"
+    return (
+        "a part's confidence: the probability that its stick is right by strict PCP (both ends within half "
+        f"the stick's length of the true ends), from {calibration.num_samples} exact samples of P(L | I) at "
+        f"temperature {temperature:g}, {source}; mean_confidence: the expected share of right sticks; "
+        f"person_confidence: the probability that at least {100 * calibration.fraction:.0f} % of the sticks "
+        f"are right; low_confidence: mean_confidence below {calibration.flag_threshold:g}"
+    )
+
+
+def _pose_record(tree, joints: np.ndarray, axes: np.ndarray, angles, confidence: PCPConfidence, low: bool) -> dict:
     """The ``joints`` (by keypoint name) and ``parts`` (axis, angle, confidence) of a JSON record."""
     return {
-        "mean_confidence": float(confidence.mean()),
-        "low_confidence": bool(confidence.mean() < LOW_CONFIDENCE),
+        "mean_confidence": float(confidence.expected[0]),
+        "person_confidence": float(confidence.person[0]),
+        "low_confidence": low,
         "joints": {
             k: None if np.isnan(xy).any() else [float(xy[0]), float(xy[1])]
             for k, xy in zip(tree.keypoints, joints, strict=True)
@@ -131,27 +172,39 @@ def _pose_record(tree, joints: np.ndarray, axes: np.ndarray, angles, confidence:
                 "angle": float(angle),
                 "confidence": float(c),
             }
-            for part_name, a, angle, c in zip(tree.names, axes, angles, confidence, strict=True)
+            for part_name, a, angle, c in zip(tree.names, axes, angles, confidence.parts[0], strict=True)
         ],
     }
 
 
-def _confidence_note(path: str, note: str, confidence: np.ndarray) -> str:
-    """``note`` with the mean part confidence, flagged (and a warning logged) when it is low."""
-    mean = float(confidence.mean())
-    note += f"; mean part confidence {100 * mean:.0f}%"
-    if mean < LOW_CONFIDENCE:
-        logger.warning("%s: low confidence (mean part confidence %.0f %%): the pose may be wrong", path, 100 * mean)
-        note += " - LOW: the model may not fit this image"
+def _confidence_note(path: str, note: str, confidence: PCPConfidence, low: bool) -> str:
+    """``note`` with the expected share of right sticks, flagged (and a warning logged) when low."""
+    mean, person = float(confidence.expected[0]), float(confidence.person[0])
+    note += (
+        f"; sticks right: {100 * mean:.0f}% expected, P(>= {100 * confidence.fraction:.0f}% right) {100 * person:.0f}%"
+    )
+    if low:
+        logger.warning(
+            "%s: low confidence (%.0f %% of the sticks right expected): the pose may be wrong", path, 100 * mean
+        )
+        note += " - LOW: probably wrong"
     return note
 
 
-def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results: list | None = None) -> dict:
+def _record(
+    tree,
+    name: str,
+    found: ParseResult,
+    confidence: PCPConfidence,
+    low: bool,
+    uncertainty: str,
+    results: list | None = None,
+) -> dict:
     """The JSON record of one image's parse ``found`` (the final iteration's, or a photo's
-    :class:`~torchparse.ScaleParse`): its MAP joints and parts, each part's ``confidence``
-    ``(K,)``, the entropy, and for a parse at the image's own scale its iterations ``results``
-    (each one's log Z) and each part's state, for a scale search the scales (all in the photo's
-    pixels)."""
+    :class:`~torchparse.ScaleParse`): its MAP joints and parts, each part's and the person's
+    calibrated ``confidence``, the flag ``low``, the entropy, and for a parse at the image's own
+    scale its iterations ``results`` (each one's log Z) and each part's state, for a scale search
+    the scales (all in the photo's pixels)."""
     searched = isinstance(found, ScaleParse)
     axes = found.axes[0]
     if searched:
@@ -159,12 +212,10 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
     else:
         pose = found.argmax[0].cpu().numpy()
         angles = pose[:, 0] * (2 * math.pi / found.model.num_orientations)
-    pose_record = _pose_record(tree, found.joints[0], axes, angles, confidence)
+    pose_record = _pose_record(tree, found.joints[0], axes, angles, confidence, low)
     if not searched:
         for part, (t, y, x) in zip(pose_record["parts"], pose, strict=True):
             part["state"] = [int(t), int(y), int(x)]
-        model = found.model
-        cells, steps = _window(model)
         return {
             "image": name,
             "iterations": len(results) - 1,
@@ -172,11 +223,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
             "entropy": float(found.entropy[0]),
             **pose_record,
             "convention": "pixels (x, y), 0-based; angle in radians, 0 = pointing down the image, counter-clockwise",
-            "uncertainty": (
-                "entropy: of the final P(L | I), in nats; a part's confidence: its marginal probability of lying "
-                f"within {cells} grid cells ({cells * model.stride} pixels) in x and y and {steps} orientation "
-                f"steps ({steps * 360 / model.num_orientations:g} degrees) of its MAP state"
-            ),
+            "uncertainty": f"entropy: of the final P(L | I), in nats; {uncertainty}",
         }
     reparsed = found.reparsed.tolist()
     edge = found.edge_scale_posterior
@@ -198,8 +245,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
         "convention": "pixels (x, y) of the photo, 0-based; angle in radians, 0 = pointing down the image, "
         "counter-clockwise",
         "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
-        "a part's confidence: its posterior probability of lying at the MAP scale and within "
-        f"{CONFIDENCE_PIXELS:g} pixels of the resized image and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
+        f"{uncertainty} (the samples over scales, P(L, s | I))",
     }
 
 
@@ -236,6 +282,7 @@ def _parse_run(args: argparse.Namespace) -> int:
             raise UsageError(f"{args.checkpoint} is an edge model only; parse needs a pipeline model.pt")
     else:
         parser = pretrained(args.pretrained, args.device)
+    calibration = _model_calibration(args, parser)
     try:
         paths = image_paths(args.images)
     except FileNotFoundError as err:
@@ -262,9 +309,9 @@ def _parse_run(args: argparse.Namespace) -> int:
             if error is not None:
                 raise ValueError(error)
             if _searches(args, image, search):
-                _search_and_write(search, path, image, out, args, generator)
+                _search_and_write(search, path, image, out, args, generator, calibration)
             else:
-                _parse_and_write(parser, path, image, out, args, generator)
+                _parse_and_write(parser, path, image, out, args, generator, calibration)
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
@@ -280,16 +327,20 @@ def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) 
     return args.scale_search == "auto" and image.shape[0] > AUTO_SEARCH * search.reference_height
 
 
-def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+def _search_and_write(
+    search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator, calibration: Calibration
+) -> None:
     """Parse one photo over scales and write its picture and JSON (all in the photo's pixels)."""
     tree = search.parser.edge_model.tree  # the region model's too
-    found = search(image, args.person_height, args.iterations, args.samples, generator, entropy=True)
-    confidence = found.confidence[0].numpy()
+    drawn = max(args.samples, calibration.num_samples)  # the picture shows the first args.samples
+    found = search(image, args.person_height, args.iterations, drawn, generator, entropy=True)
+    # a mixture over scales has no tempered form: its own samples, the maps alone
+    confidence, low = _confidences(found, tree, calibration, generator, tempered=False)
     maps = found.parse_maps[0]
     # the picture at the parse maps' resolution (a large photo at a readable size)
     shown = maps.shape[-2] / image.shape[0]
     small = cv2.resize(image, maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
-    samples = None if found.sample_axes is None else (found.sample_axes[:, 0] + 0.5) * shown - 0.5
+    samples = None if not args.samples else (found.sample_axes[: args.samples, 0] + 0.5) * shown - 0.5
     map_scale = int(found.map_scale[0])
     edge = found.edge_scale_posterior  # with the cascade, the posterior that chose the scales re-parsed
     chance = (
@@ -302,6 +353,7 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
         f"person {float(found.person_heights[map_scale]):.0f} px tall (P = {chance} over "
         f"{len(found.factors)} scales); entropy {float(found.entropy[0]):.1f} nats",
         confidence,
+        low,
     )
     scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
     figure = parse_figure(
@@ -310,20 +362,23 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
         (found.axes[0] + 0.5) * shown - 0.5,
         samples,
         names=tree.names,
-        confidence=confidence,
+        confidence=confidence.parts[0],
         scale=scale,
         note=note,
     )
     stem = Path(path).stem
     save_rgb(figure, out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_record(tree, Path(path).name, found, confidence), indent=1))
+    record = _record(tree, Path(path).name, found, confidence, low, _uncertainty(calibration, tempered=False))
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
 
 
 def _as_read(item: tuple) -> tuple:
     return item  # (DataLoader would turn the NumPy image into a tensor)
 
 
-def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+def _parse_and_write(
+    parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator, calibration: Calibration
+) -> None:
     """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``."""
     results = parser([image], args.iterations)
     final = results[-1]
@@ -334,21 +389,22 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         drawn = final.distribution.sample(args.samples, generator)
         lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
         samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
-    confidence = final.confidence_within(*_window(model))[0].cpu().numpy()
+    confidence, low = _confidences(final, model.tree, calibration, generator, tempered=True)
     entropy = float(final.entropy[0])
     stem = Path(path).stem
     scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
-    note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence)
+    note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence, low)
     figure = parse_figure(
         image,
         shown_parse_maps(parser, final, image.shape[:2])[0],
         final.axes[0],
         samples,
         names=model.tree.names,
-        confidence=confidence,
+        confidence=confidence.parts[0],
         scale=scale,
         note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
-    record = _record(model.tree, Path(path).name, final, confidence, results)
+    uncertainty = _uncertainty(calibration, tempered=True)
+    record = _record(model.tree, Path(path).name, final, confidence, low, uncertainty, results)
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))

@@ -457,6 +457,39 @@ class PoseDistribution(StructuredDistribution):
                 )
             return descend(beliefs, self.pairwise, LogSemiring, n, generator)
 
+    def tempered(self, temperature: float) -> PoseDistribution:
+        """P_T(L | I) ``proportional to P(L | I) ** (1 / T)``: every unary and pairwise weight
+        divided by ``temperature`` (``T < 1`` sharpens the posterior, ``T > 1`` spreads it; the
+        MAP pose is the same for every ``T``). What a calibration's temperature applies to the
+        CRF's energy before its samples are drawn.
+
+        Raises:
+            ValueError: for a temperature that is not a positive finite number.
+
+        Examples:
+            >>> import torchparse as tp
+            >>> sk = tp.Skeleton(["torso", "head"], [-1, 0], [(3, 2), (2, 2)])
+            >>> d = tp.TreeCRF(sk, in_channels=1, num_orientations=4)(torch.randn(1, 1, 6, 6))
+            >>> sharp = d.tempered(0.5)
+            >>> pose = d.sample(1, torch.Generator().manual_seed(0))[0]  # (B, K, 3)
+            >>> bool(torch.allclose(sharp.score(pose), 2 * d.score(pose))), bool((sharp.argmax == d.argmax).all())
+            (True, True)
+        """
+        if (
+            isinstance(temperature, bool)
+            or not isinstance(temperature, (int, float))
+            or not (math.isfinite(temperature) and temperature > 0)
+        ):
+            raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
+        if temperature == 1:
+            return self
+        pw = self.pairwise
+        ay, ax, at = (
+            [None if a is None else a / temperature for a in alphas]
+            for alphas in (pw.alpha_y, pw.alpha_x, pw.alpha_theta)
+        )
+        return PoseDistribution(self.unaries / temperature, pw.with_weights(ay, ax, at), self.defer_checks, self.names)
+
     def confidence(self, poses: Tensor | None = None, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
         """``(B, K)`` each part's confidence in its state in ``poses`` (default: :attr:`argmax`),
         :func:`part_confidence` of :attr:`marginals`: the posterior mass of the part within

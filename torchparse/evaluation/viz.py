@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import cv2
@@ -12,6 +12,7 @@ import numpy as np
 from torch import Tensor
 
 from ..core.crf import TreeCRF
+from .calibration import expected_calibration_error, reliability
 
 __all__ = [
     "figure_scale",
@@ -20,6 +21,7 @@ __all__ = [
     "parse_figure",
     "parse_overlay",
     "part_colours",
+    "reliability_diagram",
     "save_filter_image",
     "save_rgb",
 ]
@@ -472,3 +474,77 @@ def save_rgb(image: np.ndarray, path: str | Path, what: str = "the image") -> Pa
     if not ok:
         raise OSError(f"could not write {what} to {path}")
     return path
+
+
+_SERIES = ((230, 110, 40), (40, 200, 120), (240, 220, 60), (200, 90, 220))  # RGB of the 1st, 2nd, ... series
+
+
+def reliability_diagram(
+    panels: Mapping[str, Mapping[str, tuple]], bins: int = 10, panel_size: int = 150, columns: int = 4
+) -> np.ndarray:
+    """A reliability diagram: for each panel (e.g. the pooled sticks, then each part), predicted
+    probability (x) against observed frequency (y) in ``bins`` equal-width bins, one line per
+    series (e.g. raw and calibrated), its dots sized by the bin's count, the diagonal of perfect
+    calibration, and each series' expected calibration error in the legend.
+
+    Args:
+        panels: ``{title: {series: (confidence, correct, valid)}}``; ``confidence`` and ``correct``
+            of any one shape, ``valid`` a bool mask of the items to count or ``None``.
+        bins: bins of :func:`~torchparse.evaluation.calibration.reliability`.
+        panel_size: each panel's plot side in pixels.
+        columns: panels per row.
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB (write it with :func:`save_rgb`).
+
+    Convention:
+        x grows to the right, observed frequency upwards, both from 0 to 1.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchparse.evaluation.viz import reliability_diagram
+        >>> conf = np.linspace(0, 1, 50)
+        >>> image = reliability_diagram({"pooled": {"raw": (conf, conf > 0.5, None)}}, panel_size=100)
+        >>> image.shape, image.dtype
+        ((142, 130, 3), dtype('uint8'))
+    """
+    if not panels:
+        raise ValueError("panels is empty: nothing to draw")
+    if panel_size < 40 or columns < 1:
+        raise ValueError(f"panel_size must be >= 40 and columns >= 1, got {panel_size} and {columns}")
+    pad_left, pad_top, pad = 22, 18, 8
+    series_count = max(len(s) for s in panels.values())
+    legend = 12 * series_count + 4
+    cell_w, cell_h = panel_size + pad_left + pad, panel_size + pad_top + legend + pad
+    rows = math.ceil(len(panels) / columns)
+    ncols = min(columns, len(panels))
+    canvas = np.full((rows * cell_h, ncols * cell_w, 3), 255, np.uint8)
+    grey, text = (190, 190, 190), (40, 40, 40)
+    for k, (title, series) in enumerate(panels.items()):
+        x0, y0 = (k % columns) * cell_w + pad_left, (k // columns) * cell_h + pad_top
+
+        def point(px: float, py: float, x0=x0, y0=y0) -> tuple[int, int]:
+            return round(x0 + px * panel_size), round(y0 + (1 - py) * panel_size)
+
+        cv2.rectangle(canvas, point(0, 0), point(1, 1), grey, 1)
+        for g in (0.25, 0.5, 0.75):
+            cv2.line(canvas, point(g, 0), point(g, 1), (235, 235, 235), 1)
+            cv2.line(canvas, point(0, g), point(1, g), (235, 235, 235), 1)
+        cv2.line(canvas, point(0, 0), point(1, 1), grey, 1, cv2.LINE_AA)
+        cv2.putText(canvas, title, (x0, y0 - 5), _FONT, _FONT_SCALE, text, 1, cv2.LINE_AA)
+        for tick in (0, 1):
+            cv2.putText(canvas, str(tick), (x0 - 10, point(0, tick)[1] + 4), _FONT, 0.3, text, 1, cv2.LINE_AA)
+        for j, (label, (confidence, correct, valid)) in enumerate(series.items()):
+            colour = _SERIES[j % len(_SERIES)]
+            table = reliability(confidence, correct, valid, bins)
+            used = table["count"] > 0
+            total = max(int(table["count"].sum()), 1)
+            points = [point(c, a) for c, a in zip(table["confidence"][used], table["accuracy"][used], strict=True)]
+            if len(points) > 1:
+                cv2.polylines(canvas, [np.array(points, np.int32)], False, colour, 1, cv2.LINE_AA)
+            for (px, py), n in zip(points, table["count"][used], strict=True):
+                cv2.circle(canvas, (px, py), max(2, round(2 + 6 * math.sqrt(n / total))), colour, -1, cv2.LINE_AA)
+            ece = expected_calibration_error(confidence, correct, valid, bins)
+            y_text = y0 + panel_size + 12 + 12 * j
+            cv2.putText(canvas, f"{label}: ECE {ece:.3f} (n {total})", (x0, y_text), _FONT, 0.3, colour, 1, cv2.LINE_AA)
+    return canvas

@@ -77,10 +77,15 @@ def evaluation_batch(device: str | torch.device, given: int | None = None) -> in
 
 
 def report(
-    model: PoseModel | IterativeParser, data: Prepared, batch_size: int, progress: Callable | None = None
+    model: PoseModel | IterativeParser,
+    data: Prepared,
+    batch_size: int,
+    progress: Callable | None = None,
+    on_final: Callable | None = None,
 ) -> list[dict]:
     """Metrics of every iteration (one entry for an edge model alone); ``progress`` wraps the
-    batches (``progress(iterable, total, desc)``).
+    batches (``progress(iterable, total, desc)``); ``on_final`` sees a parser's final result of
+    every batch (:func:`~torchparse.parsing.parser.evaluate_parser`; an edge model alone has none).
 
     Examples:
         An untrained edge model on two synthetic images:
@@ -96,7 +101,7 @@ def report(
         (1, ['double_counting', 'num_latent_poses', 'pck', 'pcp', 'predictions', 'score'], (2, 14, 2))
     """
     if isinstance(model, IterativeParser):
-        results = evaluate_parser(model, data, batch_size, progress)
+        results = evaluate_parser(model, data, batch_size, progress, on_final)
         tree = model.edge_model.tree
     else:
         results = [evaluate(model, data, batch_size, progress)]

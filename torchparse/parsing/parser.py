@@ -494,10 +494,16 @@ def region_data(
 
 @torch.inference_mode()
 def evaluate_parser(
-    parser: IterativeParser, data: Prepared, batch_size: int = 8, progress: Callable | None = None
+    parser: IterativeParser,
+    data: Prepared,
+    batch_size: int = 8,
+    progress: Callable | None = None,
+    on_final: Callable[[ParseResult, list[int]], None] | None = None,
 ) -> list[dict]:
     """MAP keypoints and ``log P(L_gt | I)`` of every example at every iteration (``progress``: an
-    optional wrapper of the batches, ``progress(iterable, total, desc)``).
+    optional wrapper of the batches, ``progress(iterable, total, desc)``; ``on_final``: called with
+    each batch's final :class:`ParseResult` and the indices of its examples, e.g. to draw samples
+    of its posterior).
 
     Returns:
         One dict per iteration: ``{"joints": (N, J, 2), "log_prob": (N,)}`` (``-inf`` for a
@@ -525,4 +531,6 @@ def evaluate_parser(
         for store, result in zip(per_iteration, results, strict=True):
             store["joints"].append(result.map_joints)
             store["log_prob"].append(result.log_prob.cpu().numpy())
+        if on_final is not None:
+            on_final(results[-1], list(index))
     return [{key: np.concatenate(value) for key, value in store.items()} for store in per_iteration]

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from importlib import resources
+from pathlib import Path
 
 import torch
 
 from .parser import IterativeParser
 
-__all__ = ["PRETRAINED", "pretrained", "pretrained_checkpoint"]
+__all__ = ["PRETRAINED", "pretrained", "pretrained_checkpoint", "pretrained_path"]
 
 PRETRAINED = ("people", "parse")
 """Names of the shipped models (the commands that make them are in the README):
@@ -21,6 +22,20 @@ PRETRAINED = ("people", "parse")
 """
 
 
+def pretrained_path(name: str = "people") -> Path:
+    """The file of the shipped weights ``name`` (``torchparse/weights/NAME.pt``; its calibration,
+    :func:`~torchparse.evaluation.calibration.load_calibration`, lies beside it).
+
+    Examples:
+        >>> from torchparse.parsing.pretrained import pretrained_path
+        >>> pretrained_path("parse").name, pretrained_path("parse").parent.name
+        ('parse.pt', 'weights')
+    """
+    if name not in PRETRAINED:
+        raise ValueError(f"no pretrained model {name!r}; available: {', '.join(PRETRAINED)}")
+    return Path(str(resources.files("torchparse").joinpath("weights", f"{name}.pt")))
+
+
 def pretrained_checkpoint(name: str = "people") -> dict:
     """The shipped checkpoint dict (plain tensors and data, loaded with ``weights_only=True``).
 
@@ -30,9 +45,7 @@ def pretrained_checkpoint(name: str = "people") -> dict:
         >>> PRETRAINED, {"model_config", "state_dict", "parser"} <= set(checkpoint), checkpoint["model_config"]["kind"]
         (('people', 'parse'), True, 'region')
     """
-    if name not in PRETRAINED:
-        raise ValueError(f"no pretrained model {name!r}; available: {', '.join(PRETRAINED)}")
-    source = resources.files("torchparse").joinpath("weights", f"{name}.pt")
+    source = pretrained_path(name)
     if not source.is_file():
         raise FileNotFoundError(f"the pretrained weights {name}.pt are missing from this installation ({source})")
     with source.open("rb") as fh:
