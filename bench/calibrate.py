@@ -166,8 +166,24 @@ def brier(conf: PCPConfidence, a: dict) -> float:
     return float(sticks + ((conf.person - a["person_correct"]) ** 2).mean())
 
 
+def noise_floor(conf: PCPConfidence, valid: np.ndarray, draws: int = 200) -> tuple[float, float]:
+    """The mean ECE of sticks and person that a perfectly calibrated predictor with these
+    confidences would show on this many items (outcomes drawn from the confidences themselves):
+    below it, an ECE measures the sample, not the calibration."""
+    rng = np.random.default_rng(0)
+    parts = [
+        expected_calibration_error(conf.parts, rng.uniform(size=conf.parts.shape) < conf.parts, valid)
+        for _ in range(draws)
+    ]
+    person = [
+        expected_calibration_error(conf.person, rng.uniform(size=conf.person.shape) < conf.person) for _ in range(draws)
+    ]
+    return float(np.mean(parts)), float(np.mean(person))
+
+
 def figures(conf: PCPConfidence, a: dict, keep: np.ndarray, threshold: float) -> dict:
     valid, correct = a["valid"][keep], a["correct"][keep]
+    floor = noise_floor(conf, valid)
     flagged = conf.expected < threshold
     bad = a["bad"][keep]
     hits = int((flagged & bad).sum())
@@ -179,6 +195,8 @@ def figures(conf: PCPConfidence, a: dict, keep: np.ndarray, threshold: float) ->
             expected_calibration_error(conf.parts[:, s], correct[:, s], valid[:, s]) for s in range(valid.shape[1])
         ],
         "person_ece": expected_calibration_error(conf.person, a["person_correct"][keep]),
+        "part_ece_floor": floor[0],
+        "person_ece_floor": floor[1],
         "flagged": int(flagged.sum()),
         "bad": int(bad.sum()),
         "flag_precision": hits / flagged.sum() if flagged.sum() else float("nan"),
@@ -267,11 +285,13 @@ def main() -> int:
             threshold = raw_threshold if label == "raw" else thresholds[keep]
             rows.append({"set": set_name, "confidence": label, **figures(sub, a, keep, threshold)})
     print(
-        f"{'set':<6} {'confidence':<20} {'images':>6} {'part ECE':>9} {'person ECE':>11}   flag: n  bad  prec  recall"
+        f"{'set':<6} {'confidence':<20} {'images':>6} {'part ECE (floor)':>17} {'person ECE (floor)':>19}   "
+        "flag: n  bad  prec  recall"
     )
     for r in rows:
         print(
-            f"{r['set']:<6} {r['confidence']:<20} {r['images']:>6} {r['part_ece']:>9.3f} {r['person_ece']:>11.3f}   "
+            f"{r['set']:<6} {r['confidence']:<20} {r['images']:>6} {r['part_ece']:>9.3f} ({r['part_ece_floor']:.3f}) "
+            f"{r['person_ece']:>11.3f} ({r['person_ece_floor']:.3f})   "
             f"{r['flagged']:>7} {r['bad']:>4} {r['flag_precision']:>5.2f} {r['flag_recall']:>6.2f}"
         )
     print(
@@ -281,7 +301,8 @@ def main() -> int:
             for n, x, y in zip(names, rows[0]["per_part_ece"], rows[1]["per_part_ece"], strict=True)
         )
     )
-    print(f"(the raw flag's threshold {raw_threshold:.3f} is chosen on the images it is scored on)")
+    print(f"(the raw flag's threshold {raw_threshold:.3f} is chosen on the images it is scored on; floor: the mean ECE")
+    print(" of a perfectly calibrated predictor with the same confidences on as many items)")
     if args.figure:
         panels = {}
         for set_name in ("LSP", "PARSE"):

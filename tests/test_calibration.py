@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import enumerate_poses
+from helpers import brute_force, brute_marginals, enumerate_poses, make_crf
 
 from torchparse.evaluation.calibration import (
     Calibration,
@@ -152,3 +152,40 @@ def test_reliability_diagram_draws_every_panel():
     assert (image != 255).any(axis=2).mean() > 0.05  # something is drawn
     with pytest.raises(ValueError, match="empty"):
         reliability_diagram({})
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("temperature", [0.5, 2.0])
+def test_tempered_posterior_matches_enumeration(dtype, temperature):
+    crf = make_crf("chain", T=2, dtype=dtype, seed=3)
+    features = torch.randn(1, 2, 3, 3, generator=torch.Generator().manual_seed(0), dtype=dtype)
+    poses, scores = brute_force(crf, features)
+    with torch.no_grad():
+        d = crf(features)
+        tempered = d.tempered(temperature)
+        want = brute_marginals(poses, scores.double() / temperature, tempered.marginals.shape[1:])
+        torch.testing.assert_close(tempered.marginals[0].double(), want, atol=1e-5, rtol=1e-4)
+        want_log_z = torch.logsumexp(scores.double() / temperature, 0)
+        torch.testing.assert_close(tempered.log_partition[0].double(), want_log_z, atol=1e-4, rtol=1e-5)
+        assert torch.equal(tempered.argmax, d.argmax) and d.tempered(1.0) is d
+    with pytest.raises(ValueError, match="temperature"):
+        d.tempered(0.0)
+
+
+def test_the_parse_command_writes_calibrated_confidences(tmp_path):
+    import cv2
+
+    from torchparse.cli import parse_main
+    from torchparse.data import SyntheticFigures
+    from torchparse.parsing.pretrained import pretrained_path
+
+    calibration = load_calibration(pretrained_path("people"))
+    assert calibration is not None and calibration.temperature > 0  # shipped and fitted for these weights
+    image = SyntheticFigures(1, seed=0, image_size=(150, 120))[0].image
+    cv2.imwrite(str(tmp_path / "photo.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    assert parse_main([str(tmp_path / "photo.png"), "--out", str(tmp_path / "out"), "--samples", "0"]) == 0
+    record = json.loads((tmp_path / "out" / "photo.json").read_text())
+    confidences = np.array([part["confidence"] for part in record["parts"]])
+    assert ((confidences >= 0) & (confidences <= 1)).all() and 0 <= record["person_confidence"] <= 1
+    assert record["low_confidence"] == bool(confidences.mean() < calibration.flag_threshold)
+    assert f"temperature {calibration.temperature:g}, calibrated on" in record["uncertainty"]

@@ -92,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--reliability",
-        help="with --calibration: write the reliability diagram (pooled, person, each part) to this PNG",
+        help="with --calibration: write the reliability diagram (pooled, person, each part) to this PNG (default: "
+        "none)",
     )
     p.add_argument("--seed", type=int, default=0, help="with --calibration: random seed of the posterior samples")
     p.add_argument("--device", default="cpu", help="torch device to evaluate on, e.g. cuda")
