@@ -28,9 +28,25 @@ from .passing import descend, downward, upward
 from .reference import marginals_of
 from .semiring import DeferredChecks, LogSemiring, MaxSemiring
 
-__all__ = ["CallableTensor", "PoseDistribution", "StructuredDistribution", "marginals_of", "part_confidence"]
+__all__ = [
+    "CONFIDENCE_WINDOW",
+    "CallableTensor",
+    "PoseDistribution",
+    "StructuredDistribution",
+    "marginals_of",
+    "part_confidence",
+]
 
 logger = logging.getLogger(__name__)
+
+#: The default window ``(radius, orientation_radius)`` of a part's confidence
+#: (:func:`part_confidence`): within 2 state-grid cells in ``y`` and ``x`` and 1 orientation step
+#: of the part's state. Every confidence of the package defaults to it: this function,
+#: :meth:`PoseDistribution.confidence`, :attr:`~torchparse.ParseResult.confidence`,
+#: :class:`~torchparse.ScaleSearch` and the ``confidence`` of ``python -m torchparse parse``'s
+#: JSON. With the shipped ``people`` model (stride 4, 12 orientations) that is 8 pixels and 30
+#: degrees.
+CONFIDENCE_WINDOW: tuple[int, int] = (2, 1)
 
 _STATE_DIMS = (1, 2, 3)
 
@@ -457,10 +473,16 @@ class PoseDistribution(StructuredDistribution):
                 )
             return descend(beliefs, self.pairwise, LogSemiring, n, generator)
 
-    def confidence(self, poses: Tensor | None = None, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+    def confidence(
+        self,
+        poses: Tensor | None = None,
+        radius: int = CONFIDENCE_WINDOW[0],
+        orientation_radius: int | None = CONFIDENCE_WINDOW[1],
+    ) -> Tensor:
         """``(B, K)`` each part's confidence in its state in ``poses`` (default: :attr:`argmax`),
         :func:`part_confidence` of :attr:`marginals`: the posterior mass of the part within
-        ``radius`` grid cells and ``orientation_radius`` orientation steps of that state.
+        ``radius`` grid cells and ``orientation_radius`` orientation steps of that state (by
+        default :data:`CONFIDENCE_WINDOW`, the window of every confidence in the package).
 
         Examples:
             >>> pw = BinnedPairwise([-1], [None], [None], [None], [None], [None])  # one part: no pairwise term
@@ -612,7 +634,12 @@ class _AutogradAllowed:
             mode.__exit__(*exc)
 
 
-def part_confidence(marginals: Tensor, poses: Tensor, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+def part_confidence(
+    marginals: Tensor,
+    poses: Tensor,
+    radius: int = CONFIDENCE_WINDOW[0],
+    orientation_radius: int | None = CONFIDENCE_WINDOW[1],
+) -> Tensor:
     """How sure the posterior is of each part's state in a pose: the marginal mass near it.
 
     For part ``i`` of image ``b`` at state ``(t_i, y_i, x_i)`` (typically the MAP pose),
@@ -630,8 +657,10 @@ def part_confidence(marginals: Tensor, poses: Tensor, radius: int = 1, orientati
     Args:
         marginals: ``(B, K, T, H', W')`` P(l_i | I), e.g. :attr:`PoseDistribution.marginals`.
         poses: long ``(B, K, 3)`` states ``(t, y, x)`` on the same grid.
-        radius: the window's half-width in grid cells, ``>= 0`` (0: the state's own cell).
-        orientation_radius: the window's half-width in orientation steps, ``>= 0``, or ``None``.
+        radius: the window's half-width in grid cells, ``>= 0`` (0: the state's own cell;
+            default: :data:`CONFIDENCE_WINDOW`'s).
+        orientation_radius: the window's half-width in orientation steps, ``>= 0``, or ``None``
+            (default: :data:`CONFIDENCE_WINDOW`'s).
 
     Returns:
         ``(B, K)`` in ``[0, 1]``, the marginals' dtype.

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..core.distribution import StructuredDistribution, part_confidence
+from ..core.distribution import CONFIDENCE_WINDOW, StructuredDistribution, part_confidence
 from ..core.repulsion import Repulsion, repelled_argmax
 from .model import PoseModel
 from .pose import part_axes
@@ -47,7 +47,8 @@ class ParseResult:
         samples: poses drawn from ``distribution``, or ``None``.
         log_prob: log P(L_gt | I) of given ground truth, or ``None``.
         repulsion: when given, :attr:`argmax` keeps symmetric limbs apart.
-        confidence_window: ``(radius, orientation_radius)`` of :attr:`confidence`.
+        confidence_window: ``(radius, orientation_radius)`` of :attr:`confidence` (default:
+            :data:`~torchparse.core.distribution.CONFIDENCE_WINDOW`).
 
     Attributes:
         iteration: 0 for the edge model, ``r >= 1`` for the r-th region re-parse.
@@ -107,7 +108,7 @@ class ParseResult:
         samples: Tensor | None = None,
         log_prob: Tensor | None = None,
         repulsion: Repulsion | None = None,
-        confidence_window: tuple[int, int | None] = (1, 1),
+        confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
     ) -> None:
         self.iteration = iteration
         self.repulsion = repulsion
@@ -180,10 +181,13 @@ class ParseResult:
         ``confidence_window`` (:meth:`confidence_within`)."""
         return self._value("confidence", lambda: self.confidence_within(*self.confidence_window))
 
-    def confidence_within(self, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+    def confidence_within(
+        self, radius: int = CONFIDENCE_WINDOW[0], orientation_radius: int | None = CONFIDENCE_WINDOW[1]
+    ) -> Tensor:
         """``(B, K)`` :func:`~torchparse.core.distribution.part_confidence` of :attr:`marginals`
         at :attr:`argmax`: each part's posterior mass within ``radius`` grid cells and
-        ``orientation_radius`` orientation steps of its MAP state."""
+        ``orientation_radius`` orientation steps of its MAP state (by default
+        :data:`~torchparse.core.distribution.CONFIDENCE_WINDOW`)."""
         with torch.inference_mode():
             return part_confidence(self.marginals, self.argmax, radius, orientation_radius)
 

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..core.distribution import StructuredDistribution
+from ..core.distribution import CONFIDENCE_WINDOW, StructuredDistribution
 from ..core.mixture import MixtureDistribution, RunningMixture
 from ..core.part_tree import PartTree
 from .pose import PartGeometry
@@ -306,7 +306,9 @@ class ScaleParse(ParseResult):
         """Long ``(n, 1)``: the scales of :attr:`samples` (``None`` without)."""
         return None if self.samples is None else ScaleMixture.split(self.samples)[0]
 
-    def confidence_within(self, radius: int = 1, orientation_radius: int | None = 1) -> Tensor:
+    def confidence_within(
+        self, radius: int = CONFIDENCE_WINDOW[0], orientation_radius: int | None = CONFIDENCE_WINDOW[1]
+    ) -> Tensor:
         raise NotImplementedError(
             "the scales' marginals are not kept: the confidence is in the search's window (ScaleSearch's "
             "confidence_window)"
@@ -371,7 +373,8 @@ class ScaleSearch(nn.Module):
         maps_side: the longest side of the parse maps returned (the photo's own size if smaller).
         confidence_window: ``(radius, orientation_radius)`` of the parts' confidence, in grid cells
             and orientation steps of the scale's grid (see
-            :func:`~torchparse.core.distribution.part_confidence`).
+            :func:`~torchparse.core.distribution.part_confidence`; default:
+            :data:`~torchparse.core.distribution.CONFIDENCE_WINDOW`).
         scale_bias: ``beta`` of a prior ``f_s ** beta`` over the resize factors, a calibration: a
             model's scores grow with the enlargement of an image beyond what its extra positions
             explain, so that without it the search prefers people smaller than they are
@@ -411,7 +414,7 @@ class ScaleSearch(nn.Module):
         max_upsampling: float = 2.0,
         reference_height: float | None = None,
         maps_side: int = 1024,
-        confidence_window: tuple[int, int | None] = (1, 1),
+        confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
         scale_bias: float = -6.0,
         reparse_scales: int | None = 1,
     ) -> None:
