@@ -24,11 +24,18 @@ from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images
 from .result import ParseResult, shown_parse_maps
-from .scales import ScaleParse, ScaleSearch
+from .scales import ScaleParse, ScaleSearch, figure_height
 
 __all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data", "shown_parse_maps"]
 
 logger = logging.getLogger(__name__)
+
+# :meth:`IterativeParser.forward` warns about an image taller than LARGE_IMAGE times the model's
+# figure height (a 4000 x 3000 photo is 20 or more times it) or whose longer side is under
+# SMALL_IMAGE times it: at its own scale such an image cannot be parsed well. The PARSE photos
+# (93 to 524 pixels tall) lie between the two for both shipped models.
+LARGE_IMAGE = 4.0
+SMALL_IMAGE = 0.5
 
 
 def _to_chw(image: np.ndarray | Tensor) -> Tensor:
@@ -118,18 +125,70 @@ class IterativeParser(nn.Module):
             raise ValueError("no images to parse")
         rgb = [_to_chw(im) for im in images]
         for i, im in enumerate(rgb):
-            self._check_size(i, tuple(im.shape[-2:]))
+            self.check_size(tuple(im.shape[-2:]), f"image {i}")
         feats = pad_batch([self.features(im) for im in images])
         return feats, pad_batch(rgb), [tuple(im.shape[-2:]) for im in rgb]
 
-    def _check_size(self, index: int, size: tuple[int, int]) -> None:
+    def check_size(self, size: tuple[int, int], name: str = "the image") -> None:
+        """Refuse an image of ``size`` ``(H, W)`` that the model's parts do not fit in
+        (``ValueError``, its message starting with ``name``, naming the image's size, the smallest
+        size the model parses and the person height it was trained at).
+
+        Examples:
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> parser.check_size((24, 20))  # fits: nothing happens
+            >>> try:
+            ...     parser.check_size((3, 3), "photo.png")
+            ... except ValueError as err:
+            ...     print(str(err)[:51])
+            photo.png is 3 x 3 pixels, smaller than the model's
+        """
         lengths, widths = zip(*self.edge_model.geometry.part_sizes, strict=True)
         if max(size) < max(lengths) or min(size) < max(widths):
             raise ValueError(
-                f"image {index} is {size[0]} x {size[1]} pixels, smaller than the model's parts (the longest is "
-                f"{max(lengths)} pixels long, the widest {max(widths)} wide): resize it to the scale the model "
-                "was trained at"
+                f"{name} is {size[0]} x {size[1]} pixels, smaller than the model's parts: it parses images of at "
+                f"least {max(lengths)} pixels on the longer side and {max(widths)} on the shorter (its longest part "
+                f"is {max(lengths)} pixels long, its widest {max(widths)} wide), and it was trained on people about "
+                f"{self.figure_height:.0f} pixels tall: enlarge the image so that the person is about that tall"
             )
+
+    @property
+    def figure_height(self) -> float:
+        """The height in pixels of the people the model parses best: its own figure
+        (:func:`~torchparse.figure_height` of the edge model), the scale it was trained at."""
+        return figure_height(self.edge_model.tree, self.edge_model.geometry)
+
+    def _warn_off_scale(self, sizes: Sequence[tuple[int, int]]) -> None:
+        """Log a warning for each image far from the model's scale: parsed at its own scale, it
+        gives joints that mean little (a clump in a large photo, parts outside a small one)."""
+        figure = self.figure_height
+        for i, (height, width) in enumerate(sizes):
+            if height > LARGE_IMAGE * figure:
+                logger.warning(
+                    "image %d is %d x %d pixels, %.0f times the height of the people the model was trained on "
+                    "(about %.0f pixels), and is parsed at its own scale: a person filling it is far larger than "
+                    "any the model knows (its joints come out in a clump) and the parse costs time and memory with "
+                    "the image's area. Parse it over scales with torchparse.ScaleSearch (parser.search_scales(image), "
+                    "as `python -m torchparse parse` does), or shrink it so that the person is about %.0f pixels tall",
+                    i,
+                    height,
+                    width,
+                    height / figure,
+                    figure,
+                    figure,
+                )
+            elif max(height, width) < SMALL_IMAGE * figure:
+                logger.warning(
+                    "image %d is %d x %d pixels, less than half the height of the people the model was trained on "
+                    "(about %.0f pixels): its parts reach outside the picture, and joints may lie outside it; "
+                    "enlarge it so that the person is about %.0f pixels tall",
+                    i,
+                    height,
+                    width,
+                    figure,
+                    figure,
+                )
 
     def edge_responses(self, edge_features: Tensor) -> Tensor:
         """The edge model's filter responses ``(B, K, T, H', W')`` to prepared edge features, as
@@ -188,6 +247,13 @@ class IterativeParser(nn.Module):
     ) -> list[ParseResult]:
         """Parse a batch of images; one :class:`ParseResult` per iteration, edge model first.
 
+        Each image is parsed at its own scale, as the model was trained: people about
+        :attr:`figure_height` pixels tall. An image taller than ``LARGE_IMAGE`` (4) times that,
+        or whose longer side is under ``SMALL_IMAGE`` (half) of it, is parsed all the same with
+        a warning logged that says what to do (:class:`~torchparse.ScaleSearch` for a large photo,
+        which ``python -m torchparse parse`` runs for photos over 2.5 times it); an image smaller
+        than the parts is refused (:meth:`check_size`).
+
         Args:
             images: ``B`` RGB uint8 images ``(H, W, 3)``.
             iterations: region re-parses (default: ``self.iterations``).
@@ -207,6 +273,7 @@ class IterativeParser(nn.Module):
             (2, torch.Size([3, 1, 2, 3]), True)
         """
         feats, rgb, sizes = self.prepare(images)
+        self._warn_off_scale(sizes)
         device, dtype = self.edge_model.device, self.edge_model.dtype
         return self.parse_features(
             feats.to(device, dtype), rgb.to(device), sizes, iterations, num_samples, joints, labelled, generator
