@@ -22,6 +22,7 @@ import logging
 import os
 import platform
 import shutil
+import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,12 +59,20 @@ def _loaded() -> bool:
 
     _find_ninja()
     failure: Exception | None = None
+    key = _build_key()
+    default_root = cpp_extension.get_default_build_root()
+    if not any(_built(f"torchparse_maxplus_{name}_{key}", default_root) for name in ("native", "portable")):
+        # a build takes 10-30 s, which would otherwise pass without a word in a first parse
+        logger.info(
+            "compiling the native operator torchparse::window_max once for this processor (about 20 s; "
+            "kept in torch's extension cache, TORCHPARSE_NATIVE=0 skips it)"
+        )
     # -march=native first; a compiler that refuses it builds the portable flags instead
     for name, flags in (("native", ["-march=native"]), ("portable", [])):
         try:
             with _lock:
                 cpp_extension.load(
-                    name=f"torchparse_maxplus_{name}_{_build_key()}",
+                    name=f"torchparse_maxplus_{name}_{key}",
                     sources=[str(_SOURCE)],
                     extra_cflags=["-O3", "-fno-fast-math", *flags],
                     is_python_module=False,
@@ -76,6 +85,20 @@ def _loaded() -> bool:
         logger.warning("the max-plus operator could not be built (%s): torch operations are used instead", failure)
         return False
     return _registered()
+
+
+def _built(name: str, default_root: str) -> bool:
+    """Whether torch's extension cache holds a built library of the extension ``name``
+    (``default_root``: ``cpp_extension.get_default_build_root()``)."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if root is None:
+        # cpp_extension's own layout of its default root: one folder per Python and accelerator
+        accelerator = "cpu" if torch.version.cuda is None else f"cu{torch.version.cuda.replace('.', '')}"
+        if torch.version.hip is not None:
+            accelerator = f"rocm{torch.version.hip.replace('.', '')}"
+        python = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
+        root = os.path.join(default_root, f"{python}_{accelerator}")
+    return any(Path(root, name).glob("*.so"))
 
 
 def _registered() -> bool:

@@ -328,7 +328,9 @@ def parse_figure(
         note: a line of text under the legend (e.g. the entropy).
 
     Returns:
-        RGB uint8 ``(title + H s + legend, P W s + gaps, 3)`` on white, ``P`` the panels (3 or 4).
+        RGB uint8 ``(titles + H s + legend, P W s + gaps, 3)`` on white, ``P`` the panels (3 or 4);
+        a title wider than its panel is wrapped onto more lines (or drawn smaller), never over
+        the next panel.
 
     Raises:
         ValueError: for a ``scale`` or ``sample_opacity`` out of range, or sizes that do not match.
@@ -400,13 +402,41 @@ def parse_figure(
     gap = max(4, round(4 * scale))
     total_w = len(panels) * out_w + (len(panels) - 1) * gap
     legend = _legend(names, colours, confidence, note, total_w, font, line_h, text_h)
-    out = np.full((line_h + out_h + legend.shape[0], total_w, 3), 255, np.uint8)
-    for k, (panel, title) in enumerate(zip(panels, titles, strict=False)):
+    # each title within its own panel: wrapped at spaces, a smaller font for a word wider than it
+    fitted = [_fitted_text(title, out_w - 4, font) for title in titles[: len(panels)]]
+    title_h = line_h * max(len(lines) for lines, _ in fitted)
+    out = np.full((title_h + out_h + legend.shape[0], total_w, 3), 255, np.uint8)
+    for k, (panel, (lines, size)) in enumerate(zip(panels, fitted, strict=True)):
         x0 = k * (out_w + gap)
-        out[line_h : line_h + out_h, x0 : x0 + out_w] = panel
-        cv2.putText(out, title, (x0 + 2, line_h - baseline - 2), _FONT, font, (0, 0, 0), 1, cv2.LINE_AA)
-    out[line_h + out_h :] = legend
+        out[title_h : title_h + out_h, x0 : x0 + out_w] = panel
+        for r, line in enumerate(lines):
+            base = (r + 1) * line_h - baseline - 2
+            cv2.putText(out, line, (x0 + 2, base), _FONT, size, (0, 0, 0), 1, cv2.LINE_AA)
+    out[title_h + out_h :] = legend
     return out
+
+
+def _fitted_text(text: str, width: int, font: float, smallest: float = 0.25) -> tuple[list[str], float]:
+    """``text`` as lines no wider than ``width`` pixels, and the font scale they are drawn at:
+    broken at spaces at ``font``; a word wider than ``width`` shrinks the font (to ``smallest``
+    at most), and one wider still is cut, ending in ``.``."""
+    words = text.split() or [""]
+
+    def wide(s: str, size: float) -> int:
+        return cv2.getTextSize(s, _FONT, size, 1)[0][0]
+
+    widest = max(wide(word, font) for word in words)
+    if widest > width:
+        font = max(smallest, font * width / widest)
+    lines: list[str] = []
+    for word in words:
+        while wide(word, font) > width and len(word) > 1:
+            word = word[:-2] + "." if len(word) > 2 else word[:1]
+        if lines and wide(f"{lines[-1]} {word}", font) <= width:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines, font
 
 
 def _legend(
