@@ -23,7 +23,7 @@ from .core.part import Part
 from .core.part_tree import PartSpec, PartTree
 from .core.repulsion import Repulsion, repelled_argmax
 from .core.semiring import LogSemiring, MaxSemiring
-from .core.skeleton import HUMAN10_NAMES, Skeleton
+from .core.skeleton import HUMAN10_NAMES, PARSE_JOINTS, Skeleton
 from .parsing.model import PoseModel, RegionModel, UnsupportedPoseError
 from .parsing.parser import IterativeParser, ParseResult, load_parser
 from .parsing.people import Detection, detect_people
@@ -39,6 +39,7 @@ from .unary.rotation import FilterRotator, orientation_angles
 
 __all__ = [
     "HUMAN10_NAMES",
+    "PARSE_JOINTS",
     "PRETRAINED",
     "BinnedPairwise",
     "ColourSettings",

@@ -6,7 +6,9 @@ from __future__ import annotations
 import argparse
 import inspect
 import logging
+import os
 import sys
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -34,6 +36,10 @@ __all__ = [
 ]
 
 
+# The convolution kernels oneDNN keeps (by input shape): a parse over scales runs about 60 shapes.
+ONEDNN_KERNELS = 128
+
+
 class UsageError(Exception):
     """A command cannot run as asked (a bad option, a missing or unreadable file); the message
     says why. Each command's ``*_main`` ends with it as its exit message (status 1).
@@ -50,21 +56,25 @@ class UsageError(Exception):
     """
 
 
-def progress_bar(iterable: Iterable, total: int, desc: str, always: bool = False) -> Iterable:
-    """``iterable`` with a tqdm bar on stderr: only when stderr is a terminal, unless ``always``.
+def progress_bar(iterable: Iterable, total: int, desc: str, show: bool | None = None, leave: bool = False) -> Iterable:
+    """``iterable`` with a tqdm bar on stderr: with ``show=None`` only when stderr is a terminal
+    (a bar redrawn into a log file or a pipe is noise, and log lines land in its middle), with
+    ``True`` or ``False`` as asked (``--progress`` / ``--no-progress``). ``leave``: the finished
+    bar stays on the screen.
 
     Examples:
         >>> from torchparse.cli.common import progress_bar
         >>> list(progress_bar(range(3), 3, "counting"))
         [0, 1, 2]
     """
+    shown = sys.stderr.isatty() if show is None else show
+    if not shown:
+        return iterable
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm is a dependency, but a bare progress bar is not worth a crash
         return iterable
-    return tqdm(
-        iterable, total=total, desc=desc, leave=always, dynamic_ncols=True, disable=not (always or sys.stderr.isatty())
-    )
+    return tqdm(iterable, total=total, desc=desc, leave=leave, dynamic_ncols=True)
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -152,15 +162,22 @@ class _ProgressBarHandler(logging.StreamHandler):
     """Log lines written above the progress bars (through tqdm), each message only once (the
     same note about a data set comes from every split and iteration that reads it)."""
 
+    # the messages remembered, the latest; a run over many photos logs one or two per photo, and
+    # remembering each of them would grow with the run
+    REMEMBERED = 512
+
     def __init__(self) -> None:
         super().__init__(sys.stderr)
-        self._said: set[tuple[int, str]] = set()
+        self._said: OrderedDict[tuple[int, str], None] = OrderedDict()
 
     def emit(self, record: logging.LogRecord) -> None:
         said = (record.levelno, record.getMessage())
         if said in self._said:
+            self._said.move_to_end(said)
             return
-        self._said.add(said)
+        self._said[said] = None
+        if len(self._said) > self.REMEMBERED:
+            self._said.popitem(last=False)
         try:
             from tqdm import tqdm
         except ImportError:
@@ -173,8 +190,10 @@ class _ProgressBarHandler(logging.StreamHandler):
 
 
 def start(verbose: bool) -> None:
-    """What every command does first: logging (through the progress bars, each message once), and
-    the allocator kept from page-faulting on every new map (see :mod:`torchparse.allocator`).
+    """What every command does first: logging (through the progress bars, each message once), the
+    allocator kept from page-faulting on every new map (see :mod:`torchparse.allocator`), and
+    oneDNN's cache of convolution kernels held to ``ONEDNN_KERNELS`` shapes (unless
+    ``ONEDNN_PRIMITIVE_CACHE_CAPACITY`` is set).
 
     Examples:
         >>> from torchparse.cli.common import start
@@ -184,6 +203,9 @@ def start(verbose: bool) -> None:
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, handlers=[handler])
     keep_freed_memory()
+    # oneDNN keeps the convolution kernels it builds for each input shape, 1024 by default: over
+    # photos of many sizes that grows with the photos (read when its first kernel is built)
+    os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", str(ONEDNN_KERNELS))
 
 
 def run_command(run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:

@@ -8,6 +8,7 @@ import argparse
 import json
 import logging
 import math
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,6 +17,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from ..allocator import FreedMemoryLimit
+from ..core import native
+from ..core.distribution import CONFIDENCE_WINDOW
 from ..data.images import ImageFiles, image_paths
 from ..evaluation.viz import figure_scale, parse_figure, save_rgb
 from ..parsing.parser import IterativeParser, ParseResult, shown_parse_maps
@@ -33,14 +37,10 @@ from .common import (
     start,
 )
 
-__all__ = ["parse_main"]
+__all__ = ["output_stems", "parse_main"]
 
 logger = logging.getLogger(__name__)
 
-# The window of a part's confidence (see part_confidence): its anchor within this many pixels of
-# the MAP pose's (rounded to grid cells), its orientation within this many degrees.
-CONFIDENCE_PIXELS = 8.0
-CONFIDENCE_DEGREES = 30.0
 # Below this mean part confidence a parse is flagged. With the people model, PARSE 101..130 parse
 # at 0.14-0.73 (median 0.45; 2 of 30 below it), Animal-Pose horses ho101..110 at 0.05-0.42
 # (median 0.10; 8 of 10 below it).
@@ -57,7 +57,12 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=HelpFormatter,
     )
     p.add_argument("images", nargs="+", help="image files or folders of them")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output folder: NAME.json and NAME_parse.png per image, NAME its file name without the suffix, with "
+        "its folders in front where images share a name (a/x.png, b/x.jpg: a_x, b_x)",
+    )
     p.add_argument("--checkpoint", help="a pipeline model.pt from train.py (default: a pretrained model)")
     p.add_argument(
         "--pretrained",
@@ -103,15 +108,13 @@ def _parser() -> argparse.ArgumentParser:
         default=0,
         help="processes that read the images ahead (0: none; reading a photo costs about 1 %% of its parse)",
     )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        help="a progress bar on stderr (default: only when stderr is a terminal, so never in a log file)",
+    )
     p.add_argument("--verbose", action="store_true", help="debug messages too")
     return p
-
-
-def _window(model) -> tuple[int, int | None]:
-    """The confidence window of ``model``: a radius in grid cells and one in orientation steps."""
-    cells = round(CONFIDENCE_PIXELS / model.stride)
-    steps = math.floor(CONFIDENCE_DEGREES / (360.0 / model.num_orientations) + 1e-9)
-    return cells, steps
 
 
 def _pose_record(tree, joints: np.ndarray, axes: np.ndarray, angles, confidence: np.ndarray) -> dict:
@@ -164,7 +167,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
         for part, (t, y, x) in zip(pose_record["parts"], pose, strict=True):
             part["state"] = [int(t), int(y), int(x)]
         model = found.model
-        cells, steps = _window(model)
+        cells, steps = CONFIDENCE_WINDOW  # the package's one default window
         return {
             "image": name,
             "iterations": len(results) - 1,
@@ -199,7 +202,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
         "counter-clockwise",
         "uncertainty": "scales: P(person height | I) over the heights searched; entropy: of P(L, s | I), in nats; "
         "a part's confidence: its posterior probability of lying at the MAP scale and within "
-        f"{CONFIDENCE_PIXELS:g} pixels of the resized image and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
+        f"{CONFIDENCE_WINDOW[0]} grid cells in x and y and {CONFIDENCE_WINDOW[1]} orientation steps of its MAP state",
     }
 
 
@@ -246,7 +249,7 @@ def _parse_run(args: argparse.Namespace) -> int:
         search = ScaleSearch(
             parser,
             tuple(args.heights),
-            confidence_window=_window(parser.edge_model),
+            confidence_window=CONFIDENCE_WINDOW,
             reparse_scales=args.reparse_scales or None,
         )
         if args.person_height is not None:
@@ -256,20 +259,30 @@ def _parse_run(args: argparse.Namespace) -> int:
     generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed)
     # with workers, images are read (and bad files found) in other processes while the models parse
     loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
-    skipped = []
-    for path, image, error in progress_bar(loader, len(paths), "parsing", always=True):
+    stems = output_stems(paths)
+    if parser.edge_model.device.type == "cpu":
+        native.available()  # a first run compiles the MAP's operator here, with a message, before the bar
+    skipped, written = [], 0
+    bar = progress_bar(loader, len(paths), "parsing", show=args.progress, leave=True)
+    memory = FreedMemoryLimit()  # a folder of any length in about the memory of its largest photo
+    for index, (path, image, error) in enumerate(bar):
         try:
             if error is not None:
                 raise ValueError(error)
-            if _searches(args, image, search):
-                _search_and_write(search, path, image, out, args, generator)
-            else:
-                _parse_and_write(parser, path, image, out, args, generator)
+            with memory.photo(image.shape[0] * image.shape[1]):
+                if _searches(args, image, search):
+                    _search_and_write(search, path, image, out, args, generator, stems[index])
+                else:
+                    parser.check_size(image.shape[:2], f"image {index + 1} of {len(paths)}")
+                    _parse_and_write(parser, path, image, out, args, generator, stems[index])
+            written += 1
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
-    done = len(paths) - len(skipped)
-    print(f"parsed {done} of {len(paths)} images into {out}" + (f"; skipped {len(skipped)}" if skipped else ""))
+    print(
+        f"parsed {written} of {len(paths)} images into {out} ({written} JSON and picture pairs)"
+        + (f"; skipped {len(skipped)}" if skipped else "")
+    )
     return 1 if skipped else 0
 
 
@@ -280,8 +293,8 @@ def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) 
     return args.scale_search == "auto" and image.shape[0] > AUTO_SEARCH * search.reference_height
 
 
-def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
-    """Parse one photo over scales and write its picture and JSON (all in the photo's pixels)."""
+def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator, stem: str) -> None:
+    """Parse one photo over scales and write its picture and JSON, named ``stem`` (all in the photo's pixels)."""
     tree = search.parser.edge_model.tree  # the region model's too
     found = search(image, args.person_height, args.iterations, args.samples, generator, entropy=True)
     confidence = found.confidence[0].numpy()
@@ -314,17 +327,78 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
         scale=scale,
         note=note,
     )
-    stem = Path(path).stem
+    _warn_outside(path, tree, found.joints[0], image.shape[:2], None)
     save_rgb(figure, out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_record(tree, Path(path).name, found, confidence), indent=1))
+    (out / f"{stem}.json").write_text(json.dumps(_record(tree, path, found, confidence), indent=1))
+
+
+def output_stems(paths: Sequence[str | Path]) -> list[str]:
+    """The names of the images' outputs (``NAME.json``, ``NAME_parse.png``), one per path and no
+    two alike: each image's file name without its suffix; where several images share it (not
+    minding case), the folders above each are put in front, as many as it takes to tell them
+    apart (``a/x.png``, ``b/x.jpg``: ``a_x``, ``b_x``); where even the folders do not (two
+    suffixes in one folder, a file given twice), a count follows (``x``, ``x-2``).
+
+    Examples:
+        >>> from torchparse.cli.parse import output_stems
+        >>> output_stems(["a/x.png", "b/x.jpg", "c/im1500.jpg", "d/im1500.jpg", "e/y.png"])
+        ['a_x', 'b_x', 'c_im1500', 'd_im1500', 'y']
+        >>> output_stems(["p/a/x.png", "q/a/x.png", "x.JPG", "x.png"])
+        ['p_a_x', 'q_a_x', 'x', 'x-2']
+    """
+    paths = [Path(p) for p in paths]
+    stems = [p.stem for p in paths]
+    for depth in range(1, 1 + max((len(p.parent.parts) for p in paths), default=0)):
+        counts = Counter(stem.casefold() for stem in stems)
+        clashing = [i for i, stem in enumerate(stems) if counts[stem.casefold()] > 1]
+        if not clashing:
+            break
+        for i in clashing:
+            folders = [part.strip("/\\") or "root" for part in paths[i].parent.parts[-depth:]]
+            stems[i] = "_".join([*folders, paths[i].stem])
+    counts, seen = Counter(stem.casefold() for stem in stems), Counter()
+    for i, stem in enumerate(stems):
+        if counts[stem.casefold()] > 1:
+            seen[stem.casefold()] += 1
+            stems[i] = stem if seen[stem.casefold()] == 1 else f"{stem}-{seen[stem.casefold()]}"
+    return stems
+
+
+def _warn_outside(path: str, tree, joints: np.ndarray, size: tuple[int, int], figure: float | None) -> None:
+    """Log a warning naming the MAP joints ``(J, 2)`` that lie outside an image of ``size``
+    (``figure``: the person height the model parses at, in the image's pixels, for a parse at the
+    image's own scale; ``None`` after a scale search). The joints are kept as the model placed
+    them, not clamped to the border: the parts of a person cut by the picture's edge, or of a
+    picture too small for the model, do reach outside it, and a clamped joint would be a place
+    the model did not choose."""
+    height, width = size
+    outside = [
+        name
+        for name, (x, y) in zip(tree.keypoints, joints, strict=True)
+        if not (-0.5 <= x <= width - 0.5 and -0.5 <= y <= height - 0.5)
+    ]
+    if outside:
+        advice = "" if figure is None else f"; the model parses people about {figure:.0f} pixels tall best"
+        logger.warning(
+            "%s: %d of %d joints lie outside the %d x %d picture (%s), kept in the JSON where the model put them%s",
+            path,
+            len(outside),
+            len(joints),
+            height,
+            width,
+            ", ".join(outside),
+            advice,
+        )
 
 
 def _as_read(item: tuple) -> tuple:
     return item  # (DataLoader would turn the NumPy image into a tensor)
 
 
-def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
-    """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``."""
+def _parse_and_write(
+    parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator, stem: str
+) -> None:
+    """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``, named ``stem``."""
     results = parser([image], args.iterations)
     final = results[-1]
     model = final.model
@@ -334,9 +408,9 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         drawn = final.distribution.sample(args.samples, generator)
         lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
         samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
-    confidence = final.confidence_within(*_window(model))[0].cpu().numpy()
+    confidence = final.confidence_within(*CONFIDENCE_WINDOW)[0].cpu().numpy()
     entropy = float(final.entropy[0])
-    stem = Path(path).stem
+    _warn_outside(path, model.tree, final.joints[0], image.shape[:2], parser.figure_height)
     scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
     note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence)
     figure = parse_figure(
@@ -350,5 +424,5 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
-    record = _record(model.tree, Path(path).name, final, confidence, results)
+    record = _record(model.tree, path, final, confidence, results)
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
