@@ -1,6 +1,6 @@
-"""Makes docs/parse-example.png, the picture at the top of the README: the shipped model's parse of
-the first three PARSE test images (parse map, MAP pose, samples; the photographs themselves are left out, as
-the data set is not ours to copy).
+"""Makes docs/parse-example.png, the example figure of docs/results.md: the shipped default model's
+(``people``) parse of the first three PARSE test images (parse map, MAP pose, samples; the
+photographs themselves are left out, as the data set is not ours to copy).
 
     python docs/figure.py --root ../shared/data/PARSE
 """
@@ -23,8 +23,9 @@ def main() -> None:
     p.add_argument("--root", default="../shared/data/PARSE")
     p.add_argument("--images", type=int, nargs="+", default=[0, 1, 2], help="indices into the test split")
     p.add_argument("--out", default="docs/parse-example.png")
+    p.add_argument("--pretrained", default="people", choices=tp.PRETRAINED, help="the shipped model")
     args = p.parse_args()
-    parser = tp.pretrained("parse")
+    parser = tp.pretrained(args.pretrained)
     data = ParseDataset(args.root, "test")
     rows = []
     for index in args.images:

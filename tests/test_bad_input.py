@@ -113,7 +113,7 @@ def test_a_batch_run_skips_bad_images_reports_them_and_parses_the_rest(tmp_path,
         status = parse_main([*args, "--workers", "2"])
     assert status == 1
     assert sorted(p.name for p in out.iterdir()) == ["good.json", "good_parse.png", "gray.json", "gray_parse.png"]
-    assert json.loads((out / "good.json").read_text())["image"] == "good.png"
+    assert json.loads((out / "good.json").read_text())["image"] == str(images / "good.png")  # the path as given
     for name in ("broken.jpg", "tiny.png", "missing.png"):
         assert name in caplog.text
     assert "smaller than the model's parts" in caplog.text

@@ -340,7 +340,7 @@ def test_the_marginal_log_prob_and_the_running_mixture_are_the_posterior_weighte
 
 
 def test_a_parse_result_gives_joints_axes_confidence_and_samples_in_pixels():
-    from torchparse.core.distribution import part_confidence
+    from torchparse.core.distribution import CONFIDENCE_WINDOW, part_confidence
     from torchparse.parsing.pose import part_axes
     from torchparse.testing import toy_parser
 
@@ -351,7 +351,8 @@ def test_a_parse_result_gives_joints_axes_confidence_and_samples_in_pixels():
     axes = part_axes(last.argmax.numpy(), model.geometry.lengths, model.num_orientations, model.stride)
     assert last.axes.shape == (2, 2, 2, 2) and (last.axes == axes).all() and last.map_axes is last.axes
     assert last.map_poses is last.argmax and last.map_joints is last.joints and last.joints.shape == (2, 3, 2)
-    torch.testing.assert_close(last.confidence, part_confidence(last.marginals, last.argmax, 1, 1))
+    torch.testing.assert_close(last.confidence, part_confidence(last.marginals, last.argmax, *CONFIDENCE_WINDOW))
+    torch.testing.assert_close(last.confidence, last.distribution.confidence(last.argmax))  # one default window
     assert last.sample_joints.shape == (4, 2, 3, 2) and last.sample_axes.shape == (4, 2, 2, 2, 2)
     for n in range(4):
         assert (last.sample_joints[n] == model.decode(last.samples[n])).all()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -330,3 +331,12 @@ def test_the_readme_custom_object_example_runs(tmp_path):
     model = tp.PoseModel(tree, geometry, num_orientations=12, stride=2)
     history = train(model, data, TrainConfig(epochs=2), checkpoint=tmp_path / "edge.pt")
     assert len(history) == 2 and history[1] < history[0] and (tmp_path / "edge.pt").exists()
+    # predicting afterwards, as docs/usage.md shows (issue 30, fault 12: the example stopped at training)
+    test = tp.data.SyntheticFigures(1, part_tree=tree, seed=1)[0]
+    with torch.no_grad():
+        poses = model.argmax(tp.EdgeFeatures()(test.image)[None], [test.image.shape[:2]])
+    joints = model.decode(poses)[0]
+    assert poses.shape == (1, 2, 3) and joints.shape == (3, 2) and np.isfinite(joints).all()
+    page = (Path(__file__).resolve().parents[1] / "docs" / "usage.md").read_text()
+    assert "model.argmax(tp.EdgeFeatures()(test.image)[None], [test.image.shape[:2]])" in page
+    assert "print(dict(zip(tree.keypoints, joints.round(1).tolist())))" in page

@@ -64,7 +64,7 @@ def test_the_parse_command_writes_a_picture_and_json_per_image(tmp_path):
     picture = cv2.imread(str(out / "first_parse.png"))
     assert picture is not None and picture.shape[1] > 3 * image.shape[1]
     record = json.loads((out / "first.json").read_text())
-    assert record["image"] == "first.png" and len(record["joints"]) == 14 and len(record["parts"]) == 10
+    assert record["image"] == str(first) and len(record["joints"]) == 14 and len(record["parts"]) == 10
     assert len(record["log_partition"]) == record["iterations"] + 1
     assert not (out / "missing.json").exists() and not (out / "broken.json").exists()
     assert parse_main([str(first), "--out", str(out), "--iterations", "0", "--samples", "0"]) == 0
