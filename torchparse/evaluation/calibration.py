@@ -557,6 +557,32 @@ class Calibration:
         ).reshape(raw.parts.shape)
         return PCPConfidence(parts, self.person(raw.person), raw.fraction, 0)
 
+    def confidence(
+        self, result: ParseResult, generator: torch.Generator | None = None, tempered: bool = True
+    ) -> PCPConfidence:
+        """The calibrated confidences of a parse: :func:`posterior_pcp_confidence` of ``result``
+        from :attr:`num_samples` samples (at :attr:`temperature` when ``tempered``; a scale
+        search's mixture has no tempered form and uses its own samples), mapped by this
+        calibration. These are the numbers of the parse command's JSON (``confidence`` per part,
+        ``mean_confidence``, ``person_confidence``; ``low_confidence`` is :meth:`flag`).
+
+        Examples:
+            >>> import torch
+            >>> from torchparse.evaluation.calibration import Calibration, sticks_of
+            >>> from torchparse.testing import toy_parser
+            >>> parser = toy_parser()
+            >>> image = (torch.rand(24, 20, 3) * 255).to(torch.uint8).numpy()
+            >>> result = parser([image], iterations=0)[-1]
+            >>> names = [s.name for s in sticks_of(parser.edge_model.tree)]
+            >>> found = Calibration.identity(names, num_samples=50).confidence(result, torch.Generator().manual_seed(0))
+            >>> found.parts.shape, bool(((found.parts >= 0) & (found.parts <= 1)).all())
+            ((1, 2), True)
+        """
+        sticks = sticks_of(result.model.tree)
+        temperature = self.temperature if tempered else 1.0
+        raw = posterior_pcp_confidence(result, self.num_samples, generator, sticks=sticks, temperature=temperature)
+        return self(raw, [s.name for s in sticks])
+
     def flag(self, calibrated: PCPConfidence) -> np.ndarray:
         """``(B,)`` bool: the parses flagged as probably wrong (expected share of correct sticks
         below :attr:`flag_threshold`)."""
