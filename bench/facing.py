@@ -8,6 +8,10 @@ the true joints and from the parse's, and strict PCP with and without the relabe
 
     python bench/facing.py                          # the shipped people model, 12 epochs
     python bench/facing.py --epochs 4 --limit 2000  # a quicker look
+    python bench/facing.py --checkpoint runs/x/model.pt --repulsion 2 0.2 0.75 --mirror-test --save facing.pt
+
+``--jitter`` moves the neck and head top of each training crop by up to that share of the head
+length, so that the classifier learns from crops as imprecise as a parse's own.
 
 Facing as in ``bench/sides.py``: +1 when the labelled left shoulder and hip lie on the image's
 right of the torso axis (hips to shoulders), "clear" when the cross product exceeds
@@ -26,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from decoding import DATA, validation_sets
+from decoding import DATA, parser_of, validation_sets
 from torch import nn
 
 import torchparse as tp
@@ -91,6 +95,28 @@ def classifier(width: int) -> nn.Sequential:
     return nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Dropout(0.3), nn.Linear(4 * w, 1))
 
 
+def training_set(limit: int | None, clear: float, jitter: float, copies: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crops of :func:`training_crops`, ``copies`` times over with the neck and head top jittered."""
+    if jitter <= 0:
+        return training_crops(limit, clear)
+    rng = np.random.default_rng(0)
+    crops, labels = [], []
+    lsp = ImageRange(LSPDataset(DATA / "lsp-train"), 0, 900)
+    for dataset in (lsp, LSPExtendedDataset(DATA / "lspet", limit=limit)):
+        for i in range(len(dataset)):
+            example = dataset[i]
+            strength = signed_facing(example.joints[None])[0]
+            if not (np.asarray(example.labelled)[FACING_JOINTS].all() and abs(strength) > clear):
+                continue
+            head = float(np.linalg.norm(example.joints[13] - example.joints[12]))
+            for _ in range(copies):
+                joints = example.joints.copy()
+                joints[12:14] += rng.uniform(-jitter, jitter, (2, 2)) * max(head, 4.0)
+                crops.append(head_crop(example.image, joints))
+                labels.append(float(strength > 0))
+    return as_input(np.stack(crops)), torch.tensor(labels)
+
+
 def train(net: nn.Module, crops: torch.Tensor, labels: torch.Tensor, epochs: int, batch: int = 64) -> None:
     optimiser = torch.optim.AdamW(net.parameters(), 3e-3, weight_decay=5e-4)
     steps = epochs * (len(crops) // batch)
@@ -146,22 +172,40 @@ def main() -> int:
     p.add_argument("--limit", type=int, default=None, help="LSP-extended images read (default: all)")
     p.add_argument("--clear", type=float, default=0.15, help="the facing strength a training label needs")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--checkpoint", default=None, help="a train.py checkpoint instead of --pretrained")
+    p.add_argument("--repulsion", type=float, nargs=3, default=None, metavar=("W", "R", "E"))
+    p.add_argument("--mirror-test", action="store_true")
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--jitter", type=float, default=0.0, help="neck/head-top jitter, head lengths")
+    p.add_argument("--copies", type=int, default=2, help="jittered copies of each crop")
+    p.add_argument("--save", default=None, help="write the classifier's weights here")
+    p.add_argument("--load", default=None, help="read the classifier's weights instead of training")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     start = time.perf_counter()
-    crops, labels = training_crops(args.limit, args.clear)
     net = classifier(args.width)
-    train(net, crops, labels, args.epochs)
-    minutes = (time.perf_counter() - start) / 60
-    print(f"classifier: {len(crops)} crops ({100 * labels.mean():.0f} % facing the camera), {minutes:.0f} min")
-    parser = tp.pretrained(args.pretrained).eval()
+    if args.load:
+        net.load_state_dict(torch.load(args.load))
+    else:
+        crops, labels = training_set(args.limit, args.clear, args.jitter, args.copies)
+        train(net, crops, labels, args.epochs)
+        minutes = (time.perf_counter() - start) / 60
+        print(f"classifier: {len(crops)} crops ({100 * labels.mean():.0f} % facing the camera), {minutes:.0f} min")
+        if args.save:
+            torch.save(net.state_dict(), args.save)
+    parser = tp.pretrained(args.pretrained) if args.checkpoint is None else parser_of(args.checkpoint)
+    parser.eval()
+    parser.mirror_test = args.mirror_test
+    if args.repulsion is not None:
+        weight, reach, exclusion = args.repulsion
+        parser.repulsion = parser.edge_model.repulsion(weight=weight, reach=reach, exclusion=exclusion)
     for name, dataset in validation_sets(DATA, None).items():
         examples = [dataset[i] for i in range(len(dataset))]
         truth = np.stack([e.joints for e in examples])
         labelled = np.stack([e.labelled for e in examples])
-        poses = np.stack([parser([e.image])[-1].map_joints[0] for e in examples])
+        poses = np.stack([parser([e.image], iterations=args.iterations)[-1].map_joints[0] for e in examples])
         true_front = signed_facing(truth) > 0
         from_truth = logits(net, as_input(np.stack([head_crop(e.image, e.joints) for e in examples])))
         from_parse = logits(
