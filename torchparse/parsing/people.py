@@ -6,7 +6,11 @@ score of any whole figure with its root there. Its peaks are the figures of the 
 root filters of part-based detectors are. :func:`detect_people` takes the peaks (local maxima
 over positions, the best orientation at each), backtracks the best pose from each
 (:meth:`~torchparse.PoseDistribution.best_poses`), boxes it, and keeps the highest-scoring poses
-whose boxes overlap no better one by more than ``overlap`` (greedy non-maximum suppression).
+whose boxes neither overlap a better one by more than ``overlap`` (intersection over union) nor
+lie inside one by more than ``containment`` (intersection over the smaller box): greedy
+non-maximum suppression, :func:`suppress`. The second rule drops the partial figures inside a
+person's box (an arm and a leg of the same person, scored as a small figure of their own), whose
+union with the person's box is too large for the first.
 """
 
 from __future__ import annotations
@@ -23,7 +27,11 @@ from ..core.distribution import PoseDistribution
 from .model import PoseModel
 from .pose import part_axes
 
-__all__ = ["Detection", "box_overlap", "detect_people"]
+__all__ = ["Detection", "box_containment", "box_overlap", "clashes", "detect_people", "suppress"]
+
+# The default of detect_people's containment (and of the scale search's): chosen with the scale
+# search on validation canvases (bench/crowds.py, PARSE 81..100 and LSP 901..1000; see docs/usage.md).
+CONTAINMENT = 0.6
 
 
 @dataclass(frozen=True)
@@ -64,6 +72,81 @@ def box_overlap(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
+def box_containment(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over the smaller box's area of two boxes ``(x0, y0, x1, y1)``: 1 when one
+    lies inside the other (0 when either has no area).
+
+    Examples:
+        >>> box_containment(np.array([0.0, 0.0, 4.0, 4.0]), np.array([1.0, 1.0, 2.0, 3.0]))  # inside
+        1.0
+        >>> box_containment(np.array([0.0, 0.0, 2.0, 2.0]), np.array([1.0, 0.0, 3.0, 2.0]))  # 2 of 4
+        0.5
+    """
+    width = min(a[2], b[2]) - max(a[0], b[0])
+    height = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(width, 0.0) * max(height, 0.0)
+    smaller = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return float(inter / smaller) if smaller > 0 else 0.0
+
+
+def clashes(box: np.ndarray, others, overlap: float, containment: float) -> bool:
+    """Whether ``box`` overlaps one of the boxes ``others`` by more than ``overlap``
+    (:func:`box_overlap`) or the two lie inside each other by more than ``containment``
+    (:func:`box_containment`): the rule by which :func:`suppress` drops a box.
+
+    Examples:
+        >>> person, arm = np.array([0.0, 0.0, 10.0, 20.0]), np.array([1.0, 2.0, 4.0, 10.0])
+        >>> clashes(arm, [person], overlap=0.5, containment=0.8), clashes(arm, [person], 0.5, 1.0)
+        (True, False)
+    """
+    return any(box_overlap(box, other) > overlap or box_containment(box, other) > containment for other in others)
+
+
+def suppress(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    overlap: float = 0.5,
+    containment: float = CONTAINMENT,
+    max_people: int | None = None,
+) -> list[int]:
+    """Greedy non-maximum suppression: the boxes kept, best first.
+
+    The boxes are taken by decreasing score (equal scores in their given order); each is kept
+    unless it overlaps a kept one by more than ``overlap`` (:func:`box_overlap`) or the two lie
+    inside each other by more than ``containment`` (:func:`box_containment`), until
+    ``max_people`` are kept.
+
+    Args:
+        boxes: ``(D, 4)`` boxes ``(x0, y0, x1, y1)``.
+        scores: ``(D,)`` their scores, higher is better.
+        overlap: the largest intersection over union with a kept box, in ``[0, 1]``.
+        containment: the largest intersection over the smaller box with a kept box, in ``[0, 1]``.
+        max_people: at most this many kept (``None``: no limit).
+
+    Returns:
+        The indices of the boxes kept, by decreasing score.
+
+    Examples:
+        >>> boxes = np.array([[0.0, 0, 10, 20], [1, 10, 5, 19], [20, 0, 30, 20]])  # the second inside the first
+        >>> suppress(boxes, np.array([3.0, 2.0, 1.0]), containment=1.0)  # intersection over union alone: 0.18
+        [0, 1, 2]
+        >>> suppress(boxes, np.array([3.0, 2.0, 1.0]), containment=0.8)
+        [0, 2]
+    """
+    _check_settings(max_people, overlap, 1, 0.0, containment)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(scores) != len(boxes):
+        raise ValueError(f"{len(boxes)} boxes but {len(scores)} scores")
+    kept: list[int] = []
+    for i in np.argsort(-scores, kind="stable").tolist():
+        if max_people is not None and len(kept) == max_people:
+            break
+        if not clashes(boxes[i], [boxes[j] for j in kept], overlap, containment):
+            kept.append(i)
+    return kept
+
+
 def detect_people(
     distribution: PoseDistribution,
     model: PoseModel,
@@ -72,6 +155,7 @@ def detect_people(
     overlap: float = 0.5,
     candidates: int = 64,
     margin: float = 0.1,
+    containment: float = CONTAINMENT,
 ) -> list[list[Detection]]:
     """The people of each image of ``distribution`` (a posterior of ``model``), best first.
 
@@ -84,6 +168,8 @@ def detect_people(
             (intersection over union, in ``[0, 1]``).
         candidates: the number of root peaks per image considered, best first.
         margin: each box is widened on every side by this fraction of its larger side.
+        containment: a pose is also dropped when its box and a better kept one lie inside each
+            other by more than this (intersection over the smaller box, in ``[0, 1]``; 1: never).
 
     Returns:
         ``B`` lists of :class:`Detection`, each sorted by score, best first.
@@ -104,7 +190,7 @@ def detect_people(
         >>> len(detect_people(model.crf.distribution(phi), model, max_people=1)[0])
         1
     """
-    _check_settings(max_people, overlap, candidates, margin)
+    _check_settings(max_people, overlap, candidates, margin, containment)
     unaries = distribution.unaries
     if unaries.shape[1] != len(model.tree.parts) or unaries.shape[2] != model.num_orientations:
         raise ValueError(
@@ -120,26 +206,26 @@ def detect_people(
     joints = model.decode(poses)  # (n, B, J, 2)
     found = []
     for b in range(unaries.shape[0]):
-        kept: list[Detection] = []
-        for j in range(roots.shape[0]):
-            score = float(scores[j, b])
-            if not score >= threshold or not math.isfinite(score):
-                break  # the peaks are sorted: no later one scores more
-            box = _box(axes[j, b], model.geometry.widths, margin)
-            if all(box_overlap(box, other.box) <= overlap for other in kept):
-                root = tuple(int(v) for v in roots[j, b])
-                kept.append(Detection(score, root, poses[j, b], joints[j, b], box))
-                if max_people is not None and len(kept) == max_people:
-                    break
-        found.append(kept)
+        # the peaks are sorted: those above the threshold come first
+        above = [j for j in range(roots.shape[0]) if math.isfinite(float(scores[j, b])) and scores[j, b] >= threshold]
+        boxes = np.array([_box(axes[j, b], model.geometry.widths, margin) for j in above]).reshape(-1, 4)
+        kept = suppress(boxes, scores[above, b].numpy(), overlap, containment, max_people)
+        found.append(
+            [
+                Detection(float(scores[j, b]), tuple(int(v) for v in roots[j, b]), poses[j, b], joints[j, b], boxes[i])
+                for i, j in ((i, above[i]) for i in kept)
+            ]
+        )
     return found
 
 
-def _check_settings(max_people, overlap, candidates, margin) -> None:
+def _check_settings(max_people, overlap, candidates, margin, containment) -> None:
     if max_people is not None and (isinstance(max_people, bool) or not isinstance(max_people, int) or max_people < 1):
         raise ValueError(f"max_people must be a positive int or None, got {max_people!r}")
     if not 0.0 <= overlap <= 1.0:
         raise ValueError(f"overlap must lie in [0, 1], got {overlap}")
+    if not 0.0 <= containment <= 1.0:
+        raise ValueError(f"containment must lie in [0, 1], got {containment}")
     if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
         raise ValueError(f"candidates must be a positive int, got {candidates!r}")
     if not margin >= 0.0:
