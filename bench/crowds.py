@@ -10,6 +10,12 @@ The predictions scored are one of:
   model, one detection per canvas: the MAP person, its box from its joints (the canvases' box
   rule), its score log P(MAP pose and scale | canvas). A stand-in for a detector of several people:
   its recall is at most 1 / n on canvases of n people.
+- ``--predictor people``: the multi-person search ``ScaleSearch.people`` of a shipped model
+  (``--threshold``, ``--overlap``, ``--containment``, ``--max-people``, ``--region-margin``; each
+  setting defaults to the library's): every person found, its box and joints from its own
+  re-parse, its detection score. ``--threshold`` is also the least score that the recall,
+  precision and PCP count (average precision runs over every score kept); ``--sweep`` gives the
+  table at other least scores from the same run.
 - ``--predictor truth``: the true people themselves (every figure 100: a check of the pipeline).
 - ``--predictions FILE``: a JSON file ``{canvas name: {"people": [{"box": [x0, y0, x1, y1],
   "score": s, "joints": [[x, y], ...] or {joint name: [x, y]}}, ...]}}`` (canvases missing from
@@ -17,6 +23,7 @@ The predictions scored are one of:
   writes.
 
     python bench/crowds.py --limit 3                       # 3 canvases per data set and count
+    python bench/crowds.py --predictor people --limit 3 --sweep 60,65,70
     python bench/crowds.py --write-canvases /tmp/crowds --predictor truth
     python bench/crowds.py --predictions found.json --json table.json
 
@@ -82,6 +89,14 @@ def scale_search_detections(search, crowd, box_margin: float) -> Detections:
     return Detections(joint_boxes(joints, margin=box_margin, size=crowd.image.shape[:2]), np.array([score]), joints)
 
 
+def people_detections(search, crowd, settings: dict) -> Detections:
+    """Every person ``ScaleSearch.people`` finds on the canvas."""
+    found = search.people(crowd.image, **settings)
+    joints = np.array([p.joints for p in found]).reshape(-1, len(PARSE_JOINTS), 2)
+    boxes = np.array([p.box for p in found]).reshape(-1, 4)
+    return Detections(boxes, np.array([p.score for p in found]), joints)
+
+
 def read_predictions(path: Path) -> dict[str, Detections]:
     """The detections of a predictions file (see the module), by canvas name."""
     out = {}
@@ -111,13 +126,18 @@ def predictions_json(found: dict[str, Detections]) -> dict:
     }
 
 
-def table(sets: list[tuple[str, int, list]], found: dict[str, Detections]) -> dict[str, dict[str, float]]:
-    """``{"<set> <n>" | "<set> all": figures}`` for each set and for both pooled."""
+def table(
+    sets: list[tuple[str, int, list]], found: dict[str, Detections], threshold: float = -math.inf
+) -> dict[str, dict[str, float]]:
+    """``{"<set> <n>" | "<set> all": figures}`` for each set and for both pooled, recall,
+    precision and PCP of the detections scoring at least ``threshold``."""
     empty = Detections(np.zeros((0, 4)), np.zeros(0), np.zeros((0, len(PARSE_JOINTS), 2)))
     rows = {}
     for label in [*dict.fromkeys(name for name, _, _ in sets), "both"]:
         crowds = [(n, c) for s, _, canvases in sets if label in (s, "both") for n, c in canvases]
-        scores = score_crowds([c for _, c in crowds], [found.get(n, empty) for n, _ in crowds])
+        scores = score_crowds(
+            [c for _, c in crowds], [found.get(n, empty) for n, _ in crowds], score_threshold=threshold
+        )
         rows.update({f"{label} {group}": figures for group, figures in scores.items()})
     return rows
 
@@ -132,7 +152,12 @@ def print_table(rows: dict[str, dict[str, float]], title: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--predictor", choices=("scale-search", "truth"), default="scale-search")
+    p.add_argument("--predictor", choices=("scale-search", "people", "truth"), default="scale-search")
+    p.add_argument("--threshold", type=float, default=None, help="people: the least detection score")
+    p.add_argument("--overlap", type=float, default=None, help="people: the suppression's IoU limit")
+    p.add_argument("--containment", type=float, default=None, help="people: the suppression's containment limit")
+    p.add_argument("--max-people", type=int, default=None, help="people: at most this many per canvas")
+    p.add_argument("--region-margin", type=float, default=None, help="people: the widening of each person's region")
     p.add_argument("--predictions", type=Path, default=None, help="score this predictions file instead")
     p.add_argument("--pretrained", default="people", help="shipped model of scale-search (default: %(default)s)")
     p.add_argument("--limit", type=int, default=None, help="canvases per data set and count (default: all)")
@@ -140,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     p.add_argument("--write-canvases", type=Path, default=None, help="write the canvases' images here")
     p.add_argument("--write-predictions", type=Path, default=None, help="write the predictions scored here")
+    p.add_argument(
+        "--sweep", type=str, default=None, help="also the table at each of these comma-separated least scores"
+    )
     p.add_argument("--json", type=Path, default=None, help="write the table here (default: none)")
     p.add_argument("--data", type=Path, default=DATA, help="the shared data folder (default: %(default)s)")
     args = p.parse_args(argv)
@@ -168,21 +196,34 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
         search = tp.ScaleSearch(tp.pretrained(args.pretrained))
+        settings = {
+            key: value
+            for key in ("threshold", "overlap", "containment", "max_people", "region_margin")
+            if (value := getattr(args, key)) is not None
+        }
         found = {}
         # the sets and counts interleaved, so that a run stopped early has seen every one
         order = sorted((i, k) for k, (*_, canvases) in enumerate(sets) for i in range(len(canvases)))
         for i, k in order:
             name, crowd = sets[k][2][i]
             start = time.perf_counter()
-            found[name] = scale_search_detections(search, crowd, BOX_MARGIN)
+            if args.predictor == "people":
+                found[name] = people_detections(search, crowd, settings)
+            else:
+                found[name] = scale_search_detections(search, crowd, BOX_MARGIN)
             seconds.append(time.perf_counter() - start)
             logging.getLogger("crowds").info("%s: %.1f s", name, seconds[-1])
-        title = (
-            f"ScaleSearch({args.pretrained}), one detection per canvas (its MAP person): "
-            f"median {statistics.median(seconds):.2f} s per canvas"
+        what = (
+            f"ScaleSearch({args.pretrained}).people({settings})"
+            if args.predictor == "people"
+            else f"ScaleSearch({args.pretrained}), one detection per canvas (its MAP person)"
         )
-    rows = table(sets, found)
+        title = f"{what}: median {statistics.median(seconds):.2f} s per canvas"
+    rows = table(sets, found, -math.inf if args.threshold is None else args.threshold)
     print_table(rows, title + "; recall, precision, AP and strict PCP in %")
+    for least in [] if args.sweep is None else [float(v) for v in args.sweep.split(",")]:
+        pooled = {k: v for k, v in table(sets, found, least).items() if k.startswith("both")}
+        print_table(pooled, f"least score {least:g}")
     if args.write_predictions:
         args.write_predictions.write_text(json.dumps(predictions_json(found)))
     if args.json:

@@ -60,12 +60,27 @@ def test_the_parse_command_writes_a_picture_and_json_per_image(tmp_path):
     broken = tmp_path / "broken.jpg"
     broken.write_bytes(b"not an image")
     out = tmp_path / "out"
-    assert parse_main([str(first), str(out / "missing.jpg"), str(broken), "--out", str(out), "--samples", "2"]) == 1
+    assert (
+        parse_main(
+            [
+                str(first),
+                str(out / "missing.jpg"),
+                str(broken),
+                "--out",
+                str(out),
+                "--samples",
+                "2",
+                "--max-people",
+                "1",
+            ]
+        )
+        == 1
+    )
     picture = cv2.imread(str(out / "first_parse.png"))
     assert picture is not None and picture.shape[1] > 3 * image.shape[1]
     record = json.loads((out / "first.json").read_text())
     assert record["image"] == "first.png" and len(record["joints"]) == 14 and len(record["parts"]) == 10
     assert len(record["log_partition"]) == record["iterations"] + 1
     assert not (out / "missing.json").exists() and not (out / "broken.json").exists()
-    assert parse_main([str(first), "--out", str(out), "--iterations", "0", "--samples", "0"]) == 0
+    assert parse_main([str(first), "--out", str(out), "--iterations", "0", "--samples", "0", "--max-people", "1"]) == 0
     assert json.loads((out / "first.json").read_text())["iterations"] == 0

@@ -140,7 +140,9 @@ def test_the_parse_command_writes_the_uncertainty_and_a_report_figure(tmp_path):
     image = SyntheticFigures(1, seed=0, image_size=(150, 120))[0].image
     cv2.imwrite(str(tmp_path / "photo.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     out = tmp_path / "out"
-    assert parse_main([str(tmp_path / "photo.png"), "--out", str(out), "--pretrained", "parse"]) == 0
+    assert (
+        parse_main([str(tmp_path / "photo.png"), "--out", str(out), "--pretrained", "parse", "--max-people", "1"]) == 0
+    )
     record = json.loads((out / "photo.json").read_text())
     confidences = [part["confidence"] for part in record["parts"]]
     assert all(0 <= c <= 1 for c in confidences) and len(confidences) == 10
@@ -148,7 +150,12 @@ def test_the_parse_command_writes_the_uncertainty_and_a_report_figure(tmp_path):
     assert record["entropy"] > 0 and isinstance(record["low_confidence"], bool) and "uncertainty" in record
     picture = cv2.imread(str(out / "photo_parse.png"))
     assert picture.shape[0] > 400 and picture.shape[1] > 4 * 400 * 120 / 150  # enlarged to 400 pixels tall
-    assert parse_main([str(tmp_path / "photo.png"), "--out", str(out), "--scale", "1", "--samples", "0"]) == 0
+    assert (
+        parse_main(
+            [str(tmp_path / "photo.png"), "--out", str(out), "--scale", "1", "--samples", "0", "--max-people", "1"]
+        )
+        == 0
+    )
     small = cv2.imread(str(out / "photo_parse.png"))
     assert small.shape[1] == 3 * 120 + 2 * 4  # three panels at the photo's size, no samples panel
     with pytest.raises(SystemExit, match="--scale"):

@@ -30,7 +30,7 @@ from .parsing.people import Detection, detect_people
 from .parsing.pose import PartGeometry, fit_geometry
 from .parsing.pretrained import PRETRAINED, pretrained
 from .parsing.region import ColourSettings, clear_caches, parse_maps
-from .parsing.scales import ScaleMixture, ScaleParse, ScaleSearch, figure_height
+from .parsing.scales import PersonParse, ScaleMixture, ScaleParse, ScaleSearch, figure_height
 from .unary.conv import ConvFeatures, feature_module, feature_module_config
 from .unary.features import EdgeFeatures
 from .unary.filters import OrientedFilterBank, oriented_filter_responses
@@ -57,6 +57,7 @@ __all__ = [
     "PartGeometry",
     "PartSpec",
     "PartTree",
+    "PersonParse",
     "PoseDistribution",
     "PoseModel",
     "RegionModel",

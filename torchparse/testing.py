@@ -15,6 +15,8 @@ Examples:
 
 from __future__ import annotations
 
+import torch
+
 from .core.part_tree import PartSpec, PartTree
 from .parsing.model import PoseModel, RegionModel
 from .parsing.parser import IterativeParser
@@ -36,14 +38,21 @@ def toy_geometry() -> PartGeometry:
     return PartGeometry([6.0, 4.0], [3, 3], [(0.0, 0.0), (6.0, 0.0)], [(1, 1), (3, 3)], bin_size=1)
 
 
-def toy_model(num_orientations: int = 4, stride: int = 2, **options) -> PoseModel:
-    """A :class:`~torchparse.PoseModel` of :func:`toy_tree` and :func:`toy_geometry` with zero
-    filters; ``options`` go to the model (e.g. ``features=``, ``orientation_prior=``)."""
-    return PoseModel(toy_tree(), toy_geometry(), num_orientations, stride=stride, **options)
+def toy_model(num_orientations: int = 4, stride: int = 2, filters: float = 0.0, **options) -> PoseModel:
+    """A :class:`~torchparse.PoseModel` of :func:`toy_tree` and :func:`toy_geometry` with every
+    filter weight ``filters`` (0: zero filters; 1: each part scores the edges under it, so that
+    bright bars in an image are figures); ``options`` go to the model (e.g. ``features=``,
+    ``orientation_prior=``)."""
+    model = PoseModel(toy_tree(), toy_geometry(), num_orientations, stride=stride, **options)
+    if filters:
+        with torch.no_grad():
+            for weights in model.crf.filter_bank.filters:
+                weights.fill_(filters)
+    return model
 
 
 def toy_parser(iterations: int = 1, **options) -> IterativeParser:
-    """An :class:`~torchparse.IterativeParser` of a :func:`toy_model` (``options`` go to it) and a
-    region model around it."""
+    """An :class:`~torchparse.IterativeParser` of a :func:`toy_model` (``options`` go to it, e.g.
+    ``filters=1.0``) and a region model around it."""
     model = toy_model(**options)
     return IterativeParser(model, RegionModel(model), iterations=iterations)

@@ -1,6 +1,13 @@
 """``python -m torchparse parse``: parse image files with a pipeline model, and write for each a
 Fig. 4-style picture (input, parse map, best pose, samples, a legend) and a JSON of its MAP joints
-and part poses, with the model's own uncertainty: each part's confidence and the entropy."""
+and part poses, with the model's own uncertainty: each part's confidence and the entropy.
+
+By default every person of a photo is found and parsed in its own region at its own scale
+(:meth:`~torchparse.ScaleSearch.people`); ``--max-people 1`` parses the photo's single best
+figure (the whole photo's posterior). The JSON's ``people`` lists the persons found, best first;
+with ``--max-people 1`` the record also keeps the single figure's fields at its top level
+(``joints``, ``parts``, ``entropy``, ``log_partition``, the scales), which a photo of several
+people has no one value of."""
 
 from __future__ import annotations
 
@@ -9,6 +16,7 @@ import json
 import logging
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,12 +24,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from ..data.crowds import joint_boxes
 from ..data.images import ImageFiles, image_paths
 from ..evaluation.viz import figure_scale, parse_figure, save_rgb
 from ..parsing.parser import IterativeParser, ParseResult, shown_parse_maps
 from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained
-from ..parsing.scales import ScaleParse, ScaleSearch
+from ..parsing.scales import BOX_MARGIN, PEOPLE_THRESHOLD, PersonParse, ScaleParse, ScaleSearch
 from .common import (
     HelpFormatter,
     UsageError,
@@ -88,6 +97,18 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         help="the person's height in the photo in pixels, when known: one scale, no search (default: searched)",
     )
+    p.add_argument(
+        "--max-people",
+        type=int,
+        help="at most this many people per photo, best first (default: every one whose detection score passes "
+        "the threshold chosen on validation canvases); 1: the photo's single best figure",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=PEOPLE_THRESHOLD,
+        help="the least detection score of a person (nats; the default was chosen on validation canvases)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples")
     p.add_argument("--device", default="cpu", help="torch device of the models, e.g. cuda")
     p.add_argument(
@@ -146,12 +167,60 @@ def _confidence_note(path: str, note: str, confidence: np.ndarray) -> str:
     return note
 
 
-def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results: list | None = None) -> dict:
-    """The JSON record of one image's parse ``found`` (the final iteration's, or a photo's
-    :class:`~torchparse.ScaleParse`): its MAP joints and parts, each part's ``confidence``
-    ``(K,)``, the entropy, and for a parse at the image's own scale its iterations ``results``
-    (each one's log Z) and each part's state, for a scale search the scales (all in the photo's
-    pixels)."""
+@dataclass(frozen=True)
+class _Figure:
+    """A single-person parse as a person of the record (the attributes a
+    :class:`~torchparse.PersonParse` has)."""
+
+    box: np.ndarray
+    score: float
+    person_height: float
+    joints: np.ndarray
+    axes: np.ndarray
+    confidence: np.ndarray
+    entropy: float
+
+
+def _person_record(tree, person) -> dict:
+    """One person of a record's ``people``: its box, detection score, height, entropy, each
+    part's confidence by name, and its joints and parts (:func:`_pose_record`)."""
+    axes, confidence = person.axes, np.asarray(person.confidence)
+    return {
+        "box": [float(v) for v in person.box],
+        "score": float(person.score),
+        "person_height": float(person.person_height),
+        "entropy": None if person.entropy is None else float(person.entropy),
+        "confidence": {part: float(c) for part, c in zip(tree.names, confidence, strict=True)},
+        **_pose_record(tree, person.joints, axes, angle_of(axes[:, 1] - axes[:, 0]), confidence),
+    }
+
+
+def _record(
+    tree,
+    name: str,
+    found: ParseResult | None,
+    confidence: np.ndarray | None,
+    results: list | None = None,
+    people: Sequence = (),
+) -> dict:
+    """The JSON record of one image: ``people``, the persons found (each a
+    :class:`~torchparse.PersonParse` or a :class:`_Figure`), best first; with the single-person
+    parse ``found`` (the final iteration's, or a photo's :class:`~torchparse.ScaleParse`) also
+    its MAP joints and parts, each part's ``confidence`` ``(K,)``, the entropy, and for a parse
+    at the image's own scale its iterations ``results`` (each one's log Z) and each part's state,
+    for a scale search the scales (all in the photo's pixels)."""
+    listed = [_person_record(tree, person) for person in people]
+    if found is None:
+        return {
+            "image": name,
+            "people": listed,
+            "convention": "pixels (x, y) of the photo, 0-based; box (x0, y0, x1, y1); angle in radians, 0 = "
+            "pointing down the image, counter-clockwise",
+            "uncertainty": "score: a person's detection score, the best figure's log-potential with its root there "
+            "plus its scale's log weight per photo pixel (nats); entropy: of the person's P(L | region), in nats; a "
+            f"part's confidence: its probability of lying within {CONFIDENCE_PIXELS:g} pixels of the resized "
+            f"region and {CONFIDENCE_DEGREES:g} degrees of its MAP state",
+        }
     searched = isinstance(found, ScaleParse)
     axes = found.axes[0]
     if searched:
@@ -167,6 +236,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
         cells, steps = _window(model)
         return {
             "image": name,
+            "people": listed,
             "iterations": len(results) - 1,
             "log_partition": [float(r.log_partition[0]) for r in results],
             "entropy": float(found.entropy[0]),
@@ -182,6 +252,7 @@ def _record(tree, name: str, found: ParseResult, confidence: np.ndarray, results
     edge = found.edge_scale_posterior
     return {
         "image": name,
+        "people": listed,
         "log_partition": float(found.log_partition[0]),
         "entropy": float(found.entropy[0]),
         "person_height": float(found.person_heights[found.map_scale[0]]),
@@ -226,6 +297,8 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
 def _parse_run(args: argparse.Namespace) -> int:
     """The run of :func:`parse_main`; 1 when some images were skipped."""
     require_non_negative(args, "samples", "iterations", "workers", "threads")
+    if args.max_people is not None and args.max_people < 1:
+        raise UsageError(f"--max-people must be >= 1, got {args.max_people}")
     if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
         raise UsageError(f"--scale must be a positive number, got {args.scale}")
     if args.threads:
@@ -261,10 +334,12 @@ def _parse_run(args: argparse.Namespace) -> int:
         try:
             if error is not None:
                 raise ValueError(error)
-            if _searches(args, image, search):
+            if args.max_people != 1:
+                _people_and_write(search, path, image, out, args, generator)
+            elif _searches(args, image, search):
                 _search_and_write(search, path, image, out, args, generator)
             else:
-                _parse_and_write(parser, path, image, out, args, generator)
+                _parse_and_write(search, path, image, out, args, generator)
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
@@ -316,15 +391,28 @@ def _search_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Pa
     )
     stem = Path(path).stem
     save_rgb(figure, out / f"{stem}_parse.png")
-    (out / f"{stem}.json").write_text(json.dumps(_record(tree, Path(path).name, found, confidence), indent=1))
+    size = image.shape[:2]
+    figure = _Figure(
+        joint_boxes(found.joints, margin=BOX_MARGIN, size=size)[0],
+        ScaleSearch.figure_score(found, size),
+        float(found.person_heights[map_scale]),
+        found.joints[0],
+        found.axes[0],
+        confidence,
+        float(found.entropy[0]),
+    )
+    record = _record(tree, Path(path).name, found, confidence, people=[figure])
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
 
 
 def _as_read(item: tuple) -> tuple:
     return item  # (DataLoader would turn the NumPy image into a tensor)
 
 
-def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out: Path, args, generator) -> None:
-    """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``."""
+def _parse_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+    """Parse one ``(H, W, 3)`` RGB image at its own scale with ``search``'s parser and write its
+    picture and JSON into ``out``."""
+    parser = search.parser
     results = parser([image], args.iterations)
     final = results[-1]
     model = final.model
@@ -350,5 +438,79 @@ def _parse_and_write(parser: IterativeParser, path: str, image: np.ndarray, out:
         note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
-    record = _record(model.tree, Path(path).name, final, confidence, results)
+    size = image.shape[:2]
+    score = search.detection_score(float(final.distribution.score(final.argmax).detach()[0]), model, size, size)
+    person = _Figure(
+        joint_boxes(final.joints, margin=BOX_MARGIN, size=size)[0],
+        score,
+        search.reference_height,
+        final.joints[0],
+        final.axes[0],
+        confidence,
+        entropy,
+    )
+    record = _record(model.tree, Path(path).name, final, confidence, results, people=[person])
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
+
+
+def _people_and_write(search: ScaleSearch, path: str, image: np.ndarray, out: Path, args, generator) -> None:
+    """Find and parse every person of one photo, and write its picture (every person drawn and
+    numbered) and JSON (all in the photo's pixels)."""
+    tree = search.parser.edge_model.tree
+    height = args.person_height if _searches(args, image, search) else search.reference_height
+    people = search.people(
+        image,
+        args.max_people,
+        threshold=args.min_score,
+        person_height=height,
+        iterations=args.iterations,
+        num_samples=args.samples,
+        generator=generator,
+        entropy=True,
+    )
+    # the picture at most maps_side pixels on its longest side, as a search's parse maps
+    shown = min(1.0, search.maps_side / max(image.shape[:2]))
+    small = cv2.resize(image, None, fx=shown, fy=shown, interpolation=cv2.INTER_AREA) if shown < 1 else image
+    factor = np.array([small.shape[1] / image.shape[1], small.shape[0] / image.shape[0]])
+
+    def placed(points: np.ndarray) -> np.ndarray:
+        return (points + 0.5) * factor - 0.5
+
+    samples = [placed(p.sample_axes) for p in people if p.sample_axes is not None]
+    summary = "; ".join(
+        f"{k + 1}: {p.person_height:.0f} px, score {p.score:.0f}, confidence {100 * p.confidence.mean():.0f}%"
+        for k, p in enumerate(people)
+    )
+    scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
+    figure = parse_figure(
+        small,
+        _people_maps(people, len(tree.names), small.shape[:2], factor),
+        np.array([placed(p.axes) for p in people]).reshape(-1, len(tree.names), 2, 2),
+        np.concatenate(samples) if samples else None,
+        names=tree.names,
+        confidence=np.array([p.confidence for p in people]) if people else None,
+        scale=scale,
+        note=f"{len(people)} {'person' if len(people) == 1 else 'people'}" + (f" ({summary})" if people else ""),
+        boxes=np.array([placed(p.box.reshape(2, 2)).reshape(4) for p in people]).reshape(-1, 4),
+    )
+    stem = Path(path).stem
+    save_rgb(figure, out / f"{stem}_parse.png")
+    (out / f"{stem}.json").write_text(json.dumps(_record(tree, Path(path).name, None, None, people=people), indent=1))
+
+
+def _people_maps(people: Sequence[PersonParse], parts: int, size: tuple[int, int], factor: np.ndarray) -> np.ndarray:
+    """The parse maps ``(K, h, w)`` of a picture of ``size`` ``(h, w)`` (the photo resized by
+    ``factor`` ``(x, y)``): each person's maps in its region, the most probable person at each
+    pixel."""
+    maps = np.zeros((parts, *size), np.float32)
+    for person in people:
+        x0, y0, x1, y1 = person.region
+        left, top = round(x0 * factor[0]), round(y0 * factor[1])
+        right, bottom = max(left + 1, round(x1 * factor[0])), max(top + 1, round(y1 * factor[1]))
+        own = person.parse.parse_maps[0].numpy().transpose(1, 2, 0)
+        own = cv2.resize(own, (right - left, bottom - top), interpolation=cv2.INTER_LINEAR).reshape(
+            bottom - top, right - left, parts
+        )
+        window = maps[:, top:bottom, left:right]
+        np.maximum(window, own.transpose(2, 0, 1)[:, : window.shape[1], : window.shape[2]], out=window)
+    return maps

@@ -303,6 +303,7 @@ def parse_figure(
     scale: float = 1.0,
     sample_opacity: float = 0.45,
     note: str | None = None,
+    boxes: np.ndarray | None = None,
 ) -> np.ndarray:
     """The paper's Fig. 4 for one image, as a report figure: the photo, the parse map over it, the
     MAP pose over it and (when given) sampled poses over it, side by side, with a legend.
@@ -314,10 +315,15 @@ def parse_figure(
     (``sample_opacity`` each). The legend under the panels names each part in its colour, with
     its confidence as a percentage when given, and ``note`` (if any) on a line of its own.
 
+    Several people are drawn with ``best`` ``(P, K, 2, 2)`` (one MAP pose each), ``confidence``
+    ``(P, K)`` and ``boxes`` ``(P, 4)``: each person's box is outlined in a colour of its own and
+    numbered ``1 .. P`` in the pose panel (the legend then names the parts without confidences).
+
     Args:
         image: RGB uint8 ``(H, W, 3)``.
         maps: parse maps ``(K, H, W)``.
-        best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.parsing.pose.part_axes`).
+        best: the MAP pose's part axes ``(K, 2, 2)`` (see :func:`~torchparse.parsing.pose.part_axes`),
+            or ``(P, K, 2, 2)`` for ``P`` people.
         samples: optional sampled poses' axes ``(n, K, 2, 2)`` (``None`` or ``n = 0``: no panel).
         titles: the panels' titles, one per panel (4 may be given without samples: the last is unused).
         names: the ``K`` part names for the legend (default ``part 0``, ``part 1``, ...).
@@ -326,6 +332,7 @@ def parse_figure(
         scale: enlargement of the photo, ``>= 1`` for a small one (see :func:`figure_scale`).
         sample_opacity: the opacity of each sampled pose's sticks, in ``(0, 1]``.
         note: a line of text under the legend (e.g. the entropy).
+        boxes: optional ``(P, 4)`` boxes ``(x0, y0, x1, y1)`` of the people, outlined and numbered.
 
     Returns:
         RGB uint8 ``(title + H s + legend, P W s + gaps, 3)`` on white, ``P`` the panels (3 or 4).
@@ -344,9 +351,14 @@ def parse_figure(
         >>> larger = parse_figure(image, maps, best, confidence=[0.9, 0.2], scale=2.0)
         >>> larger.shape[1]  # 3 panels (no samples) 60 pixels wide, 2 gaps of 8
         196
+        >>> boxes = np.array([[10.0, 3, 27, 32], [13, 6, 29, 35]])  # two people, numbered 1 and 2
+        >>> two = parse_figure(image, maps, np.stack([best, best + 3]), boxes=boxes)
+        >>> two.shape == parse_figure(image, maps, best).shape
+        True
     """
     best = np.asarray(best, dtype=np.float64)
-    num_parts = len(best)
+    people = best if best.ndim == 4 else best[None]
+    num_parts = people.shape[1]
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number, got {scale!r}")
     if not 0 < sample_opacity <= 1:
@@ -354,10 +366,17 @@ def parse_figure(
     names = [f"part {i}" for i in range(num_parts)] if names is None else list(names)
     if len(names) != num_parts:
         raise ValueError(f"{len(names)} names for {num_parts} parts")
+    if boxes is not None:
+        boxes = np.asarray(boxes, dtype=np.float64)
+        if boxes.shape != (len(people), 4):
+            raise ValueError(f"boxes must be (P, 4) = {(len(people), 4)}, got {boxes.shape}")
+    opacities = np.ones((len(people), num_parts))
     if confidence is not None:
-        confidence = np.clip(np.asarray(confidence, dtype=np.float64).reshape(-1), 0.0, 1.0)
-        if len(confidence) != num_parts:
-            raise ValueError(f"{len(confidence)} confidences for {num_parts} parts")
+        confidence = np.clip(np.asarray(confidence, dtype=np.float64), 0.0, 1.0).reshape(len(people), -1)
+        if confidence.shape[1] != num_parts:
+            raise ValueError(f"{confidence.shape[1]} confidences for {num_parts} parts")
+        opacities = 0.2 + 0.8 * confidence
+        confidence = confidence[0] if len(people) == 1 else None  # the legend's, for one person
     colours = part_colours(num_parts)
     height, width = image.shape[:2]
     out_h, out_w = max(1, round(height * scale)), max(1, round(width * scale))
@@ -376,9 +395,11 @@ def parse_figure(
     overlay = _blend(_grey(big), layer, alpha)
     thickness = max(2, round(min(out_h, out_w) / 90))
     pose = big.copy()
-    opacity = np.ones(num_parts) if confidence is None else 0.2 + 0.8 * confidence
-    for axis, colour, alpha in zip(placed(best), colours, opacity, strict=True):
-        _stick(pose, axis, colour, thickness, alpha, outline=True)
+    for person, opacity in zip(people, opacities, strict=True):
+        for axis, colour, alpha in zip(placed(person), colours, opacity, strict=True):
+            _stick(pose, axis, colour, thickness, alpha, outline=True)
+    if boxes is not None:
+        _number_boxes(pose, placed(boxes.reshape(-1, 2, 2)).reshape(-1, 4), thickness, max(0.4, min(1.2, out_h / 650)))
     panels = [big, overlay, pose]
     if samples is not None and len(samples):
         drawn = (big.astype(np.float32) * 0.75).astype(np.uint8)  # dimmed: the thin sticks stand out
@@ -388,7 +409,7 @@ def parse_figure(
         panels.append(drawn)
     count = len(samples) if samples is not None else 0
     if titles is None:
-        unsure = " (faint: unsure)" if confidence is not None else ""
+        unsure = " (faint: unsure)" if opacities.size and opacities.min() < 1 else ""
         titles = ["input", "parse map", f"MAP pose{unsure}", f"{count} sample{'s' * (count != 1)}"]
     titles = list(titles)
     if len(titles) < len(panels):
@@ -407,6 +428,23 @@ def parse_figure(
         cv2.putText(out, title, (x0 + 2, line_h - baseline - 2), _FONT, font, (0, 0, 0), 1, cv2.LINE_AA)
     out[line_h + out_h :] = legend
     return out
+
+
+def _number_boxes(canvas: np.ndarray, boxes: np.ndarray, thickness: int, font: float) -> None:
+    """Outline each box ``(x0, y0, x1, y1)`` of ``boxes`` ``(P, 4)`` (the canvas's pixels) in a
+    colour of its own and write its number ``1 .. P`` at its top left corner."""
+    colours = part_colours(max(len(boxes), 1))
+    for k, (box, colour) in enumerate(zip(boxes, colours, strict=False)):
+        if not np.isfinite(box).all():
+            continue
+        x0, y0, x1, y1 = (round(float(v)) for v in box)
+        colour = tuple(int(c) for c in colour)
+        cv2.rectangle(canvas, (x0, y0), (x1, y1), colour, max(1, thickness // 2), cv2.LINE_AA)
+        label = str(k + 1)
+        (w, h), base = cv2.getTextSize(label, _FONT, font, 1)
+        top = max(y0, h + base + 2)
+        cv2.rectangle(canvas, (x0, top - h - base - 2), (x0 + w + 4, top), colour, -1)
+        cv2.putText(canvas, label, (x0 + 2, top - base), _FONT, font, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def _legend(

@@ -24,7 +24,7 @@ from .checkpoint import load_checkpoint
 from .model import PoseModel, RegionModel
 from .region import colour_codes, colour_models, label_images
 from .result import ParseResult, shown_parse_maps
-from .scales import ScaleParse, ScaleSearch
+from .scales import PersonParse, ScaleParse, ScaleSearch
 
 __all__ = ["IterativeParser", "ParseResult", "evaluate_parser", "load_parser", "region_data", "shown_parse_maps"]
 
@@ -291,6 +291,32 @@ class IterativeParser(nn.Module):
             ((1, 14, 2), True)
         """
         return ScaleSearch(self, heights, reparse_scales=reparse_scales)(image, person_height, **options)
+
+    def find_people(
+        self,
+        image: np.ndarray,
+        max_people: int | None = None,
+        heights: tuple[float, float] = (0.1, 1.0),
+        reparse_scales: int | None = 1,
+        **options,
+    ) -> list[PersonParse]:
+        """Every person of one photo, each parsed in its own region at its own scale, best first:
+        ``ScaleSearch(self, heights, reparse_scales=reparse_scales).people(image, max_people,
+        **options)`` (see :meth:`~torchparse.ScaleSearch.people`; ``options``: ``threshold``,
+        ``overlap``, ``containment``, ``person_height``, ``iterations``, ``num_samples``,
+        ``generator``, ``entropy``, ``region_margin``, ``candidates``); ``max_people=1`` is
+        :meth:`search_scales`'s single best figure.
+
+        Examples:
+            >>> import numpy as np
+            >>> from torchparse.testing import toy_parser
+            >>> photo = np.zeros((40, 60, 3), np.uint8)
+            >>> photo[10:21, 10:14] = photo[16:27, 40:44] = 255  # two bright bars: two toy figures
+            >>> people = toy_parser(filters=1.0).find_people(photo, person_height=10.0, threshold=10.0, iterations=0)
+            >>> len(people), [round(float(p.box[0] + p.box[2]) / 2) for p in people]  # the boxes' centres
+            (2, [12, 42])
+        """
+        return ScaleSearch(self, heights, reparse_scales=reparse_scales).people(image, max_people, **options)
 
     def _result(self, iteration, model, posterior, maps, labels, num_samples, truth, generator) -> ParseResult:
         samples = None

@@ -24,10 +24,19 @@ scale at a time so that memory stays that of the largest scale it parses, and re
 pixels. By default it is a cascade: the edge model alone scores every scale (its
 log Z), and the region model re-parses only the few scales most probable under it; the scales
 left out get weight 0, and the mixture is exact over those kept.
+
+:meth:`ScaleSearch.people` finds every person of a photo: the edge model's posterior at every
+scale scores each placement of the root part (its root max-scores, the best whole figure with its
+root there) and, with the scale's log weight ``log w_s`` (plus the photo's ``log(S H W)``, so
+that the score depends neither on the photo's size nor on the number of scales searched), the
+peaks of every scale are detections on one footing; greedy non-maximum suppression across the
+scales (:func:`~torchparse.parsing.people.suppress`) keeps the people, and each is re-parsed by
+the whole pipeline in its own region of the photo at its own scale (a :class:`PersonParse`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -40,10 +49,26 @@ from torch import Tensor, nn
 from ..core.distribution import StructuredDistribution
 from ..core.mixture import MixtureDistribution, RunningMixture
 from ..core.part_tree import PartTree
+from ..data.crowds import joint_boxes
+from .people import CONTAINMENT, clashes, detect_people, suppress
 from .pose import PartGeometry
 from .result import ParseResult, shown_parse_maps
 
-__all__ = ["ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
+__all__ = ["PersonParse", "ScaleMixture", "ScaleParse", "ScaleSearch", "figure_height"]
+
+logger = logging.getLogger(__name__)
+
+# The defaults of ScaleSearch.people, chosen with bench/crowds.py (--predictor people) on
+# validation canvases of 1 to 4 people made from PARSE 81..100 and LSP 901..1000 (see
+# docs/usage.md): the least detection score kept (nats), the largest intersection over union of
+# two people's boxes, and the region each person is re-parsed in (its box widened on every side
+# by this fraction of its longer side).
+PEOPLE_THRESHOLD = 65.0
+PEOPLE_OVERLAP = 0.5
+REGION_MARGIN = 0.25
+# The box of a person (ScaleSearch.people): its joints' box widened on every side by this fraction
+# of its longer side (the rule of torchparse.data.CrowdCanvases' true boxes).
+BOX_MARGIN = 0.1
 
 
 def figure_height(tree: PartTree, geometry: PartGeometry) -> float:
@@ -326,6 +351,70 @@ class ScaleParse(ParseResult):
 
 
 @dataclass(frozen=True)
+class PersonParse:
+    """One person of a photo (:meth:`ScaleSearch.people`): the detection and the person's own
+    parse.
+
+    Attributes:
+        score: the detection score (nats): the best figure's score with its root there, plus its
+            scale's log weight and ``log(S H W)`` (see the module), comparable across scales and
+            photos.
+        box: ``(4,)`` float64 ``(x0, y0, x1, y1)``: the box of :attr:`joints` widened on every
+            side by a tenth of its longer side, clipped to the photo.
+        person_height: the person height in photo pixels of the scale it was parsed at.
+        region: ``(4,)`` int64 ``(x0, y0, x1, y1)``: the pixels of the photo it was re-parsed
+            in, ``[x0, x1) x [y0, y1)`` (the whole photo for a single person).
+        parse: the person's :class:`ScaleParse` in the region's pixels (a batch of one).
+
+    Convention:
+        :attr:`joints`, :attr:`axes` and :attr:`box` are ``(x, y)`` pixels of the photo, 0-based.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torchparse as tp
+        >>> from torchparse.testing import toy_parser
+        >>> photo = np.zeros((40, 60, 3), np.uint8)
+        >>> photo[10:21, 10:14] = photo[16:27, 40:44] = 255  # two bright bars: two toy figures
+        >>> people = tp.ScaleSearch(toy_parser(filters=1.0)).people(photo, person_height=10.0, threshold=10.0)
+        >>> len(people), people[0].joints.shape, people[0].axes.shape, people[0].confidence.shape
+        (2, (3, 2), (2, 2, 2), (2,))
+        >>> people[0].score >= people[1].score, people[0].box.shape, people[0].region.dtype
+        (True, (4,), dtype('int64'))
+    """
+
+    score: float
+    box: np.ndarray
+    person_height: float
+    region: np.ndarray
+    parse: ScaleParse
+
+    @property
+    def joints(self) -> np.ndarray:
+        """``(J, 2)`` float64: the keypoints ``(x, y)`` of the person's MAP pose in the photo."""
+        return self.parse.joints[0] + self.region[:2]
+
+    @property
+    def axes(self) -> np.ndarray:
+        """``(K, 2, 2)`` float64: each part's anchor and far end ``(x, y)`` in the photo."""
+        return self.parse.axes[0] + self.region[:2]
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """``(K,)``: each part's confidence (:attr:`ScaleParse.confidence`)."""
+        return self.parse.confidence[0].numpy()
+
+    @property
+    def entropy(self) -> float | None:
+        """The exact entropy of the person's P(L, s | region) in nats (``None`` unless asked for)."""
+        return None if self.parse.entropy is None else float(self.parse.entropy[0])
+
+    @property
+    def sample_axes(self) -> np.ndarray | None:
+        """``(n, K, 2, 2)``: the part axes of the person's samples in the photo (``None`` without)."""
+        return None if self.parse.sample_axes is None else self.parse.sample_axes[:, 0] + self.region[:2]
+
+
+@dataclass(frozen=True)
 class _ScaleRequest:
     """What each scale of one photo's search is asked for (the same at every scale)."""
 
@@ -521,6 +610,150 @@ class ScaleSearch(nn.Module):
             entropy=mixture.entropy() if entropy else None,
         )
 
+    @torch.inference_mode()
+    def people(
+        self,
+        image: np.ndarray,
+        max_people: int | None = None,
+        threshold: float = PEOPLE_THRESHOLD,
+        overlap: float = PEOPLE_OVERLAP,
+        containment: float = CONTAINMENT,
+        person_height: float | None = None,
+        iterations: int | None = None,
+        num_samples: int = 0,
+        generator: torch.Generator | None = None,
+        entropy: bool = False,
+        region_margin: float = REGION_MARGIN,
+        candidates: int = 64,
+    ) -> list[PersonParse]:
+        """Every person of one photo ``(H, W, 3)``, each parsed in its own region at its own
+        scale, best first.
+
+        The detections are the peaks of the edge model's root max-scores at every scale of the
+        pyramid (or at ``person_height`` alone), each scored on one footing (see the module and
+        :attr:`PersonParse.score`); those scoring at least ``threshold`` are taken by decreasing
+        score, and each whose box neither overlaps a better one by more than ``overlap``
+        (intersection over union) nor lies inside one by more than ``containment``
+        (intersection over the smaller box) is re-parsed by the whole pipeline in its region
+        (its box widened by ``region_margin`` of its longer side) at its scale, ``iterations``
+        region re-parses, ``num_samples`` samples, the entropy with ``entropy``. The re-parsed
+        person is dropped when its own box breaks the same rules against a person kept before
+        it (two detections that the re-parse found to be one person), until ``max_people`` are
+        kept.
+
+        ``max_people=1`` is the single-person search itself: one :class:`PersonParse` whose
+        parse is :meth:`forward` of the whole photo (no threshold: the photo's best figure), its
+        score that of the whole pipeline's MAP figure on the same footing.
+
+        Args:
+            image: the photo, RGB uint8 ``(H, W, 3)``.
+            max_people: at most this many people (``None``: every one above ``threshold``).
+            threshold: the least detection score (nats).
+            overlap, containment: the suppression's limits, in ``[0, 1]``.
+            person_height: the people's height in photo pixels, when known (one scale).
+            iterations, num_samples, generator, entropy: as :meth:`forward`, for each person.
+            region_margin: the widening of a person's region, ``>= 0``.
+            candidates: the root peaks considered at each scale, best first.
+
+        Returns:
+            The :class:`PersonParse` of each person, by decreasing score.
+
+        Examples:
+            >>> import numpy as np
+            >>> import torchparse as tp
+            >>> from torchparse.testing import toy_parser
+            >>> search = tp.ScaleSearch(toy_parser(filters=1.0))
+            >>> photo = np.zeros((40, 60, 3), np.uint8)
+            >>> photo[10:21, 10:14] = photo[16:27, 40:44] = 255  # two bright bars: two toy figures
+            >>> everyone = search.people(photo, person_height=10.0, threshold=10.0)
+            >>> [p.region.tolist() for p in everyone]  # each re-parsed in its own region
+            [[3, 3, 18, 28], [33, 9, 48, 34]]
+            >>> [len(search.people(photo, n, person_height=10.0, threshold=-50.0)) for n in (1, 2, 3)]
+            [1, 2, 3]
+            >>> one = search.people(photo, 1, person_height=10.0)[0]  # the single-person search
+            >>> bool(np.array_equal(one.joints, search(photo, 10.0).joints[0])), one.region.tolist()
+            (True, [0, 0, 60, 40])
+        """
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
+        if not region_margin >= 0:
+            raise ValueError(f"region_margin must be >= 0, got {region_margin}")
+        suppress(np.zeros((0, 4)), np.zeros(0), overlap, containment, max_people)  # checks the settings
+        size = image.shape[:2]
+        options = {"iterations": iterations, "num_samples": num_samples, "generator": generator, "entropy": entropy}
+        if max_people == 1:
+            found = self(image, person_height, **options)
+            scale = int(found.map_scale[0])
+            whole = (0, 0, size[1], size[0])
+            return [self._person(found, self.figure_score(found, size), found.person_heights[scale], whole, size)]
+        scores, boxes, heights = self._detections(image, person_height, threshold, candidates)
+        kept: list[PersonParse] = []
+        for i in suppress(boxes, scores, overlap, containment):
+            region = _region(boxes[i], region_margin, size)
+            crop = image[region[1] : region[3], region[0] : region[2]]
+            try:
+                parse = self(crop, float(heights[i]), **options)
+            except ValueError as err:  # a region at the photo's edge smaller than the model's parts
+                logger.info("a person at %s was not re-parsed: %s", boxes[i].round(1).tolist(), err)
+                continue
+            person = self._person(parse, float(scores[i]), float(heights[i]), region, size)
+            if not clashes(person.box, [p.box for p in kept], overlap, containment):
+                kept.append(person)
+            if max_people is not None and len(kept) == max_people:
+                break
+        return kept
+
+    @staticmethod
+    def figure_score(found: ScaleParse, size: tuple[int, int]) -> float:
+        """The score of ``found``'s MAP figure (a search of a photo of ``size`` ``(H, W)``) on the
+        footing of :attr:`PersonParse.score`: its score plus its scale's log weight and
+        ``log(S H W)`` (``S`` scales)."""
+        return float(found.distribution.max_score[0]) + math.log(len(found.factors) * size[0] * size[1])
+
+    def detection_score(self, score: float, model, size: tuple[int, int], resized: tuple[int, int]) -> float:
+        """A figure's ``score`` under ``model`` on a photo of ``size`` ``(H, W)`` resized to
+        ``resized``, on the footing of :attr:`PersonParse.score`: plus the scale's log weight
+        ``log w_s`` and ``log(S H W)`` (``S`` scales searched), its prior and location
+        normalisation per photo pixel."""
+        return score + self._log_weight(1, model, size, resized) + math.log(size[0] * size[1])
+
+    @staticmethod
+    def _person(parse: ScaleParse, score: float, height: float, region, size: tuple[int, int]) -> PersonParse:
+        region = np.asarray(region, dtype=np.int64)
+        box = joint_boxes(parse.joints + region[:2], margin=BOX_MARGIN, size=size)[0]
+        return PersonParse(score, box, float(height), region, parse)
+
+    def _detections(
+        self, image: np.ndarray, person_height: float | None, threshold: float, candidates: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The root peaks of the edge model at every scale, in the photo's pixels: their scores
+        ``(D,)`` on the footing of :attr:`PersonParse.score`, boxes ``(D, 4)`` and person heights
+        ``(D,)``, those scoring at least ``threshold``."""
+        size = image.shape[:2]
+        heights = self.person_heights(size, person_height)
+        edge = self.parser.edge_model
+        scores, boxes, people = [], [], []
+        for h in heights:
+            resized, features, _, sizes = self._inputs(image, h)
+            support = edge.with_support(self.parser.edge_responses(features), sizes, tuple(features.shape[-2:]))
+            # log w_s + log(S H W): the scale's prior and location normalisation per photo pixel
+            offset = self.detection_score(0.0, edge, size, sizes[0])
+            found = detect_people(
+                edge.crf.distribution(support),
+                edge,
+                threshold=threshold - offset,
+                overlap=1.0,
+                containment=1.0,
+                candidates=candidates,
+            )[0]
+            scale = (resized.shape[0] / size[0], resized.shape[1] / size[1])
+            for d in found:
+                scores.append(d.score + offset)
+                boxes.append(_to_photo(d.box.reshape(2, 2), scale).reshape(4))
+                people.append(h)
+        return np.array(scores), np.array(boxes).reshape(-1, 4), np.array(people)
+
     def _scales_to_reparse(self, image, heights, iterations) -> tuple[dict | None, Tensor | None]:
         """A cascade's first pass (``None, None`` without one): the edge model alone at every
         scale, its log Z from the upward pass, with the same weights; the ``reparse_scales`` most
@@ -597,6 +830,15 @@ class ScaleSearch(nn.Module):
             sample_joints=None if final.samples is None else _to_photo(final.sample_joints, scale),
             sample_axes=None if final.samples is None else _to_photo(final.sample_axes, scale),
         )
+
+
+def _region(box: np.ndarray, margin: float, size: tuple[int, int]) -> np.ndarray:
+    """The pixels ``(x0, y0, x1, y1)`` (``[x0, x1) x [y0, y1)``, int64) of a photo of ``size``
+    ``(H, W)`` around ``box`` widened on every side by ``margin`` times its longer side."""
+    pad = margin * max(box[2] - box[0], box[3] - box[1])
+    x0, y0 = math.floor(box[0] - pad + 0.5), math.floor(box[1] - pad + 0.5)
+    x1, y1 = math.ceil(box[2] + pad + 0.5), math.ceil(box[3] + pad + 0.5)
+    return np.array([max(x0, 0), max(y0, 0), min(x1, size[1]), min(y1, size[0])], dtype=np.int64)
 
 
 def _resized_size(size: tuple[int, int], factor: float) -> tuple[int, int]:
