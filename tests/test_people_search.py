@@ -137,6 +137,13 @@ def test_the_parse_command_writes_every_person(toy_checkpoint, tmp_path):
     assert (tmp_path / "bars_parse.png").exists()
 
 
+def test_a_bad_max_people_is_refused_before_any_image_is_read(tmp_path):
+    from torchparse.cli import parse_main
+
+    with pytest.raises(SystemExit, match="--max-people must be >= 1, got 0"):
+        parse_main([str(tmp_path / "none.png"), "--out", str(tmp_path), "--max-people", "0"])
+
+
 def test_a_photo_without_people_has_an_empty_list_and_a_picture(toy_checkpoint, tmp_path):
     record = run_parse(toy_checkpoint, str(tmp_path), "--min-score", "1000")
     assert record["people"] == [] and (tmp_path / "bars_parse.png").exists()

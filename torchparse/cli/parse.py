@@ -107,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
         "--min-score",
         type=float,
         default=PEOPLE_THRESHOLD,
-        help="the least detection score of a person (nats; the default was chosen on validation canvases)",
+        help="the least detection score of a person (nats; the default was chosen on validation canvases; "
+        "--max-people 1 takes the photo's best figure whatever its score)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples")
     p.add_argument("--device", default="cpu", help="torch device of the models, e.g. cuda")
