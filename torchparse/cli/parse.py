@@ -1,6 +1,14 @@
 """``python -m torchparse parse``: parse image files with a pipeline model, and write for each a
 Fig. 4-style picture (input, parse map, best pose, samples, a legend) and a JSON of its MAP joints
-and part poses, with the model's own uncertainty: each part's confidence and the entropy."""
+and part poses, with the model's own uncertainty: each part's confidence and the entropy.
+
+By default the photo's single best figure is parsed (the whole photo's posterior);
+``--max-people N`` (or ``all``) finds up to N people, each parsed in its own region at its own
+scale (:meth:`~torchparse.ScaleSearch.people`). The JSON's ``people`` lists the persons found,
+best first; with one person the record also keeps the single figure's fields at its top level
+(``joints``, ``parts``, ``entropy``, ``log_partition``, the scales), which a photo of several
+people has no one value of. The single figure stays the default while the people found one by
+one parse less accurately than the single figure on validation canvases (docs/usage.md)."""
 
 from __future__ import annotations
 
@@ -10,6 +18,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -20,6 +29,7 @@ from torch.utils.data import DataLoader
 from ..allocator import FreedMemoryLimit
 from ..core import native
 from ..core.distribution import CONFIDENCE_WINDOW
+from ..data.crowds import joint_boxes
 from ..data.images import ImageFiles, image_paths
 from ..evaluation.calibration import (
     Calibration,
@@ -31,7 +41,7 @@ from ..evaluation.viz import figure_scale, parse_figure, save_rgb
 from ..parsing.parser import IterativeParser, ParseResult, shown_parse_maps
 from ..parsing.pose import angle_of, part_axes
 from ..parsing.pretrained import PRETRAINED, pretrained, pretrained_path
-from ..parsing.scales import ScaleParse, ScaleSearch
+from ..parsing.scales import BOX_MARGIN, PEOPLE_THRESHOLD, PersonParse, ScaleParse, ScaleSearch
 from .common import (
     HelpFormatter,
     UsageError,
@@ -98,6 +108,20 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         help="the person's height in the photo in pixels, when known: one scale, no search (default: searched)",
     )
+    p.add_argument(
+        "--max-people",
+        type=_people_count,
+        default=1,
+        help="at most this many people per photo, best first, each with a detection score over --min-score; "
+        "'all': every one over it (default: 1, the photo's single best figure, whatever its score)",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=PEOPLE_THRESHOLD,
+        help="the least detection score of a person (nats; the default was chosen on validation canvases; "
+        "--max-people 1 takes the photo's best figure whatever its score)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples")
     p.add_argument("--device", default="cpu", help="torch device of the models, e.g. cuda")
     p.add_argument(
@@ -132,9 +156,11 @@ def _model_calibration(args: argparse.Namespace, parser: IterativeParser) -> Cal
     return found
 
 
-def _confidences(found: ParseResult, calibration: Calibration, generator, tempered: bool) -> tuple[PCPConfidence, bool]:
-    """The calibrated probabilities that each stick and the person are right, and the flag."""
-    calibrated = calibration.confidence(found, generator, tempered)
+def _confidences(
+    found: ParseResult, tree, calibration: Calibration, generator, tempered: bool
+) -> tuple[PCPConfidence, bool]:
+    """The calibrated probabilities that each stick of ``tree`` and the person are right, and the flag."""
+    calibrated = calibration.confidence(found, generator, tempered, tree)
     return calibrated, bool(calibration.flag(calibrated)[0])
 
 
@@ -188,20 +214,65 @@ def _confidence_note(path: str, note: str, confidence: PCPConfidence, low: bool)
     return note
 
 
+@dataclass(frozen=True)
+class _Figure:
+    """A single-person parse as a person of the record (the attributes a
+    :class:`~torchparse.PersonParse` has)."""
+
+    box: np.ndarray
+    score: float
+    person_height: float
+    joints: np.ndarray
+    axes: np.ndarray
+    confidence: PCPConfidence
+    low: bool
+    entropy: float
+
+
+def _person_record(tree, person, confidence: PCPConfidence, low: bool) -> dict:
+    """One person of a record's ``people``: its box, detection score, height, entropy, each
+    part's calibrated ``confidence`` by name and the flag ``low``, and its joints and parts
+    (:func:`_pose_record`)."""
+    axes = person.axes
+    return {
+        "box": [float(v) for v in person.box],
+        "score": float(person.score),
+        "person_height": float(person.person_height),
+        "entropy": None if person.entropy is None else float(person.entropy),
+        "confidence": {part: float(c) for part, c in zip(tree.names, confidence.parts[0], strict=True)},
+        **_pose_record(tree, person.joints, axes, angle_of(axes[:, 1] - axes[:, 0]), confidence, low),
+    }
+
+
 def _record(
     tree,
     name: str,
-    found: ParseResult,
-    confidence: PCPConfidence,
+    found: ParseResult | None,
+    confidence: PCPConfidence | None,
     low: bool,
     uncertainty: str,
     results: list | None = None,
+    people: Sequence[tuple] = (),
 ) -> dict:
-    """The JSON record of one image's parse ``found`` (the final iteration's, or a photo's
-    :class:`~torchparse.ScaleParse`): its MAP joints and parts, each part's and the person's
-    calibrated ``confidence``, the flag ``low``, the entropy, and for a parse at the image's own
-    scale its iterations ``results`` (each one's log Z) and each part's state, for a scale search
-    the scales (all in the photo's pixels)."""
+    """The JSON record of one image: ``people``, the persons found, best first, each
+    ``(person, confidence, low)`` (a :class:`~torchparse.PersonParse` or a :class:`_Figure`, its
+    calibrated :class:`~torchparse.evaluation.calibration.PCPConfidence` and its flag); with the
+    single-person parse ``found`` (the final iteration's, or a photo's
+    :class:`~torchparse.ScaleParse`) also its MAP joints and parts, each part's and the person's
+    calibrated ``confidence``, the flag ``low``, the entropy, and for a parse
+    at the image's own scale its iterations ``results`` (each one's log Z) and each part's state,
+    for a scale search the scales (all in the photo's pixels)."""
+    listed = [_person_record(tree, *entry) for entry in people]
+    if found is None:
+        return {
+            "image": name,
+            "people": listed,
+            "convention": "pixels (x, y) of the photo, 0-based; box (x0, y0, x1, y1); angle in radians, 0 = "
+            "pointing down the image, counter-clockwise",
+            "uncertainty": "score: a person's detection score, the best figure's log-potential with its root there "
+            "plus its scale's log weight per photo pixel (nats); entropy: of the person's P(L | region), in nats; "
+            f"{uncertainty} (each person's, from the samples of its own parse)",
+        }
     searched = isinstance(found, ScaleParse)
     axes = found.axes[0]
     if searched:
@@ -215,6 +286,7 @@ def _record(
             part["state"] = [int(t), int(y), int(x)]
         return {
             "image": name,
+            "people": listed,
             "iterations": len(results) - 1,
             "log_partition": [float(r.log_partition[0]) for r in results],
             "entropy": float(found.entropy[0]),
@@ -226,6 +298,7 @@ def _record(
     edge = found.edge_scale_posterior
     return {
         "image": name,
+        "people": listed,
         "log_partition": float(found.log_partition[0]),
         "entropy": float(found.entropy[0]),
         "person_height": float(found.person_heights[found.map_scale[0]]),
@@ -264,6 +337,19 @@ def parse_main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     start(args.verbose)
     return run_command(_parse_run, args)
+
+
+def _people_count(text: str) -> int | None:
+    """``--max-people``: a whole number ``>= 1``, or ``all`` (``None``: no limit)."""
+    if text.strip().lower() == "all":
+        return None
+    try:
+        count = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or 'all', got {text!r}") from None
+    if count < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 or 'all', got {count}")
+    return count
 
 
 def _parse_run(args: argparse.Namespace) -> int:
@@ -311,11 +397,13 @@ def _parse_run(args: argparse.Namespace) -> int:
             if error is not None:
                 raise ValueError(error)
             with memory.photo(image.shape[0] * image.shape[1]):
-                if _searches(args, image, search):
+                if args.max_people != 1:
+                    _people_and_write(search, path, image, out, args, generator, calibration, stems[index])
+                elif _searches(args, image, search):
                     _search_and_write(search, path, image, out, args, generator, calibration, stems[index])
                 else:
                     parser.check_size(image.shape[:2], f"image {index + 1} of {len(paths)}")
-                    _parse_and_write(parser, path, image, out, args, generator, calibration, stems[index])
+                    _parse_and_write(search, path, image, out, args, generator, calibration, stems[index])
             written += 1
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
@@ -349,7 +437,7 @@ def _search_and_write(
     drawn = max(args.samples, calibration.num_samples)  # the picture shows the first args.samples
     found = search(image, args.person_height, args.iterations, drawn, generator, entropy=True)
     # a mixture over scales has no tempered form: its own samples, the maps alone
-    confidence, low = _confidences(found, calibration, generator, tempered=False)
+    confidence, low = _confidences(found, tree, calibration, generator, tempered=False)
     maps = found.parse_maps[0]
     # the picture at the parse maps' resolution (a large photo at a readable size)
     shown = maps.shape[-2] / image.shape[0]
@@ -382,7 +470,19 @@ def _search_and_write(
     )
     _warn_outside(path, tree, found.joints[0], image.shape[:2], None)
     save_rgb(figure, out / f"{stem}_parse.png")
-    record = _record(tree, path, found, confidence, low, _uncertainty(calibration, tempered=False))
+    size = image.shape[:2]
+    figure = _Figure(
+        joint_boxes(found.joints, margin=BOX_MARGIN, size=size)[0],
+        ScaleSearch.figure_score(found, size),
+        float(found.person_heights[map_scale]),
+        found.joints[0],
+        found.axes[0],
+        confidence,
+        low,
+        float(found.entropy[0]),
+    )
+    uncertainty = _uncertainty(calibration, tempered=False)
+    record = _record(tree, path, found, confidence, low, uncertainty, people=[(figure, confidence, low)])
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
 
 
@@ -450,7 +550,7 @@ def _as_read(item: tuple) -> tuple:
 
 
 def _parse_and_write(
-    parser: IterativeParser,
+    search: ScaleSearch,
     path: str,
     image: np.ndarray,
     out: Path,
@@ -459,7 +559,9 @@ def _parse_and_write(
     calibration: Calibration,
     stem: str,
 ) -> None:
-    """Parse one ``(H, W, 3)`` RGB image and write its picture and JSON into ``out``, named ``stem``."""
+    """Parse one ``(H, W, 3)`` RGB image at its own scale with ``search``'s parser and write its
+    picture and JSON into ``out``, named ``stem``."""
+    parser = search.parser
     results = parser([image], args.iterations)
     final = results[-1]
     model = final.model
@@ -469,7 +571,7 @@ def _parse_and_write(
         drawn = final.distribution.sample(args.samples, generator)
         lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
         samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
-    confidence, low = _confidences(final, calibration, generator, tempered=True)
+    confidence, low = _confidences(final, model.tree, calibration, generator, tempered=True)
     entropy = float(final.entropy[0])
     _warn_outside(path, model.tree, final.joints[0], image.shape[:2], parser.figure_height)
     scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
@@ -485,6 +587,94 @@ def _parse_and_write(
         note=note,
     )
     save_rgb(figure, out / f"{stem}_parse.png")
+    size = image.shape[:2]
+    score = search.detection_score(float(final.distribution.score(final.argmax).detach()[0]), model, size, size)
+    person = _Figure(
+        joint_boxes(final.joints, margin=BOX_MARGIN, size=size)[0],
+        score,
+        search.reference_height,
+        final.joints[0],
+        final.axes[0],
+        confidence,
+        low,
+        entropy,
+    )
     uncertainty = _uncertainty(calibration, tempered=True)
-    record = _record(model.tree, path, final, confidence, low, uncertainty, results)
+    record = _record(model.tree, path, final, confidence, low, uncertainty, results, people=[(person, confidence, low)])
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
+
+
+def _people_and_write(
+    search: ScaleSearch,
+    path: str,
+    image: np.ndarray,
+    out: Path,
+    args,
+    generator,
+    calibration: Calibration,
+    stem: str,
+) -> None:
+    """Find and parse every person of one photo, and write its picture (every person drawn and
+    numbered) and JSON, named ``stem`` (all in the photo's pixels)."""
+    tree = search.parser.edge_model.tree
+    height = args.person_height if _searches(args, image, search) else search.reference_height
+    people = search.people(
+        image,
+        args.max_people,
+        threshold=args.min_score,
+        person_height=height,
+        iterations=args.iterations,
+        num_samples=max(args.samples, calibration.num_samples),  # the picture shows the first args.samples
+        generator=generator,
+        entropy=True,
+    )
+    # the picture at most maps_side pixels on its longest side, as a search's parse maps
+    shown = min(1.0, search.maps_side / max(image.shape[:2]))
+    small = cv2.resize(image, None, fx=shown, fy=shown, interpolation=cv2.INTER_AREA) if shown < 1 else image
+    factor = np.array([small.shape[1] / image.shape[1], small.shape[0] / image.shape[0]])
+
+    def placed(points: np.ndarray) -> np.ndarray:
+        return (points + 0.5) * factor - 0.5
+
+    # each person's confidences from its own parse's samples over scales (no tempered form)
+    found = [(p, *_confidences(p.parse, tree, calibration, generator, tempered=False)) for p in people]
+    samples = [placed(p.sample_axes[: args.samples]) for p in people if args.samples and p.sample_axes is not None]
+    summary = "; ".join(
+        f"{k + 1}: {p.person_height:.0f} px, score {p.score:.0f}, sticks right {100 * c.expected[0]:.0f}%"
+        + (" (LOW)" if low else "")
+        for k, (p, c, low) in enumerate(found)
+    )
+    scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
+    figure = parse_figure(
+        small,
+        _people_maps(people, len(tree.names), small.shape[:2], factor),
+        np.array([placed(p.axes) for p in people]).reshape(-1, len(tree.names), 2, 2),
+        np.concatenate(samples) if samples else None,
+        names=tree.names,
+        confidence=np.array([c.parts[0] for _, c, _ in found]) if people else None,
+        scale=scale,
+        note=f"{len(people)} {'person' if len(people) == 1 else 'people'}" + (f" ({summary})" if people else ""),
+        boxes=np.array([placed(p.box.reshape(2, 2)).reshape(4) for p in people]).reshape(-1, 4),
+    )
+    save_rgb(figure, out / f"{stem}_parse.png")
+    uncertainty = _uncertainty(calibration, tempered=False)
+    record = _record(tree, path, None, None, False, uncertainty, people=found)
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
+
+
+def _people_maps(people: Sequence[PersonParse], parts: int, size: tuple[int, int], factor: np.ndarray) -> np.ndarray:
+    """The parse maps ``(K, h, w)`` of a picture of ``size`` ``(h, w)`` (the photo resized by
+    ``factor`` ``(x, y)``): each person's maps in its region, the most probable person at each
+    pixel."""
+    maps = np.zeros((parts, *size), np.float32)
+    for person in people:
+        x0, y0, x1, y1 = person.region
+        left, top = round(x0 * factor[0]), round(y0 * factor[1])
+        right, bottom = max(left + 1, round(x1 * factor[0])), max(top + 1, round(y1 * factor[1]))
+        own = person.parse.parse_maps[0].numpy().transpose(1, 2, 0)
+        own = cv2.resize(own, (right - left, bottom - top), interpolation=cv2.INTER_LINEAR).reshape(
+            bottom - top, right - left, parts
+        )
+        window = maps[:, top:bottom, left:right]
+        np.maximum(window, own.transpose(2, 0, 1)[:, : window.shape[1], : window.shape[2]], out=window)
+    return maps

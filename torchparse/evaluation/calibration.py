@@ -558,13 +558,19 @@ class Calibration:
         return PCPConfidence(parts, self.person(raw.person), raw.fraction, 0)
 
     def confidence(
-        self, result: ParseResult, generator: torch.Generator | None = None, tempered: bool = True
+        self,
+        result: ParseResult,
+        generator: torch.Generator | None = None,
+        tempered: bool = True,
+        tree: PartTree | None = None,
     ) -> PCPConfidence:
         """The calibrated confidences of a parse: :func:`posterior_pcp_confidence` of ``result``
         from :attr:`num_samples` samples (at :attr:`temperature` when ``tempered``; a scale
         search's mixture has no tempered form and uses its own samples), mapped by this
         calibration. These are the numbers of the parse command's JSON (``confidence`` per part,
         ``mean_confidence``, ``person_confidence``; ``low_confidence`` is :meth:`flag`).
+        ``tree``: the part tree whose sticks are scored (default: the result's model's; a scale
+        search's result has no one model and needs it).
 
         Examples:
             >>> import torch
@@ -578,7 +584,9 @@ class Calibration:
             >>> found.parts.shape, bool(((found.parts >= 0) & (found.parts <= 1)).all())
             ((1, 2), True)
         """
-        sticks = sticks_of(result.model.tree)
+        if tree is None and result.model is None:
+            raise ValueError("this result has no model (a scale search's): pass its part tree as tree=")
+        sticks = sticks_of(result.model.tree if tree is None else tree)
         temperature = self.temperature if tempered else 1.0
         raw = posterior_pcp_confidence(result, self.num_samples, generator, sticks=sticks, temperature=temperature)
         return self(raw, [s.name for s in sticks])
