@@ -191,7 +191,18 @@ def test_a_checkpoint_refusal_never_suggests_weights_only_false(tmp_path):
 
 def test_ctrl_c_ends_a_command_in_one_line_with_status_130(tmp_path):
     process = subprocess.Popen(
-        [sys.executable, "-m", "torchparse", "eval", "--pretrained", "parse", "--dataset", "synthetic"],
+        [
+            sys.executable,
+            "-m",
+            "torchparse",
+            "eval",
+            "--pretrained",
+            "people",
+            "--dataset",
+            "synthetic",
+            "--iterations",
+            "2",
+        ],
         cwd=tmp_path,
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,

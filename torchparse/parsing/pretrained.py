@@ -16,7 +16,9 @@ PRETRAINED = ("people", "parse")
 
 - ``"people"``: the default, the best at finding people: the 10-part human with a small CNN
   (:class:`~torchparse.ConvFeatures`) under its part filters at stride 4, trained end to end
-  through the CRF's likelihood on PARSE, LSP and LSP-extended, with the colour re-parses on top.
+  through the CRF's likelihood on PARSE, LSP and all of LSP-extended; it parses with the edge
+  model alone by default (``iterations=0``; a colour re-parse on request), its responses averaged
+  with the mirror image's, and its symmetric limbs kept apart.
 - ``"parse"``: the paper's model, edge features and colour re-parses, trained on PARSE 1..100
   and their mirror images.
 """
