@@ -33,14 +33,17 @@ def test_people_is_the_default_and_parse_the_papers_model():
     people, paper = tp.pretrained(), tp.pretrained("parse")
     assert isinstance(people.edge_model.features, tp.ConvFeatures) and people.features.kind == "rgb"
     assert paper.edge_model.features is None and paper.features.kind == "edges"
+    # the people model's parse, chosen on validation: the edge model, its mirror averaged, limbs apart
+    assert people.iterations == 0 and people.mirror_test and people.repulsion is not None
 
 
 def test_the_pretrained_model_loads_and_parses_an_image(parser):
-    assert isinstance(parser, tp.IterativeParser) and parser.iterations >= 1
+    assert isinstance(parser, tp.IterativeParser)
     assert parser.edge_model.tree.keypoints == tp.PartTree.human10().keypoints
     image = _image()
-    results = parser([image], num_samples=3, generator=torch.Generator().manual_seed(0))
-    assert len(results) == parser.iterations + 1
+    # the edge parse and a colour re-parse, whatever the model's default number of re-parses
+    results = parser([image], iterations=1, num_samples=3, generator=torch.Generator().manual_seed(0))
+    assert len(results) == 2
     for r in results:
         torch.testing.assert_close(r.marginals.sum((2, 3, 4)), torch.ones(1, 10), rtol=1e-4, atol=1e-4)
         assert bool(torch.isfinite(r.log_partition).all())

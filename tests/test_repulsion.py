@@ -171,9 +171,10 @@ def test_export_sets_or_drops_the_repulsion_and_the_mirror_test(tmp_path):
     shipped = str(resources.files("torchparse").joinpath("weights", "people.pt"))
     out = tmp_path / "people.pt"
     cases = [
-        (["--no-repulsion"], None, False),
+        (["--no-repulsion", "--mirror-test", "off"], None, False),
         (["--repulsion", "3", "0.4", "0.6", "--mirror-test", "on"], (3.0, 0.4, 0.6), True),
-        ([], (2.0, 0.35, 0.75), False),  # the checkpoint's own
+        (["--no-repulsion"], None, True),  # the checkpoint's own mirror test
+        ([], (2.0, 0.25, 0.5), True),  # the checkpoint's own
     ]
     for given, expected, mirror in cases:
         assert export_main([shipped, str(out), *given]) == 0

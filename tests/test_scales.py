@@ -220,12 +220,9 @@ def test_the_parse_command_searches_scales_of_a_large_photo_and_says_their_poste
     import cv2
 
     cv2.imwrite(str(tmp_path / "tall.png"), photo)
-    assert (
-        parse_main(
-            [str(tmp_path / "tall.png"), "--out", str(tmp_path / "out"), "--heights", "0.5", "1.0", "--max-people", "1"]
-        )
-        == 0
-    )
+    # one colour re-parse: the cascade re-parses the scales the edge model's posterior chose
+    options = ["--heights", "0.5", "1.0", "--max-people", "1", "--iterations", "1"]
+    assert parse_main([str(tmp_path / "tall.png"), "--out", str(tmp_path / "out"), *options]) == 0
     record = json.loads((tmp_path / "out" / "tall.json").read_text())
     heights = [s["person_height"] for s in record["scales"]]
     assert heights == sorted(heights, reverse=True) and heights[0] == 400.0 and len(heights) == 3

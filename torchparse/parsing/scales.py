@@ -88,7 +88,7 @@ def figure_height(tree: PartTree, geometry: PartGeometry) -> float:
         >>> figure_height(tp.PartTree(["a", "b", "c"], specs, [0, 1, 2]), geometry)  # 6 + 4 along one chain
         10.0
         >>> round(figure_height(tp.PartTree.human10(), tp.pretrained("people").edge_model.geometry), 1)
-        136.5
+        136.0
     """
     index = {name: i for i, name in enumerate(tree.names)}
     children: list[list[int]] = [[] for _ in tree.names]
