@@ -75,11 +75,12 @@ def test_every_readme_command_runs_the_virtual_environment_and_its_options_exist
             PARSERS[name]().parse_args(options)  # every option and value exists (exits 2 otherwise)
 
 
-@pytest.mark.skipif(not (REPO / ".venv" / "bin" / "python").exists(), reason="no .venv in the repository root")
 @pytest.mark.parametrize("command", ["-m torchparse --help", "train.py --help", "eval.py --help"])
 def test_readme_style_commands_run_in_a_fresh_shell(command):
+    # the environment running the tests (the README's .venv, or CI's own) from a bare shell
+    python = shlex.quote(sys.executable)
     shell = subprocess.run(
-        ["env", "-i", "PATH=/usr/bin:/bin", "bash", "-c", f"cd {shlex.quote(str(REPO))} && .venv/bin/python {command}"],
+        ["env", "-i", "PATH=/usr/bin:/bin", "bash", "-c", f"cd {shlex.quote(str(REPO))} && {python} {command}"],
         capture_output=True,
         text=True,
         timeout=120,
