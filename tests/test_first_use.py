@@ -258,10 +258,10 @@ def test_a_long_run_keeps_nothing_per_photo(tmp_path, monkeypatch):
     parse_photo = command._parse_and_write
     real_limit = command.FreedMemoryLimit
 
-    def counted(parser, *args, **kwargs):
-        parse_photo(parser, *args, **kwargs)
+    def counted(run, *args, **kwargs):
+        parse_photo(run, *args, **kwargs)
         gc.collect()
-        slots = sum(len(m.cache) for m in parser.modules() if hasattr(m, "cache"))
+        slots = sum(len(m.cache) for m in run.search.modules() if hasattr(m, "cache"))
         held.append((_tensors(), slots))
 
     def recorded(*args, **kwargs):

@@ -20,6 +20,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -392,18 +393,19 @@ def _parse_run(args: argparse.Namespace) -> int:
     skipped, written = [], 0
     bar = progress_bar(loader, len(paths), "parsing", show=args.progress, leave=True)
     memory = FreedMemoryLimit()  # a folder of any length in about the memory of its largest photo
+    run = _Run(search, out, args, generator, calibration)
     for index, (path, image, error) in enumerate(bar):
         try:
             if error is not None:
                 raise ValueError(error)
             with memory.photo(image.shape[0] * image.shape[1]):
                 if args.max_people != 1:
-                    _people_and_write(search, path, image, out, args, generator, calibration, stems[index])
+                    _people_and_write(run, path, image, stems[index])
                 elif _searches(args, image, search):
-                    _search_and_write(search, path, image, out, args, generator, calibration, stems[index])
+                    _search_and_write(run, path, image, stems[index])
                 else:
                     parser.check_size(image.shape[:2], f"image {index + 1} of {len(paths)}")
-                    _parse_and_write(search, path, image, out, args, generator, calibration, stems[index])
+                    _parse_and_write(run, path, image, stems[index])
             written += 1
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
@@ -415,6 +417,16 @@ def _parse_run(args: argparse.Namespace) -> int:
     return 1 if skipped else 0
 
 
+class _Run(NamedTuple):
+    """What every photo of one ``parse`` run is parsed and written with."""
+
+    search: ScaleSearch
+    out: Path
+    args: argparse.Namespace
+    generator: torch.Generator
+    calibration: Calibration
+
+
 def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) -> bool:
     """Whether ``image`` is parsed over scales (``--scale-search``, ``--person-height``)."""
     if args.person_height is not None or args.scale_search == "on":
@@ -422,17 +434,9 @@ def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) 
     return args.scale_search == "auto" and image.shape[0] > AUTO_SEARCH * search.reference_height
 
 
-def _search_and_write(
-    search: ScaleSearch,
-    path: str,
-    image: np.ndarray,
-    out: Path,
-    args,
-    generator,
-    calibration: Calibration,
-    stem: str,
-) -> None:
+def _search_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
     """Parse one photo over scales and write its picture and JSON, named ``stem`` (all in the photo's pixels)."""
+    search, out, args, generator, calibration = run
     tree = search.parser.edge_model.tree  # the region model's too
     drawn = max(args.samples, calibration.num_samples)  # the picture shows the first args.samples
     found = search(image, args.person_height, args.iterations, drawn, generator, entropy=True)
@@ -549,18 +553,10 @@ def _as_read(item: tuple) -> tuple:
     return item  # (DataLoader would turn the NumPy image into a tensor)
 
 
-def _parse_and_write(
-    search: ScaleSearch,
-    path: str,
-    image: np.ndarray,
-    out: Path,
-    args,
-    generator,
-    calibration: Calibration,
-    stem: str,
-) -> None:
+def _parse_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
     """Parse one ``(H, W, 3)`` RGB image at its own scale with ``search``'s parser and write its
     picture and JSON into ``out``, named ``stem``."""
+    search, out, args, generator, calibration = run
     parser = search.parser
     results = parser([image], args.iterations)
     final = results[-1]
@@ -604,18 +600,10 @@ def _parse_and_write(
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
 
 
-def _people_and_write(
-    search: ScaleSearch,
-    path: str,
-    image: np.ndarray,
-    out: Path,
-    args,
-    generator,
-    calibration: Calibration,
-    stem: str,
-) -> None:
+def _people_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
     """Find and parse every person of one photo, and write its picture (every person drawn and
     numbered) and JSON, named ``stem`` (all in the photo's pixels)."""
+    search, out, args, generator, calibration = run
     tree = search.parser.edge_model.tree
     height = args.person_height if _searches(args, image, search) else search.reference_height
     people = search.people(
