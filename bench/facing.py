@@ -174,7 +174,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--checkpoint", default=None, help="a train.py checkpoint instead of --pretrained")
     p.add_argument("--repulsion", type=float, nargs=3, default=None, metavar=("W", "R", "E"))
-    p.add_argument("--mirror-test", action="store_true")
+    p.add_argument("--mirror-test", action="store_true", help="the test-time mirror on (default: the model's own)")
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--jitter", type=float, default=0.0, help="neck/head-top jitter, head lengths")
     p.add_argument("--copies", type=int, default=2, help="jittered copies of each crop")
@@ -197,7 +197,8 @@ def main() -> int:
             torch.save(net.state_dict(), args.save)
     parser = tp.pretrained(args.pretrained) if args.checkpoint is None else parser_of(args.checkpoint)
     parser.eval()
-    parser.mirror_test = args.mirror_test
+    if args.mirror_test:  # otherwise the model's own setting
+        parser.mirror_test = True
     if args.repulsion is not None:
         weight, reach, exclusion = args.repulsion
         parser.repulsion = parser.edge_model.repulsion(weight=weight, reach=reach, exclusion=exclusion)
