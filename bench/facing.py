@@ -68,15 +68,29 @@ def signed_facing(joints: np.ndarray, which: str = "both") -> np.ndarray:
     return cross / (np.linalg.norm(axis, axis=1) ** 2 + 1e-9)
 
 
-def training_crops(limit: int | None, clear: float) -> tuple[torch.Tensor, torch.Tensor]:
+def training_crops(
+    limit: int | None, clear: float, jitter: float = 0.0, copies: int = 1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crops of the people with a clear, labelled facing and their labels; with ``jitter``,
+    ``copies`` crops of each, their neck and head top moved by up to ``jitter`` head lengths."""
+    rng = np.random.default_rng(0)
     crops, labels = [], []
     lsp = ImageRange(LSPDataset(DATA / "lsp-train"), 0, 900)
     for dataset in (lsp, LSPExtendedDataset(DATA / "lspet", limit=limit)):
         for i in range(len(dataset)):
             example = dataset[i]
             strength = signed_facing(example.joints[None])[0]
-            if np.asarray(example.labelled)[FACING_JOINTS].all() and abs(strength) > clear:
+            if not (np.asarray(example.labelled)[FACING_JOINTS].all() and abs(strength) > clear):
+                continue
+            if jitter <= 0:
                 crops.append(head_crop(example.image, example.joints))
+                labels.append(float(strength > 0))
+                continue
+            head = float(np.linalg.norm(example.joints[13] - example.joints[12]))
+            for _ in range(copies):
+                joints = example.joints.copy()
+                joints[12:14] += rng.uniform(-jitter, jitter, (2, 2)) * max(head, 4.0)
+                crops.append(head_crop(example.image, joints))
                 labels.append(float(strength > 0))
     return as_input(np.stack(crops)), torch.tensor(labels)
 
@@ -93,28 +107,6 @@ def classifier(width: int) -> nn.Sequential:
     layers = [*block(3, w, 1), *block(w, w, 2), *block(w, 2 * w, 2), *block(2 * w, 2 * w, 1)]
     layers += [*block(2 * w, 4 * w, 2), *block(4 * w, 4 * w, 2)]
     return nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Dropout(0.3), nn.Linear(4 * w, 1))
-
-
-def training_set(limit: int | None, clear: float, jitter: float, copies: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The crops of :func:`training_crops`, ``copies`` times over with the neck and head top jittered."""
-    if jitter <= 0:
-        return training_crops(limit, clear)
-    rng = np.random.default_rng(0)
-    crops, labels = [], []
-    lsp = ImageRange(LSPDataset(DATA / "lsp-train"), 0, 900)
-    for dataset in (lsp, LSPExtendedDataset(DATA / "lspet", limit=limit)):
-        for i in range(len(dataset)):
-            example = dataset[i]
-            strength = signed_facing(example.joints[None])[0]
-            if not (np.asarray(example.labelled)[FACING_JOINTS].all() and abs(strength) > clear):
-                continue
-            head = float(np.linalg.norm(example.joints[13] - example.joints[12]))
-            for _ in range(copies):
-                joints = example.joints.copy()
-                joints[12:14] += rng.uniform(-jitter, jitter, (2, 2)) * max(head, 4.0)
-                crops.append(head_crop(example.image, joints))
-                labels.append(float(strength > 0))
-    return as_input(np.stack(crops)), torch.tensor(labels)
 
 
 def train(net: nn.Module, crops: torch.Tensor, labels: torch.Tensor, epochs: int, batch: int = 64) -> None:
@@ -189,7 +181,7 @@ def main() -> int:
     if args.load:
         net.load_state_dict(torch.load(args.load))
     else:
-        crops, labels = training_set(args.limit, args.clear, args.jitter, args.copies)
+        crops, labels = training_crops(args.limit, args.clear, args.jitter, args.copies)
         train(net, crops, labels, args.epochs)
         minutes = (time.perf_counter() - start) / 60
         print(f"classifier: {len(crops)} crops ({100 * labels.mean():.0f} % facing the camera), {minutes:.0f} min")
