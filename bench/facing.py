@@ -39,24 +39,38 @@ from torchparse.data import ImageRange, LSPDataset, LSPExtendedDataset
 from torchparse.evaluation.metrics import PARSE_STICKS, strict_pcp
 
 CROP = 64
+UPPER = 80
 FACING_JOINTS = [2, 3, 8, 9, 12, 13]  # hips, shoulders, neck, head top
+CROP_JOINTS = [2, 3, 12, 13]  # the joints that place a crop
 ARMS, LEGS = list(range(6, 12)), list(range(6))
+
+
+def upright_crop(image: np.ndarray, centre: np.ndarray, up: np.ndarray, side: float, size: int) -> np.ndarray:
+    """The ``(size, size, 3)`` square of ``side`` pixels about ``centre``, turned so that ``up`` points up."""
+    up = up / max(float(np.linalg.norm(up)), 1e-6)
+    right = np.array([-up[1], up[0]])
+    step = side / size
+    columns = np.stack([right * step, -up * step], 1)  # crop pixel -> image offset
+    origin = centre - columns @ np.array([size / 2, size / 2])
+    warp = np.concatenate([columns, origin[:, None]], 1)
+    flags = cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR
+    return cv2.warpAffine(image, warp, (size, size), flags=flags, borderMode=cv2.BORDER_REPLICATE)
 
 
 def head_crop(image: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """The upright ``(CROP, CROP, 3)`` crop of the head and shoulders of a pose ``(14, 2)``."""
     neck, top = joints[12].astype(np.float64), joints[13].astype(np.float64)
-    up = top - neck
-    length = max(float(np.linalg.norm(up)), 4.0)
-    up = up / max(float(np.linalg.norm(up)), 1e-6)
-    right = np.array([-up[1], up[0]])
-    step = 3.0 * length / CROP
-    columns = np.stack([right * step, -up * step], 1)  # crop pixel -> image offset
-    centre = neck + 0.25 * length * up
-    origin = centre - columns @ np.array([CROP / 2, CROP / 2])
-    warp = np.concatenate([columns, origin[:, None]], 1)
-    flags = cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR
-    return cv2.warpAffine(image, warp, (CROP, CROP), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    length = max(float(np.linalg.norm(top - neck)), 4.0)
+    centre = neck + 0.25 * length * (top - neck) / max(float(np.linalg.norm(top - neck)), 1e-6)
+    return upright_crop(image, centre, top - neck, 3.0 * length, CROP)
+
+
+def upper_crop(image: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """The upright ``(UPPER, UPPER, 3)`` crop of the head, arms and torso of a pose ``(14, 2)``: a
+    square of 1.5 times the hips-to-head-top length about its midpoint."""
+    hips, top = joints[2:4].astype(np.float64).mean(0), joints[13].astype(np.float64)
+    length = max(float(np.linalg.norm(top - hips)), 8.0)
+    return upright_crop(image, (hips + top) / 2, top - hips, 1.5 * length, UPPER)
 
 
 def signed_facing(joints: np.ndarray, which: str = "both") -> np.ndarray:
@@ -69,10 +83,10 @@ def signed_facing(joints: np.ndarray, which: str = "both") -> np.ndarray:
 
 
 def training_crops(
-    limit: int | None, clear: float, jitter: float = 0.0, copies: int = 1
+    limit: int | None, clear: float, jitter: float = 0.0, copies: int = 1, crop=head_crop
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The crops of the people with a clear, labelled facing and their labels; with ``jitter``,
-    ``copies`` crops of each, their neck and head top moved by up to ``jitter`` head lengths."""
+    """The ``crop`` of each person with a clear, labelled facing and their labels; with ``jitter``,
+    ``copies`` crops of each, their hips, neck and head top moved by up to ``jitter`` head lengths."""
     rng = np.random.default_rng(0)
     crops, labels = [], []
     lsp = ImageRange(LSPDataset(DATA / "lsp-train"), 0, 900)
@@ -83,14 +97,14 @@ def training_crops(
             if not (np.asarray(example.labelled)[FACING_JOINTS].all() and abs(strength) > clear):
                 continue
             if jitter <= 0:
-                crops.append(head_crop(example.image, example.joints))
+                crops.append(crop(example.image, example.joints))
                 labels.append(float(strength > 0))
                 continue
             head = float(np.linalg.norm(example.joints[13] - example.joints[12]))
             for _ in range(copies):
                 joints = example.joints.copy()
-                joints[12:14] += rng.uniform(-jitter, jitter, (2, 2)) * max(head, 4.0)
-                crops.append(head_crop(example.image, joints))
+                joints[CROP_JOINTS] += rng.uniform(-jitter, jitter, (4, 2)) * max(head, 4.0)
+                crops.append(crop(example.image, joints))
                 labels.append(float(strength > 0))
     return as_input(np.stack(crops)), torch.tensor(labels)
 
@@ -170,6 +184,7 @@ def main() -> int:
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--jitter", type=float, default=0.0, help="neck/head-top jitter, head lengths")
     p.add_argument("--copies", type=int, default=2, help="jittered copies of each crop")
+    p.add_argument("--crop", choices=("head", "upper"), default="head", help="what the classifier sees")
     p.add_argument("--save", default=None, help="write the classifier's weights here")
     p.add_argument("--load", default=None, help="read the classifier's weights instead of training")
     args = p.parse_args()
@@ -177,11 +192,12 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     start = time.perf_counter()
+    crop = {"head": head_crop, "upper": upper_crop}[args.crop]
     net = classifier(args.width)
     if args.load:
         net.load_state_dict(torch.load(args.load))
     else:
-        crops, labels = training_crops(args.limit, args.clear, args.jitter, args.copies)
+        crops, labels = training_crops(args.limit, args.clear, args.jitter, args.copies, crop)
         train(net, crops, labels, args.epochs)
         minutes = (time.perf_counter() - start) / 60
         print(f"classifier: {len(crops)} crops ({100 * labels.mean():.0f} % facing the camera), {minutes:.0f} min")
@@ -200,10 +216,8 @@ def main() -> int:
         labelled = np.stack([e.labelled for e in examples])
         poses = np.stack([parser([e.image], iterations=args.iterations)[-1].map_joints[0] for e in examples])
         true_front = signed_facing(truth) > 0
-        from_truth = logits(net, as_input(np.stack([head_crop(e.image, e.joints) for e in examples])))
-        from_parse = logits(
-            net, as_input(np.stack([head_crop(e.image, q) for e, q in zip(examples, poses, strict=True)]))
-        )
+        from_truth = logits(net, as_input(np.stack([crop(e.image, e.joints) for e in examples])))
+        from_parse = logits(net, as_input(np.stack([crop(e.image, q) for e, q in zip(examples, poses, strict=True)])))
         print(
             f"{name}: facing accuracy {100 * np.mean((from_truth > 0) == true_front):.0f} % from the true joints' "
             f"crops, {100 * np.mean((from_parse > 0) == true_front):.0f} % from the parse's "

@@ -29,7 +29,8 @@ from torchparse.learning import (
     saved_config,
     train_pipeline,
 )
-from torchparse.learning.pipeline import edge_model_of
+from torchparse.learning.pipeline import _initial_edge_model, edge_model_of
+from torchparse.learning.sources import load_split
 from torchparse.parsing.parser import IterativeParser, load_parser
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,6 +88,40 @@ def test_the_command_line_is_the_python_call(tmp_path):
         assert_same_weights(weights(tmp_path / "cli" / name), weights(tmp_path / "python" / name))
     cli, python = (read_checkpoint(tmp_path / run / "model.pt")["run_config"] for run in ("cli", "python"))
     assert {**cli, "out": None} == {**python, "out": None}
+
+
+def test_a_run_started_from_another_runs_edge_model_keeps_its_weights_and_geometry(tmp_path):
+    first = tiny(tmp_path / "first", region=RegionConfig(epochs=0))
+    train_pipeline(first)
+    start = tmp_path / "first" / "edge.pt"
+    trained, _ = load_checkpoint(start)
+    config = replace(first, model=replace(first.model, init=str(start)))
+    begun = _initial_edge_model(config, load_split(config, "train"), 1)
+    assert_same_weights(begun.state_dict(), trained.state_dict())  # its very weights, before any step
+    other_poses = replace(first.data, train_images=3)  # a geometry fit on these would differ
+    more = train_pipeline(
+        replace(first, data=other_poses, out=str(tmp_path / "more"), model=replace(first.model, init=str(start)))
+    )
+    fresh = train_pipeline(replace(first, data=other_poses, out=str(tmp_path / "fresh")))
+    assert fresh.model.config() != trained.config()  # so keeping the start's geometry is seen
+    assert more.model.config() == trained.config()
+    changed = [n for n, w in more.model.state_dict().items() if not torch.equal(w, trained.state_dict()[n])]
+    assert changed, "one more epoch from the start left every weight as it was"
+    assert options_config(["--init", str(start)]).model.init == str(start)
+
+
+def test_a_start_checkpoint_of_other_settings_or_no_edge_model_is_refused(tmp_path):
+    first = tiny(tmp_path / "first")
+    train_pipeline(first)
+    with pytest.raises(SettingsError, match=r"init.*trained with.*orientations.*4, not 6"):
+        start = str(tmp_path / "first" / "edge.pt")
+        train_pipeline(tiny(tmp_path / "b", model=ModelConfig(orientations=6, init=start)))
+    assert not (tmp_path / "b" / "edge.pt").exists()
+    with pytest.raises(SettingsError, match=r"init.*model.pt holds a RegionModel, not an edge model"):
+        pipeline = str(tmp_path / "first" / "model.pt")
+        train_pipeline(tiny(tmp_path / "c", model=ModelConfig(orientations=4, init=pipeline)))
+    with pytest.raises(SettingsError, match=r"no-such\.pt"):
+        train_pipeline(tiny(tmp_path / "d", model=ModelConfig(orientations=4, init=str(tmp_path / "no-such.pt"))))
 
 
 def test_the_command_line_defaults_are_the_configs():
@@ -157,7 +192,7 @@ def _recipe_command() -> list[str]:
 def test_the_checkpoint_of_a_run_saved_earlier_reads_back_and_resumes(tmp_path):
     saved = read_checkpoint(PEOPLE_RUN / "edge.pt")
     config = saved_config(PEOPLE_RUN)
-    assert config.to_dict() == {**saved["run_config"], "colour_clip": 4.0, "out": str(PEOPLE_RUN)}
+    assert config.to_dict() == {**saved["run_config"], "colour_clip": 4.0, "init": None, "out": str(PEOPLE_RUN)}
     assert config.data.extra == ("lsp=../shared/data/lsp-train@900", "lspet=../shared/data/lspet@10000")
     assert config.region_training() == TrainConfig(2, 8, 0.02, 1e-3, "adam", 0, "cosine")
     assert config.training == TrainConfig(**saved["train_config"])

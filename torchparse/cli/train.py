@@ -145,6 +145,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="learn a bias for every part and absolute orientation (prefers upright figures; default: off)",
     )
+    p.add_argument(
+        "--init",
+        help="start the edge model from this edge checkpoint's trained weights and part geometry (e.g. an "
+        "earlier run's OUT/edge.pt), with a fresh optimiser and schedule; its features, state grid and part "
+        "tree must be this run's (default: an untrained model)",
+    )
     p.add_argument("--region-lr", type=float, help="learning rate of the region model (default: --lr)")
     p.add_argument(
         "--region-images",

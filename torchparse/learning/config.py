@@ -226,6 +226,11 @@ class ModelConfig:
         margin_bins: bins added on each side of the offsets seen in training.
         bin_coverage: fraction of the training offsets the pairwise bins must cover.
         orientation_prior: learn a bias for every part and absolute orientation.
+        init: an edge checkpoint (``OUT/edge.pt`` of an earlier run) whose trained model the
+            edge stage starts from, with a fresh optimiser and learning-rate schedule: its
+            weights and its part geometry (the pairwise bins fitted on its own training poses)
+            are kept, so its features, state grid and part tree must be these settings'
+            (``None``: an untrained model, its geometry fitted on this run's poses).
     """
 
     orientations: int = 12
@@ -234,6 +239,7 @@ class ModelConfig:
     margin_bins: int = 1
     bin_coverage: float = 1.0
     orientation_prior: bool = False
+    init: str | None = None
 
 
 @dataclass

@@ -213,7 +213,7 @@ def train_pipeline(config: PipelineConfig, progress: Callable | None = None) -> 
             [f"{{stride}} {config.model.stride} is larger than the smallest training image side ({smallest} px)"]
         )
     if edge_resume is None:
-        edge_model = new_edge_model(config, train_data, features.channels)
+        edge_model = _initial_edge_model(config, train_data, features.channels)
     edge_model.to(device)
     train_data = _reachable_poses(edge_model, train_data)
     payload = {
@@ -316,6 +316,33 @@ def _reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
             ", ".join(data.names[i] for i in sorted(bad)),
         )
     return subset(data, [i for i in range(len(data)) if i not in bad])
+
+
+# the settings an --init checkpoint must share with the run: what its weights and geometry mean
+_INIT_SHARED = (
+    "dataset", "part_tree", "features", "edge_blur", "conv_width", "conv_depth", "feature_channels",
+    "feature_stride", "orientations", "stride", "orientation_prior",
+)  # fmt: skip
+
+
+def _initial_edge_model(config: PipelineConfig, data: Prepared, channels: int) -> PoseModel:
+    """The edge model training starts from: ``config.model.init``'s trained one, else a new one."""
+    if config.model.init is None:
+        return new_edge_model(config, data, channels)
+    model, saved = _load(Path(config.model.init), "cpu")
+    if not isinstance(model, PoseModel) or isinstance(model, RegionModel):
+        raise SettingsError([f"{{init}} {config.model.init} holds a {type(model).__name__}, not an edge model"])
+    theirs, mine = PipelineConfig.from_dict(saved.get("run_config", {})).to_dict(), config.to_dict()
+    differ = [name for name in _INIT_SHARED if theirs[name] != mine[name]]
+    if differ:
+        raise SettingsError(
+            [
+                f"{{init}} {config.model.init} was trained with "
+                + "; ".join(f"{{{name}}} {theirs[name]}, not {mine[name]}" for name in differ)
+            ]
+        )
+    logger.info("edge model: starting from the trained model of %s", config.model.init)
+    return model
 
 
 def new_edge_model(config: PipelineConfig, data: Prepared, channels: int) -> PoseModel:
