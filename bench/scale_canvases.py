@@ -6,8 +6,14 @@ canvas's pixels and the seconds per canvas. This is how ``ScaleSearch``'s defaul
 
     python bench/scale_canvases.py                           # the defaults, every canvas
     python bench/scale_canvases.py --scale-bias -4 --reparse-scales 0 --limit 10
+    python bench/scale_canvases.py --iterations 0 --sweep -10 -8 -6 -4 -2 0
 
 Prints a table (strict PCP %, one row per canvas and data set) and, with ``--json``, writes it.
+
+``--sweep BETA ...`` (with ``--iterations 0``, where the search's MAP is the best scale's own MAP:
+``argmax_s max_score_s + log w_s``) parses each canvas once at every height of the pyramid and
+scores every ``scale_bias`` of the list from those parses, beside the search given the true
+height (the ceiling of any scale prior).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import statistics
 import sys
 import time
@@ -51,6 +58,60 @@ def examples(data: Path, limit: int | None):
             yield name, i, data[i]
 
 
+def scale_records(search: tp.ScaleSearch, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each height of the pyramid parsed on its own (Iter 0): ``(score, log_factor, joints)``, the
+    MAP score plus ``log w_s`` without the scale bias ``(S,)``, the resize factor's log ``(S,)``
+    and the MAP joints in the photo's pixels ``(S, J, 2)``."""
+    scores, factors, joints = [], [], []
+    for height in search.person_heights(image.shape[:2]):
+        found = search(image, person_height=height, iterations=0)
+        mixture = found.distribution
+        scores.append(float(mixture.max_score[0]))
+        factors.append(math.log(float(found.factors[0])))
+        joints.append(found.joints[0])
+    return np.array(scores), np.array(factors), np.stack(joints)
+
+
+def sweep(args: argparse.Namespace) -> int:
+    """Score every ``scale_bias`` of ``args.sweep`` from one parse of each canvas at every height."""
+    search = tp.ScaleSearch(tp.pretrained(args.pretrained), scale_bias=0.0)
+    correct: dict[tuple[str, int, str], list] = {}
+    for name, index, example in examples(args.data, args.limit):
+        rng = np.random.default_rng(index)
+        for times in args.canvases:
+            image, joints = canvas(example.image, example.joints, times, rng)
+            scores, log_factors, poses = scale_records(search, image)
+            chosen = {f"{beta:g}": int(np.argmax(scores + beta * log_factors)) for beta in args.sweep}
+            true_height = float(np.ptp(joints[:, 1])) / 0.9  # labelled joints span about 0.9 of the figure
+            truth = search(image, person_height=true_height, iterations=0).joints[0]
+            candidates = {**{key: poses[k] for key, k in chosen.items()}, "true height": truth}
+            for key, pose in candidates.items():
+                right, valid = strict_pcp(pose[None], joints[None], labelled=example.labelled[None])
+                correct.setdefault((name, times, key), []).append((int(right.sum()), int(valid.sum())))
+
+    def pcp(counts: list) -> float:
+        return 100.0 * sum(r for r, _ in counts) / max(1, sum(n for _, n in counts))
+
+    keys = [*(f"{beta:g}" for beta in args.sweep), "true height"]
+    names = [*sorted({name for name, _, _ in correct}), "both"]
+    header = "".join(f"{f'{n} {t}x':>10}" for n in names for t in args.canvases)
+    print(f"scale_bias, {args.pretrained}, Iter 0: strict PCP % of each canvas size\n{'':<12}{header}{'mean':>8}")
+    table = {}
+    for key in keys:
+        row = {}
+        for n in names:
+            for t in args.canvases:
+                row[f"{n} {t}x"] = pcp(
+                    [c for (nm, tt, k), v in correct.items() if k == key and tt == t and n in (nm, "both") for c in v]
+                )
+        row["mean"] = statistics.mean(row[f"both {t}x"] for t in args.canvases)
+        table[key] = row
+        print(f"{key:<12}" + "".join(f"{value:>10.1f}" for value in list(row.values())[:-1]) + f"{row['mean']:>8.1f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"model": args.pretrained, "iterations": 0, "pcp": table}, indent=1))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pretrained", default="people", help="shipped model (default: %(default)s)")
@@ -58,6 +119,7 @@ def main() -> int:
     p.add_argument("--canvases", type=int, nargs="+", default=[1, 2, 3], help="canvas sizes (default: 1 2 3)")
     p.add_argument("--scale-bias", type=float, default=None, help="ScaleSearch scale_bias (default: its own)")
     p.add_argument("--reparse-scales", type=int, default=None, help="ScaleSearch reparse_scales (default: its own)")
+    p.add_argument("--sweep", type=float, nargs="+", default=None, metavar="BETA", help="scale_bias values to score")
     p.add_argument("--limit", type=int, default=None, help="images per data set (default: all)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--json", default=None, help="write the table here (default: none)")
@@ -75,6 +137,8 @@ def main() -> int:
         options["scale_bias"] = args.scale_bias
     if args.reparse_scales is not None:
         options["reparse_scales"] = args.reparse_scales or None
+    if args.sweep is not None:
+        return sweep(args)
     search = tp.ScaleSearch(tp.pretrained(args.pretrained), **options)
     correct: dict[tuple[str, int], list] = {}
     seconds = []
