@@ -16,7 +16,9 @@ length, so that the classifier learns from crops as imprecise as a parse's own.
 Facing as in ``bench/sides.py``: +1 when the labelled left shoulder and hip lie on the image's
 right of the torso axis (hips to shoulders), "clear" when the cross product exceeds
 ``--clear`` of the axis length squared. The crop is a square of 3 head lengths (neck to head top)
-centred a quarter head length above the neck, turned so that the head points up, 64 x 64 pixels.
+centred a quarter head length above the neck, turned so that the head points up, 64 x 64 pixels;
+with ``--crop upper``, a square of 1.5 times the hips-to-head-top length about its midpoint (head,
+arms and torso), 80 x 80 pixels.
 """
 
 from __future__ import annotations
