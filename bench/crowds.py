@@ -46,6 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from decoding import parser_of
 
 import torchparse as tp
 from torchparse.data import PARSE_JOINTS, CrowdCanvases, ImageRange, LSPDataset, ParseDataset, joint_boxes
@@ -160,6 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--region-margin", type=float, default=None, help="people: the widening of each person's region")
     p.add_argument("--predictions", type=Path, default=None, help="score this predictions file instead")
     p.add_argument("--pretrained", default="people", help="shipped model of scale-search (default: %(default)s)")
+    p.add_argument("--checkpoint", default=None, help="a train.py checkpoint instead of --pretrained")
+    p.add_argument(
+        "--mirror-detections",
+        choices=("on", "off"),
+        default=None,
+        help="people: the detection pass reads the mirror-averaged responses (default: ScaleSearch's own)",
+    )
     p.add_argument("--limit", type=int, default=None, help="canvases per data set and count (default: all)")
     p.add_argument("--seed", type=int, default=0, help="canvases' seed (default: %(default)s)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
@@ -195,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         # process-wide settings: only where the model runs (the scoring alone leaves torch as it is)
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
-        search = tp.ScaleSearch(tp.pretrained(args.pretrained))
+        options = {} if args.mirror_detections is None else {"mirror_detections": args.mirror_detections == "on"}
+        parser = tp.pretrained(args.pretrained) if args.checkpoint is None else parser_of(args.checkpoint)
+        search = tp.ScaleSearch(parser, **options)
         settings = {
             key: value
             for key in ("threshold", "overlap", "containment", "max_people", "region_margin")
@@ -214,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             seconds.append(time.perf_counter() - start)
             logging.getLogger("crowds").info("%s: %.1f s", name, seconds[-1])
         what = (
-            f"ScaleSearch({args.pretrained}).people({settings})"
+            f"ScaleSearch({args.checkpoint or args.pretrained}, mirror_detections={search.mirror_detections})"
+            f".people({settings})"
             if args.predictor == "people"
             else f"ScaleSearch({args.pretrained}), one detection per canvas (its MAP person)"
         )

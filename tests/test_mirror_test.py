@@ -67,3 +67,15 @@ def test_the_parser_mirror_test_reaches_every_iteration_and_its_checkpoint():
     assert all(not torch.allclose(a.log_partition, b.log_partition) for a, b in zip(on, off, strict=True))
     parser.mirror_test = True
     assert tp.IterativeParser.from_checkpoint(parser.checkpoint()).mirror_test
+
+
+def test_people_detections_read_the_mirror_average_only_when_asked():
+    parser = tp.pretrained("people")
+    photo = np.random.default_rng(3).integers(0, 256, (160, 220, 3), dtype=np.uint8)
+    parser.mirror_test = False
+    plain = tp.ScaleSearch(parser)._detections(photo, 150.0, -np.inf, 8)[0]
+    parser.mirror_test = True
+    mirrored = tp.ScaleSearch(parser)._detections(photo, 150.0, -np.inf, 8)[0]
+    own = tp.ScaleSearch(parser, mirror_detections=False)._detections(photo, 150.0, -np.inf, 8)[0]
+    assert not np.allclose(np.sort(plain), np.sort(mirrored))  # the two passes differ on this photo
+    np.testing.assert_allclose(own, plain, rtol=1e-5)  # and the option picks the photo's own responses

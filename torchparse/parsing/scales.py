@@ -477,6 +477,9 @@ class ScaleSearch(nn.Module):
             was chosen on the validation canvases of ``scale_bias``: as accurate as the whole
             pipeline at every scale there (see the README), and the posterior over scales that
             chose it is :attr:`ScaleParse.edge_scale_posterior`.
+        mirror_detections: whether :meth:`people`'s detection pass over the pyramid reads the
+            responses averaged with the mirror image's when the parser's ``mirror_test`` is on
+            (twice the CNN's cost at every scale); each person's own parse reads them either way.
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -506,6 +509,7 @@ class ScaleSearch(nn.Module):
         confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
         scale_bias: float = -6.0,
         reparse_scales: int | None = 1,
+        mirror_detections: bool = True,
     ) -> None:
         super().__init__()
         low, high = heights
@@ -528,6 +532,7 @@ class ScaleSearch(nn.Module):
         self.confidence_window = confidence_window
         self.scale_bias = float(scale_bias)
         self.reparse_scales = reparse_scales
+        self.mirror_detections = bool(mirror_detections)
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
         """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
@@ -739,7 +744,8 @@ class ScaleSearch(nn.Module):
         scores, boxes, people = [], [], []
         for h in heights:
             resized, features, _, sizes = self._inputs(image, h)
-            support = edge.with_support(self.parser.edge_responses(features), sizes, tuple(features.shape[-2:]))
+            responses = self.parser.edge_responses(features) if self.mirror_detections else edge.responses(features)
+            support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             # log w_s + log(S H W): the scale's prior and location normalisation per photo pixel
             offset = self.detection_score(0.0, edge, size, sizes[0])
             found = detect_people(
