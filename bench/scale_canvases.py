@@ -10,10 +10,11 @@ canvas's pixels and the seconds per canvas. This is how ``ScaleSearch``'s defaul
 
 Prints a table (strict PCP %, one row per canvas and data set) and, with ``--json``, writes it.
 
-``--sweep BETA ...`` (with ``--iterations 0``, where the search's MAP is the best scale's own MAP:
-``argmax_s max_score_s + log w_s``) parses each canvas once at every height of the pyramid and
-scores every ``scale_bias`` of the list from those parses, beside the search given the true
-height (the ceiling of any scale prior).
+``--sweep BETA ...`` (Iter 0) parses each canvas once at every height of the pyramid (with the
+test-time mirror and without) and scores every ``scale_bias`` of the list from those parses, for
+each way of choosing the scale (``RULES``: the best MAP score, the cascade's best log Z, the
+cascade's log Z without the mirror), beside the search given the true height (the ceiling of any
+scale prior).
 """
 
 from __future__ import annotations
@@ -58,22 +59,38 @@ def examples(data: Path, limit: int | None):
             yield name, i, data[i]
 
 
-def scale_records(search: tp.ScaleSearch, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each height of the pyramid parsed on its own (Iter 0): ``(score, log_factor, joints)``, the
-    MAP score plus ``log w_s`` without the scale bias ``(S,)``, the resize factor's log ``(S,)``
-    and the MAP joints in the photo's pixels ``(S, J, 2)``."""
-    scores, factors, joints = [], [], []
+def scale_records(search: tp.ScaleSearch, image: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Each height of the pyramid parsed on its own (Iter 0): ``(scores, log_factors, joints)``,
+    the per-scale scores of each rule of :data:`RULES` plus ``log w_s`` without the scale bias
+    (each ``(S,)``), the resize factors' logs ``(S,)`` and the MAP joints in the photo's pixels
+    ``(S, J, 2)`` (all with the parser's own mirror setting; ``plain``: without the mirror)."""
+    parser = search.parser
+    mirror = parser.mirror_test
+    scores: dict[str, list] = {rule: [] for rule in RULES}
+    factors, joints = [], []
     for height in search.person_heights(image.shape[:2]):
         found = search(image, person_height=height, iterations=0)
-        mixture = found.distribution
-        scores.append(float(mixture.max_score[0]))
+        scores["MAP"].append(float(found.distribution.max_score[0]))
+        scores["cascade"].append(float(found.distribution.log_partition[0]))
+        parser.mirror_test = False
+        try:
+            plain = search(image, person_height=height, iterations=0)
+        finally:
+            parser.mirror_test = mirror
+        scores["cascade, plain first pass"].append(float(plain.distribution.log_partition[0]))
         factors.append(math.log(float(found.factors[0])))
         joints.append(found.joints[0])
-    return np.array(scores), np.array(factors), np.stack(joints)
+    return {rule: np.array(v) for rule, v in scores.items()}, np.array(factors), np.stack(joints)
+
+
+# how the scale is chosen: the best MAP score over scales (the whole pipeline at every scale), the
+# best log Z (the cascade's first pass), the best log Z without the test-time mirror
+RULES = ("MAP", "cascade", "cascade, plain first pass")
 
 
 def sweep(args: argparse.Namespace) -> int:
-    """Score every ``scale_bias`` of ``args.sweep`` from one parse of each canvas at every height."""
+    """Score every ``scale_bias`` of ``args.sweep`` and every rule of :data:`RULES` from one parse
+    of each canvas at every height."""
     search = tp.ScaleSearch(tp.pretrained(args.pretrained), scale_bias=0.0)
     correct: dict[tuple[str, int, str], list] = {}
     for name, index, example in examples(args.data, args.limit):
@@ -81,10 +98,13 @@ def sweep(args: argparse.Namespace) -> int:
         for times in args.canvases:
             image, joints = canvas(example.image, example.joints, times, rng)
             scores, log_factors, poses = scale_records(search, image)
-            chosen = {f"{beta:g}": int(np.argmax(scores + beta * log_factors)) for beta in args.sweep}
+            candidates = {
+                f"{rule}, {beta:g}": poses[int(np.argmax(scores[rule] + beta * log_factors))]
+                for rule in RULES
+                for beta in args.sweep
+            }
             true_height = float(np.ptp(joints[:, 1])) / 0.9  # labelled joints span about 0.9 of the figure
-            truth = search(image, person_height=true_height, iterations=0).joints[0]
-            candidates = {**{key: poses[k] for key, k in chosen.items()}, "true height": truth}
+            candidates["true height"] = search(image, person_height=true_height, iterations=0).joints[0]
             for key, pose in candidates.items():
                 right, valid = strict_pcp(pose[None], joints[None], labelled=example.labelled[None])
                 correct.setdefault((name, times, key), []).append((int(right.sum()), int(valid.sum())))
@@ -92,21 +112,22 @@ def sweep(args: argparse.Namespace) -> int:
     def pcp(counts: list) -> float:
         return 100.0 * sum(r for r, _ in counts) / max(1, sum(n for _, n in counts))
 
-    keys = [*(f"{beta:g}" for beta in args.sweep), "true height"]
+    keys = [*(f"{rule}, {beta:g}" for rule in RULES for beta in args.sweep), "true height"]
     names = [*sorted({name for name, _, _ in correct}), "both"]
     header = "".join(f"{f'{n} {t}x':>10}" for n in names for t in args.canvases)
-    print(f"scale_bias, {args.pretrained}, Iter 0: strict PCP % of each canvas size\n{'':<12}{header}{'mean':>8}")
+    print(f"rule, scale_bias; {args.pretrained}, Iter 0: strict PCP % of each canvas size\n{'':<32}{header}{'mean':>8}")
     table = {}
     for key in keys:
         row = {}
         for n in names:
             for t in args.canvases:
-                row[f"{n} {t}x"] = pcp(
-                    [c for (nm, tt, k), v in correct.items() if k == key and tt == t and n in (nm, "both") for c in v]
-                )
+                counts = [
+                    c for (nm, tt, k), v in correct.items() if k == key and tt == t and n in (nm, "both") for c in v
+                ]
+                row[f"{n} {t}x"] = pcp(counts)
         row["mean"] = statistics.mean(row[f"both {t}x"] for t in args.canvases)
         table[key] = row
-        print(f"{key:<12}" + "".join(f"{value:>10.1f}" for value in list(row.values())[:-1]) + f"{row['mean']:>8.1f}")
+        print(f"{key:<32}" + "".join(f"{value:>10.1f}" for value in list(row.values())[:-1]) + f"{row['mean']:>8.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"model": args.pretrained, "iterations": 0, "pcp": table}, indent=1))
     return 0

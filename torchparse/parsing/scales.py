@@ -480,6 +480,10 @@ class ScaleSearch(nn.Module):
         mirror_detections: whether :meth:`people`'s detection pass over the pyramid reads the
             responses averaged with the mirror image's when the parser's ``mirror_test`` is on
             (twice the CNN's cost at every scale); each person's own parse reads them either way.
+            The default, off, was chosen on the validation canvases of ``bench/crowds.py``
+            (``--limit 3``, 60 people): recall 85.0 % either way, average precision 81.5 against
+            79.6 %, strict PCP of the people found 41.2 against 41.0 %, in 6.6 s a canvas against 20.5
+            (medians, one thread, beside other work).
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -509,7 +513,7 @@ class ScaleSearch(nn.Module):
         confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
         scale_bias: float = -6.0,
         reparse_scales: int | None = 1,
-        mirror_detections: bool = True,
+        mirror_detections: bool = False,
     ) -> None:
         super().__init__()
         low, high = heights
