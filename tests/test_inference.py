@@ -6,8 +6,8 @@ import pytest
 import torch
 from helpers import DEVICES, brute_force, brute_marginals, make_crf
 
-from torchparse import LogSemiring
-from torchparse.core.passing import downward, upward
+from torchparse import LogSemiring, MaxSemiring
+from torchparse.core.passing import _unravel, descend, downward, upward
 
 # tree, T, stride, feature (H, W), num_bins, bin_size, angle_bin_size
 CASES = [
@@ -132,6 +132,42 @@ def test_samples_follow_the_joint_distribution(case):
         pos = torch.searchsorted(cell(poses)[order], cell(s))
         counts.index_add_(0, pos, torch.ones(n, dtype=counts.dtype))
         assert _chi_square_pvalue(counts, expected) > 1e-3
+
+
+def _descend_per_query(beliefs, pairwise, semiring, n, generator, roots=None):
+    """The descent by its definition: every query's conditional of its own, one draw each."""
+    root = beliefs[pairwise.root]
+    batch_size = root.shape[0]
+    if roots is None:
+        flat = semiring.select(root.flatten(1), n, generator).t().reshape(-1)
+        root_states = _unravel(flat, root.shape[1:])
+    else:
+        n, root_states = roots.shape[0], roots.reshape(-1, 3)
+    batch = torch.arange(batch_size).repeat(n)
+    states = [root_states] * pairwise.num_parts
+    for i in pairwise.order[1:]:
+        scores, origin = pairwise.conditional(i, beliefs[i], batch, states[pairwise.parents[i]])
+        local = _unravel(semiring.select(scores.flatten(1), 1, generator)[:, 0], scores.shape[1:])
+        states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
+    return torch.stack(states, 1).reshape(n, batch_size, pairwise.num_parts, 3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", [CASES[2], CASES[4], CASES[5]], ids=[IDS[2], IDS[4], IDS[5]])
+def test_descent_shares_conditionals_and_draws_what_each_query_would(case, dtype):
+    """Samples (and best poses from given roots) that repeat a parent's state share its
+    conditional: the same poses, bit for bit, as a conditional per query from the same generator."""
+    crf, feats, unary = _setup(case, seed=2, dtype=dtype, with_unary=True)
+    phi, pairwise = crf.unaries(feats, unary), crf.pairwise()
+    beliefs, _ = upward(phi, pairwise, LogSemiring)
+    shared = descend(beliefs, pairwise, LogSemiring, 400, torch.Generator().manual_seed(5))
+    plain = _descend_per_query(beliefs, pairwise, LogSemiring, 400, torch.Generator().manual_seed(5))
+    assert torch.equal(shared, plain)
+    assert len(torch.unique(shared[:, 0, pairwise.root], dim=0)) < 400, "the case should repeat root states"
+    best, _ = upward(phi, pairwise, MaxSemiring)
+    roots = shared[:, :, pairwise.root]
+    backtracked = descend(best, pairwise, MaxSemiring, roots=roots)
+    assert torch.equal(backtracked, _descend_per_query(best, pairwise, MaxSemiring, 0, None, roots))
 
 
 def test_sampling_is_reproducible_with_a_generator():

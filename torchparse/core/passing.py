@@ -91,7 +91,10 @@ def descend(
     The root's state by ``semiring.select`` on its belief, or the given ``roots`` (long
     ``(n, B, 3)`` states), every other part's by ``select`` on ``psi + a_i`` given its parent's
     state (max: backtracking of the most likely pose, or of the best pose with its root at each
-    given state; log: ancestral sampling, ``n`` independent draws).
+    given state; log: ancestral sampling, ``n`` independent draws). Queries of one image whose
+    parents are in one state share that part's conditional, computed once
+    (:meth:`~torchparse.core.semiring.Semiring.select_rows`): the same poses, from the same
+    random numbers, as a conditional computed for each query.
 
     Examples:
         >>> from torchparse.core.semiring import LogSemiring
@@ -112,10 +115,25 @@ def descend(
     batch = torch.arange(batch_size, device=root.device).repeat(n)
     states: list[Tensor] = [root_states] * pairwise.num_parts
     for i in pairwise.order[1:]:
-        scores, origin = pairwise.conditional(i, beliefs[i], batch, states[pairwise.parents[i]])
-        local = _unravel(semiring.select(scores.flatten(1), 1, generator).squeeze(1), scores.shape[1:])
-        states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
+        # queries with one image and one parent state share the conditional: computed once for
+        # each distinct pair (samples of a peaked posterior repeat their parents' states)
+        first, rows = _distinct(batch, states[pairwise.parents[i]], root.shape[1:])
+        scores, origin = pairwise.conditional(i, beliefs[i], batch[first], states[pairwise.parents[i]][first])
+        local = _unravel(semiring.select_rows(scores.flatten(1), rows, generator), scores.shape[1:])
+        states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1).index_select(0, rows)
     return torch.stack(states, 1).reshape(n, batch_size, pairwise.num_parts, 3)
+
+
+def _distinct(batch: Tensor, states: Tensor, shape) -> tuple[Tensor, Tensor]:
+    """The distinct ``(image, state)`` pairs of the queries ``batch`` ``(N,)``, ``states`` ``(N, 3)``
+    on a ``(T, H, W)`` grid: one query of each pair ``(U,)`` and each query's pair ``(N,)``."""
+    num_t, height, width = shape
+    key = ((batch * num_t + states[:, 0]) * height + states[:, 1]) * width + states[:, 2]
+    _, rows = torch.unique(key, return_inverse=True)
+    # any query of a pair stands for it: they hold the same image and state
+    first = torch.empty(int(rows.max()) + 1, dtype=torch.long, device=key.device)
+    first.scatter_(0, rows, torch.arange(len(key), device=key.device))
+    return first, rows
 
 
 def _unravel(flat: Tensor, shape) -> Tensor:

@@ -113,6 +113,21 @@ class Semiring:
         raise NotImplementedError
 
     @classmethod
+    def select_rows(cls, scores: Tensor, rows: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """One state per query, query ``q`` picked from row ``rows[q]`` of the log-scores ``(U, S)``:
+        long ``(N,)`` for ``rows`` long ``(N,)``. By definition ``select(scores[rows], 1)``, the
+        same random numbers in the same order; a semiring may compute what a row's queries share
+        once per row (the rows of :func:`~torchparse.core.passing.descend` are the distinct
+        parent states of its samples, many queries each).
+
+        Examples:
+            >>> scores = torch.tensor([[0.0, 2.0, 2.0], [3.0, 1.0, 0.0]])
+            >>> MaxSemiring.select_rows(scores, torch.tensor([1, 0, 1])).tolist()
+            [0, 1, 0]
+        """
+        return cls.select(scores.index_select(0, rows), 1, generator)[:, 0]
+
+    @classmethod
     def stage(cls, x: Tensor, stage: Stage) -> Tensor:
         """One stage, a circulant or a correlation, exact.
 
@@ -198,6 +213,27 @@ class LogSemiring(Semiring):
         u = torch.rand(scores.shape[0], n, generator=generator, dtype=torch.float64, device=scores.device)
         index = torch.searchsorted(cdf, u * cdf[:, -1:], right=True)
         return index.clamp_max(scores.shape[1] - 1)
+
+    @staticmethod
+    def select_rows(scores: Tensor, rows: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """:meth:`Semiring.select_rows`: each row's cumulative weights computed once, shared by
+        its queries; the same states as ``select(scores[rows], 1)`` from the same generator (the
+        same numbers, bit for bit).
+
+        Examples:
+            >>> scores = torch.tensor([[0.0, -torch.inf, 0.0], [-torch.inf, 1.0, -torch.inf]])
+            >>> rows = torch.tensor([0, 1, 0, 0])
+            >>> shared = LogSemiring.select_rows(scores, rows, torch.Generator().manual_seed(0))
+            >>> plain = LogSemiring.select(scores[rows], 1, torch.Generator().manual_seed(0))[:, 0]
+            >>> torch.equal(shared, plain), shared[1].item()
+            (True, 1)
+        """
+        weights = torch.exp(scores - scores.amax(1, keepdim=True)).to(torch.float64)
+        cdf = weights.cumsum(1)
+        u = torch.rand(rows.shape[0], 1, generator=generator, dtype=torch.float64, device=scores.device)
+        own = cdf.index_select(0, rows)
+        index = torch.searchsorted(own, u * own[:, -1:], right=True)
+        return index[:, 0].clamp_max(scores.shape[1] - 1)
 
 
 class DeferredChecks:
@@ -314,3 +350,13 @@ class MaxSemiring(Semiring):
             [[1, 1, 1], [0, 0, 0]]
         """
         return scores.argmax(1, keepdim=True).expand(-1, n)
+
+    @staticmethod
+    def select_rows(scores: Tensor, rows: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """:meth:`Semiring.select_rows`: each row's best state, found once.
+
+        Examples:
+            >>> MaxSemiring.select_rows(torch.tensor([[0.0, 2.0], [3.0, 1.0]]), torch.tensor([1, 1, 0])).tolist()
+            [0, 0, 1]
+        """
+        return scores.argmax(1).index_select(0, rows)
