@@ -216,6 +216,12 @@ def main() -> int:
         default=[1.0, 0.9, 0.8, 0.7],
         help="temperatures of the CRF's energy tried (default: %(default)s)",
     )
+    p.add_argument(
+        "--temperature",
+        type=float,
+        default=None,
+        help="fit at this one of the temperatures (default: the one of least cross-fitted Brier score)",
+    )
     p.add_argument("--prior", type=float, default=5.0, help="pull of each part's map toward the identity")
     p.add_argument("--person-prior", type=float, default=5.0, help="pull of the person's map toward the identity")
     p.add_argument(
@@ -268,7 +274,14 @@ def main() -> int:
     for t, (raw_score, cal_score) in scores.items():
         print(f"{t:>11} {raw_score:>10.4f} {cal_score:>10.4f}")
     chosen = min(scores, key=lambda t: scores[t][1])
-    print(f"temperature chosen: {chosen}")
+    if args.temperature is not None:
+        if f"{args.temperature:g}" not in scores:
+            print(f"--temperature {args.temperature:g} is not among the records' {', '.join(scores)}", file=sys.stderr)
+            return 1
+        print(f"temperature of least Brier score: {chosen}; fitted at --temperature {args.temperature:g}")
+        chosen = f"{args.temperature:g}"
+    else:
+        print(f"temperature chosen: {chosen}")
     a = arrays(records, chosen)
     own = arrays(records, "1") if "1" in records[0]["raw"] else a  # raw: the model's own posterior
     raw_all = PCPConfidence(own["parts"], own["person"])
