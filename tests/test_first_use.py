@@ -59,6 +59,26 @@ def test_images_sharing_a_name_get_outputs_of_their_own_and_the_json_names_the_p
     assert "parsed 4 of 4 images" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    "mode",
+    [[], ["--max-people", "2"], ["--scale-search", "on", "--heights", "0.6", "1.0"]],
+    ids=["one-figure", "people", "scale-search"],
+)
+@pytest.mark.parametrize("flag", ["--no-picture", "--json-only"])
+def test_no_picture_writes_the_same_json_alone(tmp_path, capsys, flag, mode):
+    """For pipelines: ``--no-picture`` (alias ``--json-only``) writes no picture and the very JSON
+    that a run with the picture (and its samples) writes."""
+    given = [_write(tmp_path / "x.png", _figure()), _write(tmp_path / "y.png", _figure(seed=1))]
+    options = ["--iterations", "0", "--pretrained", "parse", "--samples", "2", *mode]
+    assert parse_main([*given, "--out", str(tmp_path / "both"), *options]) == 0
+    assert "(2 JSON and picture pairs)" in capsys.readouterr().out
+    assert parse_main([*given, "--out", str(tmp_path / "json"), *options, flag]) == 0
+    assert "(2 JSON files)" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "json").iterdir()) == ["x.json", "y.json"]
+    for name in ("x.json", "y.json"):
+        assert (tmp_path / "json" / name).read_text() == (tmp_path / "both" / name).read_text()
+
+
 def test_output_names_are_distinct_and_plain_where_nothing_clashes():
     """Fault 1: the names of the outputs, one per image, never two alike."""
     assert output_stems(["photos/one.jpg", "two.png"]) == ["one", "two"]

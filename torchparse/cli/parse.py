@@ -4,7 +4,8 @@ and part poses, with the model's own uncertainty: each part's confidence and the
 
 By default the photo's single best figure is parsed (the whole photo's posterior);
 ``--max-people N`` (or ``all``) finds up to N people, each parsed in its own region at its own
-scale (:meth:`~torchparse.ScaleSearch.people`). The JSON's ``people`` lists the persons found,
+scale (:meth:`~torchparse.ScaleSearch.people`); ``--no-picture`` (``--json-only``) writes the
+JSON alone, the same JSON, for pipelines. The JSON's ``people`` lists the persons found,
 best first; with one person the record also keeps the single figure's fields at its top level
 (``joints``, ``parts``, ``entropy``, ``log_partition``, the scales), which a photo of several
 people has no one value of. The single figure stays the default while the people found one by
@@ -90,6 +91,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, help="region re-parses (default: the model's)")
     p.add_argument("--samples", type=int, default=3, help="sampled poses drawn (thin, translucent) in the picture")
     p.add_argument(
+        "--no-picture",
+        "--json-only",
+        dest="picture",
+        action="store_false",
+        help="write the JSON alone, no picture: for pipelines (the picture's parse maps, samples and PNG are not "
+        "computed; the JSON is the same)",
+    )
+    p.add_argument(
         "--scale",
         type=float,
         help="enlargement of the photo in the picture (default: a photo under 400 pixels tall is enlarged to 400, "
@@ -123,7 +132,7 @@ def _parser() -> argparse.ArgumentParser:
         help="the least detection score of a person (nats; the default was chosen on validation canvases; "
         "--max-people 1 takes the photo's best figure whatever its score)",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed of the samples")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the JSON's samples (the picture's: seed + 1)")
     p.add_argument("--device", default="cpu", help="torch device of the models, e.g. cuda")
     p.add_argument(
         "--threads",
@@ -385,6 +394,8 @@ def _parse_run(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise UsageError(f"--heights / --person-height / --reparse-scales: {err}") from None
     generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed)
+    # the picture's own samples from a stream of their own: the JSON's numbers are the same without it
+    picture_generator = torch.Generator(parser.edge_model.device).manual_seed(args.seed + 1)
     # with workers, images are read (and bad files found) in other processes while the models parse
     loader = DataLoader(ImageFiles(paths), batch_size=None, num_workers=args.workers, collate_fn=_as_read)
     stems = output_stems(paths)
@@ -393,7 +404,7 @@ def _parse_run(args: argparse.Namespace) -> int:
     skipped, written = [], 0
     bar = progress_bar(loader, len(paths), "parsing", show=args.progress, leave=True)
     memory = FreedMemoryLimit()  # a folder of any length in about the memory of its largest photo
-    run = _Run(search, out, args, generator, calibration)
+    run = _Run(search, out, args, generator, calibration, picture_generator)
     for index, (path, image, error) in enumerate(bar):
         try:
             if error is not None:
@@ -410,8 +421,9 @@ def _parse_run(args: argparse.Namespace) -> int:
         except ValueError as err:  # unreadable, or unusable (e.g. smaller than the parts)
             logger.error("skipped %s: %s", path, err)
             skipped.append(path)
+    outputs = "JSON and picture pairs" if args.picture else "JSON files"
     print(
-        f"parsed {written} of {len(paths)} images into {out} ({written} JSON and picture pairs)"
+        f"parsed {written} of {len(paths)} images into {out} ({written} {outputs})"
         + (f"; skipped {len(skipped)}" if skipped else "")
     )
     return 1 if skipped else 0
@@ -425,6 +437,7 @@ class _Run(NamedTuple):
     args: argparse.Namespace
     generator: torch.Generator
     calibration: Calibration
+    picture_generator: torch.Generator
 
 
 def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) -> bool:
@@ -435,18 +448,15 @@ def _searches(args: argparse.Namespace, image: np.ndarray, search: ScaleSearch) 
 
 
 def _search_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
-    """Parse one photo over scales and write its picture and JSON, named ``stem`` (all in the photo's pixels)."""
-    search, out, args, generator, calibration = run
+    """Parse one photo over scales and write its JSON and (unless ``--no-picture``) its picture,
+    named ``stem`` (all in the photo's pixels)."""
+    search, out, args, generator, calibration, _ = run
     tree = search.parser.edge_model.tree  # the region model's too
-    drawn = max(args.samples, calibration.num_samples)  # the picture shows the first args.samples
+    # the picture shows the first args.samples (drawn with or without it: the same JSON)
+    drawn = max(args.samples, calibration.num_samples)
     found = search(image, args.person_height, args.iterations, drawn, generator, entropy=True)
     # a mixture over scales has no tempered form: its own samples, the maps alone
     confidence, low = _confidences(found, tree, calibration, generator, tempered=False)
-    maps = found.parse_maps[0]
-    # the picture at the parse maps' resolution (a large photo at a readable size)
-    shown = maps.shape[-2] / image.shape[0]
-    small = cv2.resize(image, maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
-    samples = None if not args.samples else (found.sample_axes[: args.samples, 0] + 0.5) * shown - 0.5
     map_scale = int(found.map_scale[0])
     edge = found.edge_scale_posterior  # with the cascade, the posterior that chose the scales re-parsed
     chance = (
@@ -461,19 +471,25 @@ def _search_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> Non
         confidence,
         low,
     )
-    scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
-    figure = parse_figure(
-        small,
-        maps,
-        (found.axes[0] + 0.5) * shown - 0.5,
-        samples,
-        names=tree.names,
-        confidence=confidence.parts[0],
-        scale=scale,
-        note=note,
-    )
+    if args.picture:
+        maps = found.parse_maps[0]
+        # the picture at the parse maps' resolution (a large photo at a readable size)
+        shown = maps.shape[-2] / image.shape[0]
+        small = cv2.resize(image, maps.shape[:0:-1], interpolation=cv2.INTER_AREA) if shown < 1 else image
+        samples = None if not args.samples else (found.sample_axes[: args.samples, 0] + 0.5) * shown - 0.5
+        scale = figure_scale(small.shape[0]) if args.scale is None else args.scale
+        figure = parse_figure(
+            small,
+            maps,
+            (found.axes[0] + 0.5) * shown - 0.5,
+            samples,
+            names=tree.names,
+            confidence=confidence.parts[0],
+            scale=scale,
+            note=note,
+        )
+        save_rgb(figure, out / f"{stem}_parse.png")
     _warn_outside(path, tree, found.joints[0], image.shape[:2], None)
-    save_rgb(figure, out / f"{stem}_parse.png")
     size = image.shape[:2]
     figure = _Figure(
         joint_boxes(found.joints, margin=BOX_MARGIN, size=size)[0],
@@ -555,34 +571,35 @@ def _as_read(item: tuple) -> tuple:
 
 def _parse_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
     """Parse one ``(H, W, 3)`` RGB image at its own scale with ``search``'s parser and write its
-    picture and JSON into ``out``, named ``stem``."""
-    search, out, args, generator, calibration = run
+    JSON and (unless ``--no-picture``) its picture into ``out``, named ``stem``."""
+    search, out, args, generator, calibration, _ = run
     parser = search.parser
     results = parser([image], args.iterations)
     final = results[-1]
     model = final.model
-    samples = None
-    if args.samples:
-        # drawn from the final posterior alone, from the upward beliefs its marginals computed
-        drawn = final.distribution.sample(args.samples, generator)
-        lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
-        samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
     confidence, low = _confidences(final, model.tree, calibration, generator, tempered=True)
     entropy = float(final.entropy[0])
     _warn_outside(path, model.tree, final.joints[0], image.shape[:2], parser.figure_height)
-    scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
     note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence, low)
-    figure = parse_figure(
-        image,
-        shown_parse_maps(parser, final, image.shape[:2])[0],
-        final.axes[0],
-        samples,
-        names=model.tree.names,
-        confidence=confidence.parts[0],
-        scale=scale,
-        note=note,
-    )
-    save_rgb(figure, out / f"{stem}_parse.png")
+    if args.picture:
+        samples = None
+        if args.samples:
+            # drawn from the final posterior alone, from the upward beliefs its marginals computed
+            drawn = final.distribution.sample(args.samples, run.picture_generator)
+            lengths, t, s = model.geometry.lengths, model.num_orientations, model.stride
+            samples = part_axes(drawn[:, 0].cpu().numpy(), lengths, t, s)
+        scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
+        figure = parse_figure(
+            image,
+            shown_parse_maps(parser, final, image.shape[:2])[0],
+            final.axes[0],
+            samples,
+            names=model.tree.names,
+            confidence=confidence.parts[0],
+            scale=scale,
+            note=note,
+        )
+        save_rgb(figure, out / f"{stem}_parse.png")
     size = image.shape[:2]
     score = search.detection_score(float(final.distribution.score(final.argmax).detach()[0]), model, size, size)
     person = _Figure(
@@ -601,9 +618,9 @@ def _parse_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None
 
 
 def _people_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None:
-    """Find and parse every person of one photo, and write its picture (every person drawn and
-    numbered) and JSON, named ``stem`` (all in the photo's pixels)."""
-    search, out, args, generator, calibration = run
+    """Find and parse every person of one photo, and write its JSON and (unless ``--no-picture``)
+    its picture, every person drawn and numbered, named ``stem`` (all in the photo's pixels)."""
+    search, out, args, generator, calibration, _ = run
     tree = search.parser.edge_model.tree
     height = args.person_height if _searches(args, image, search) else search.reference_height
     people = search.people(
@@ -612,10 +629,26 @@ def _people_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> Non
         threshold=args.min_score,
         person_height=height,
         iterations=args.iterations,
-        num_samples=max(args.samples, calibration.num_samples),  # the picture shows the first args.samples
+        # the picture shows the first args.samples (drawn with or without it: the same JSON)
+        num_samples=max(args.samples, calibration.num_samples),
         generator=generator,
         entropy=True,
     )
+    # each person's confidences from its own parse's samples over scales (no tempered form)
+    found = [(p, *_confidences(p.parse, tree, calibration, generator, tempered=False)) for p in people]
+    if args.picture:
+        _people_picture(args, out / f"{stem}_parse.png", image, search, people, found)
+    uncertainty = _uncertainty(calibration, tempered=False)
+    record = _record(tree, path, None, None, False, uncertainty, people=found)
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
+
+
+def _people_picture(
+    args: argparse.Namespace, path: Path, image: np.ndarray, search: ScaleSearch, people: list, found: list
+) -> None:
+    """Write the picture of the people of one photo, every person drawn and numbered, ``found``
+    their ``(person, confidence, low)``."""
+    tree = search.parser.edge_model.tree
     # the picture at most maps_side pixels on its longest side, as a search's parse maps
     shown = min(1.0, search.maps_side / max(image.shape[:2]))
     small = cv2.resize(image, None, fx=shown, fy=shown, interpolation=cv2.INTER_AREA) if shown < 1 else image
@@ -624,8 +657,6 @@ def _people_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> Non
     def placed(points: np.ndarray) -> np.ndarray:
         return (points + 0.5) * factor - 0.5
 
-    # each person's confidences from its own parse's samples over scales (no tempered form)
-    found = [(p, *_confidences(p.parse, tree, calibration, generator, tempered=False)) for p in people]
     samples = [placed(p.sample_axes[: args.samples]) for p in people if args.samples and p.sample_axes is not None]
     summary = "; ".join(
         f"{k + 1}: {p.person_height:.0f} px, score {p.score:.0f}, sticks right {100 * c.expected[0]:.0f}%"
@@ -644,10 +675,7 @@ def _people_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> Non
         note=f"{len(people)} {'person' if len(people) == 1 else 'people'}" + (f" ({summary})" if people else ""),
         boxes=np.array([placed(p.box.reshape(2, 2)).reshape(4) for p in people]).reshape(-1, 4),
     )
-    save_rgb(figure, out / f"{stem}_parse.png")
-    uncertainty = _uncertainty(calibration, tempered=False)
-    record = _record(tree, path, None, None, False, uncertainty, people=found)
-    (out / f"{stem}.json").write_text(json.dumps(record, indent=1))
+    save_rgb(figure, path)
 
 
 def _people_maps(people: Sequence[PersonParse], parts: int, size: tuple[int, int], factor: np.ndarray) -> np.ndarray:
