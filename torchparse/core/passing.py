@@ -115,12 +115,17 @@ def descend(
     batch = torch.arange(batch_size, device=root.device).repeat(n)
     states: list[Tensor] = [root_states] * pairwise.num_parts
     for i in pairwise.order[1:]:
-        # queries with one image and one parent state share the conditional: computed once for
-        # each distinct pair (samples of a peaked posterior repeat their parents' states)
-        first, rows = _distinct(batch, states[pairwise.parents[i]], root.shape[1:])
-        scores, origin = pairwise.conditional(i, beliefs[i], batch[first], states[pairwise.parents[i]][first])
-        local = _unravel(semiring.select_rows(scores.flatten(1), rows, generator), scores.shape[1:])
-        states[i] = local + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1).index_select(0, rows)
+        parent = states[pairwise.parents[i]]
+        if n == 1:  # one query per image: nothing to share
+            scores, origin = pairwise.conditional(i, beliefs[i], batch, parent)
+            chosen = semiring.select(scores.flatten(1), 1, generator)[:, 0]
+        else:
+            # queries with one image and one parent state share the conditional: computed once
+            # for each distinct pair (samples of a peaked posterior repeat their parents' states)
+            first, rows = _distinct(batch, parent, root.shape[1:])
+            scores, origin = pairwise.conditional(i, beliefs[i], batch[first], parent[first])
+            chosen, origin = semiring.select_rows(scores.flatten(1), rows, generator), origin.index_select(0, rows)
+        states[i] = _unravel(chosen, scores.shape[1:]) + torch.cat([torch.zeros_like(origin[:, :1]), origin], 1)
     return torch.stack(states, 1).reshape(n, batch_size, pairwise.num_parts, 3)
 
 

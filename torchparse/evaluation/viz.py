@@ -520,6 +520,8 @@ def _legend(
 
 def save_rgb(image: np.ndarray, path: str | Path, what: str = "the image") -> Path:
     """Write an RGB uint8 image with OpenCV; raises :class:`OSError` naming ``what`` if it cannot.
+    A PNG is written with the "up" filter at zlib level 1: on the parse command's pictures about
+    a third smaller than OpenCV's default and a little faster to write (lossless all the same).
 
     Examples:
         >>> import tempfile
@@ -536,7 +538,9 @@ def save_rgb(image: np.ndarray, path: str | Path, what: str = "the image") -> Pa
     """
     path = Path(path)
     try:
-        ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        png = path.suffix.lower() == ".png"
+        options = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP, cv2.IMWRITE_PNG_COMPRESSION, 1] if png else []
+        ok = cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), options)
     except cv2.error as error:
         raise OSError(f"could not write {what} to {path}: {error}") from error
     if not ok:
