@@ -230,10 +230,17 @@ class LogSemiring(Semiring):
         """
         weights = torch.exp(scores - scores.amax(1, keepdim=True)).to(torch.float64)
         cdf = weights.cumsum(1)
-        u = torch.rand(rows.shape[0], 1, generator=generator, dtype=torch.float64, device=scores.device)
-        own = cdf.index_select(0, rows)
-        index = torch.searchsorted(own, u * own[:, -1:], right=True)
-        return index[:, 0].clamp_max(scores.shape[1] - 1)
+        u = torch.rand(rows.shape[0], generator=generator, dtype=torch.float64, device=scores.device)
+        # each row's queries searched in its own cdf: their targets laid out (U, most queries of a
+        # row), not each query's copy of its row (a copy of N wide rows cost more than the rest)
+        count = torch.bincount(rows, minlength=cdf.shape[0])
+        order = torch.argsort(rows, stable=True)
+        rank = torch.empty_like(rows)
+        rank[order] = torch.arange(len(rows), device=rows.device) - (count.cumsum(0) - count)[rows[order]]
+        targets = cdf.new_zeros(cdf.shape[0], int(count.max()))
+        targets[rows, rank] = u * cdf[rows, -1]
+        index = torch.searchsorted(cdf, targets, right=True)[rows, rank]
+        return index.clamp_max(scores.shape[1] - 1)
 
 
 class DeferredChecks:
