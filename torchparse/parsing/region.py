@@ -15,7 +15,7 @@ Convention:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -114,13 +114,22 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     for i, rot in enumerate(rotators):
         reach = -(-max(rot.canvas_size) // step)
         groups.setdefault(tuple(fast_length(n + reach) for n in marginals.shape[-2:]), []).append(i)
+    num_t, dtype, device = crf.num_orientations, marginals.dtype, marginals.device
+
+    def masks(i: int) -> Tensor:
+        # the rotated rectangles depend on the part alone, their spectra on the grid too: kept
+        # apart, so that a photo of a new size computes the spectra alone
+        key = (rotators[i].size, num_t, dtype, device)
+        return crf.cache.get(("rectangle masks", i), lambda: rectangle_masks(*key), key=key)
+
     maps: list[Tensor] = [marginals] * crf.num_parts
     for size, members in groups.items():
         # a run of consecutive parts is a view, not a copy
         run = members == list(range(members[0], members[0] + len(members)))
         chosen = marginals[:, members[0] : members[-1] + 1] if run else marginals[:, members]
         kept = crf.cache, ("mask spectra", members[0])  # a slot per run's first part: at most K
-        painted = _painted(chosen, tuple(rotators[i].size for i in members), step, size, kept)
+        sizes = tuple(rotators[i].size for i in members)
+        painted = _painted(chosen, sizes, step, size, kept, lambda m=members: [masks(i) for i in m])
         for j, i in enumerate(members):
             ay, ax = rotators[i].anchor
             # painted[y + ay, x + ax] covers image pixel (y, x); pad if the grid stops short of the image
@@ -129,11 +138,19 @@ def parse_maps(marginals: Tensor, crf: TreeCRF, image_size: tuple[int, int]) -> 
     return torch.stack(maps, 1).clamp(0.0, 1.0)
 
 
-def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int], kept: tuple[Cache, tuple]) -> Tensor:
-    """Marginals ``(B, K, T, H', W')`` scattered through their parts' rectangles (``sizes``) on the
-    circular grid ``size`` = ``(P, Q)``: ``(B, K, s*P, s*Q)``, anchors at the origin. The
-    rectangles' spectra depend on nothing learned: they are kept in ``kept``, a cache (the
-    model's) and its slot, for the next call on the same grid.
+def _painted(
+    marginals: Tensor,
+    sizes: tuple,
+    step: int,
+    size: tuple[int, int],
+    kept: tuple[Cache, tuple],
+    masks: Callable[[], list[Tensor]],
+) -> Tensor:
+    """Marginals ``(B, K, T, H', W')`` scattered through their parts' rectangles (``sizes``, each
+    ``(h, w)``; ``masks()``: their :func:`rectangle_masks`) on the circular grid ``size`` =
+    ``(P, Q)``: ``(B, K, s*P, s*Q)``, anchors at the origin. The rectangles' spectra depend on
+    nothing learned: they are kept in ``kept``, a cache (the model's) and its slot, for the next
+    call on the same grid.
 
     Polyphase: pixel ``(s*u + a, s*v + b)`` sees the marginals convolved with the mask's ``(a, b)``
     phase ``mask[s*m + a, s*n + b]``, so every transform runs on the state grid, not the ``s^2``
@@ -144,7 +161,7 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int], 
     cache, slot = kept
     masks = cache.get(  # (T, K, s*s, P, Q')
         slot,
-        lambda: _mask_spectra(sizes, num_t, step, size, marginals.dtype, marginals.device),
+        lambda: _mask_spectra(masks(), step, size),
         key=(sizes, num_t, step, size, marginals.dtype, marginals.device),
     )
     # the sum over orientations in place, one orientation at a time (memory-bound on the masks'
@@ -156,15 +173,12 @@ def _painted(marginals: Tensor, sizes: tuple, step: int, size: tuple[int, int], 
     return painted.permute(0, 1, 4, 2, 5, 3).reshape(batch, parts, size[0] * step, size[1] * step)
 
 
-def _mask_spectra(
-    parts: tuple, num_t: int, step: int, size: tuple[int, int], dtype: torch.dtype, device: torch.device
-) -> Tensor:
-    """Spectra of the polyphase components of every part's rectangles: ``(T, K, s*s, P, Q//2 + 1)``;
-    ``parts`` holds each part's ``(h, w)``."""
+def _mask_spectra(masks: list[Tensor], step: int, size: tuple[int, int]) -> Tensor:
+    """Spectra of the polyphase components of every part's rectangles ``masks`` (each
+    ``(T, Hc, Wc)``): ``(T, K, s*s, P, Q//2 + 1)``."""
     spectra = []
     with torch.no_grad():
-        for part_size in parts:
-            mask = rectangle_masks(part_size, num_t, dtype, device)
+        for mask in masks:
             phases = [mask[:, a::step, b::step] for a in range(step) for b in range(step)]
             spectra.append(torch.stack([torch.fft.rfft2(p, s=size) for p in phases], 1))  # (T, s*s, P, Q')
         return torch.stack(spectra, 1).contiguous()
