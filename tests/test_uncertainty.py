@@ -9,6 +9,8 @@ from helpers import brute_force, make_crf
 import torchparse as tp
 from torchparse.core import passing
 from torchparse.core.distribution import part_confidence
+from torchparse.data import SyntheticFigures
+from torchparse.testing import toy_parser
 
 F64 = torch.float64
 
@@ -160,3 +162,24 @@ def test_the_parse_command_writes_the_uncertainty_and_a_report_figure(tmp_path):
     assert small.shape[1] == 3 * 120 + 2 * 4  # three panels at the photo's size, no samples panel
     with pytest.raises(SystemExit, match="--scale"):
         parse_main([str(tmp_path / "photo.png"), "--out", str(out), "--scale", "0"])
+
+
+@pytest.mark.parametrize("iterations", [0, 1])
+def test_a_parse_runs_no_downward_pass_for_its_final_pose(monkeypatch, iterations):
+    """The final iteration's marginals are computed when first read: a parse read for its pose,
+    log Z and samples alone (the parse command's JSON) runs the downward pass only for the
+    iterations before it (their colour models), and reading them afterwards gives the very
+    marginals of a parse that reads them at once."""
+    parser = toy_parser()
+    image = SyntheticFigures(1, image_size=(24, 20), part_tree=parser.edge_model.tree)[0].image
+    eager = parser([image], iterations)[-1].marginals
+    calls = {"downward": 0}
+    real = passing.downward
+    monkeypatch.setattr(
+        "torchparse.core.distribution.downward",
+        lambda *a: calls.__setitem__("downward", calls["downward"] + 1) or real(*a),
+    )
+    final = parser([image], iterations)[-1]
+    _ = final.argmax, final.log_partition, final.distribution.sample(2)
+    assert calls["downward"] == iterations
+    assert torch.equal(final.marginals, eager) and calls["downward"] == iterations + 1

@@ -582,6 +582,7 @@ def _parse_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None
     _warn_outside(path, model.tree, final.joints[0], image.shape[:2], parser.figure_height)
     note = _confidence_note(path, f"entropy {entropy:.1f} nats", confidence, low)
     if args.picture:
+        maps = shown_parse_maps(parser, final, image.shape[:2])[0]
         samples = None
         if args.samples:
             # drawn from the final posterior alone, from the upward beliefs its marginals computed
@@ -591,7 +592,7 @@ def _parse_and_write(run: _Run, path: str, image: np.ndarray, stem: str) -> None
         scale = figure_scale(image.shape[0]) if args.scale is None else args.scale
         figure = parse_figure(
             image,
-            shown_parse_maps(parser, final, image.shape[:2])[0],
+            maps,
             final.axes[0],
             samples,
             names=model.tree.names,

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
+from ..core.distribution import PoseDistribution
 from ..core.repulsion import Repulsion
 from ..data.prepared import Prepared, pad_batch, tracked_batches
 from ..unary.features import EdgeFeatures
@@ -320,12 +321,12 @@ class IterativeParser(nn.Module):
         results = []
         for iteration in range(iterations + 1):
             posterior = model.crf.distribution(phi)
-            with record_function("torchparse.sum_product"):
-                marginals = posterior.marginals
-            maps = _ParseMaps(marginals, model, valid)
+            maps = _ParseMaps(posterior, model, valid)
             results.append(self._result(iteration, model, posterior, maps, labels, num_samples, truth, generator))
             if iteration == iterations:
-                break
+                break  # the final marginals when first read (a pose alone needs no downward pass)
+            with record_function("torchparse.sum_product"):
+                marginals = posterior.marginals
             coverage = maps()  # timed as its own stage
             with record_function("torchparse.colour_models"):
                 labels, region_input = self.region_features(edge_features, rgb, sizes, marginals, model, coverage)
@@ -456,17 +457,18 @@ class IterativeParser(nn.Module):
 
 
 class _ParseMaps:
-    """The parse maps of one iteration's marginals, computed once: ``maps()`` as the colour
-    models need them, ``maps.inside()`` zeroed outside each image."""
+    """The parse maps of one iteration's marginals (``posterior``'s), computed once: ``maps()`` as
+    the colour models need them, ``maps.inside()`` zeroed outside each image."""
 
-    def __init__(self, marginals: Tensor, model: PoseModel, valid: Tensor) -> None:
-        self.marginals, self.model, self.valid = marginals, model, valid
+    def __init__(self, posterior: PoseDistribution, model: PoseModel, valid: Tensor) -> None:
+        self.posterior, self.model, self.valid = posterior, model, valid
         self.maps: Tensor | None = None
 
     def __call__(self) -> Tensor:
         if self.maps is None:
+            marginals = self.posterior.marginals
             with record_function("torchparse.parse_maps"):
-                self.maps = self.model.parse_maps(self.marginals, tuple(self.valid.shape[-2:]))
+                self.maps = self.model.parse_maps(marginals, tuple(self.valid.shape[-2:]))
         return self.maps
 
     def inside(self) -> Tensor:
