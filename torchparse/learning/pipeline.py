@@ -313,9 +313,20 @@ def _reachable_poses(model: PoseModel, data: Prepared) -> Prepared:
         logger.warning(
             "%d training images are left out: their labelled poses lie outside the model's support (%s)",
             len(bad),
-            ", ".join(data.names[i] for i in sorted(bad)),
+            _some_names([data.names[i] for i in sorted(bad)]),
         )
     return subset(data, [i for i in range(len(data)) if i not in bad])
+
+
+def _some_names(names: list[str], most: int = 10) -> str:
+    """The first ``most`` of ``names`` and how many more (a log line, not a page of names).
+
+    Examples:
+        >>> _some_names(list("abc"), 2)
+        'a, b and 1 more'
+    """
+    shown = ", ".join(names[:most])
+    return shown if len(names) <= most else f"{shown} and {len(names) - most} more"
 
 
 # the settings an --init checkpoint must share with the run: what its weights and geometry mean
