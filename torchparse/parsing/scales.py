@@ -63,7 +63,7 @@ logger = logging.getLogger(__name__)
 # docs/usage.md): the least detection score kept (nats), the largest intersection over union of
 # two people's boxes, and the region each person is re-parsed in (its box widened on every side
 # by this fraction of its longer side).
-PEOPLE_THRESHOLD = 65.0
+PEOPLE_THRESHOLD = 80.0
 PEOPLE_OVERLAP = 0.5
 REGION_MARGIN = 0.25
 # The box of a person (ScaleSearch.people): its joints' box widened on every side by this fraction
