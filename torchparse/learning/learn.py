@@ -244,6 +244,7 @@ def train(
     progress: Callable | None = None,
     extra_payload: dict | None = None,
     augment: Callable | None = None,
+    check_poses: bool = True,
 ) -> list[float]:
     """Fit the model's CRF parameters by minimising the mean of -log P(L_gt | I).
 
@@ -263,6 +264,10 @@ def train(
             drawn afresh for every batch from a generator seeded by the step (so that a resumed
             run draws the same); an example whose transformed pose leaves the model's support
             is used as it is.
+        check_poses: first check every training pose against the model
+            (:func:`check_training_poses`); ``False`` only for data just filtered with
+            :func:`unreachable_poses` against this very model (the check costs minutes on tens of
+            thousands of images).
 
     Returns:
         The mean training loss of every epoch (including those before a resume).
@@ -284,7 +289,8 @@ def train(
         >>> train(model, data, TrainConfig(epochs=1, batch_size=4))[0] > 0  # one epoch's mean -log P(L_gt | I)
         True
     """
-    check_training_poses(model, data)
+    if check_poses:
+        check_training_poses(model, data)
     optimizer = _optimizer(model, config)
     rank, world = _rank_and_world()
     net = _SummedLoss(model)

@@ -229,6 +229,7 @@ def train_pipeline(config: PipelineConfig, progress: Callable | None = None) -> 
         progress,
         payload,
         augment=config.augment,
+        check_poses=False,  # _reachable_poses has just checked them against this model
     )
     logger.info("edge model: %s (losses per epoch: %s)", edge_path, ", ".join(f"{h:.3f}" for h in edge_history))
     if rank == 0:
