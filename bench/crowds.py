@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pretrained", default="people", help="shipped model of scale-search (default: %(default)s)")
     p.add_argument("--checkpoint", default=None, help="a train.py checkpoint instead of --pretrained")
     p.add_argument(
-        "--mirror-detections",
+        "--mirror-first-pass",
         choices=("on", "off"),
         default=None,
         help="people: the detection pass reads the mirror-averaged responses (default: ScaleSearch's own)",
@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         # process-wide settings: only where the model runs (the scoring alone leaves torch as it is)
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
-        options = {} if args.mirror_detections is None else {"mirror_detections": args.mirror_detections == "on"}
+        options = {} if args.mirror_first_pass is None else {"mirror_first_pass": args.mirror_first_pass == "on"}
         parser = tp.pretrained(args.pretrained) if args.checkpoint is None else parser_of(args.checkpoint)
         search = tp.ScaleSearch(parser, **options)
         settings = {
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             seconds.append(time.perf_counter() - start)
             logging.getLogger("crowds").info("%s: %.1f s", name, seconds[-1])
         what = (
-            f"ScaleSearch({args.checkpoint or args.pretrained}, mirror_detections={search.mirror_detections})"
+            f"ScaleSearch({args.checkpoint or args.pretrained}, mirror_first_pass={search.mirror_first_pass})"
             f".people({settings})"
             if args.predictor == "people"
             else f"ScaleSearch({args.pretrained}), one detection per canvas (its MAP person)"

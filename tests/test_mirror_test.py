@@ -75,7 +75,7 @@ def test_people_detections_read_the_mirror_average_only_when_asked():
     parser.mirror_test = False
     plain = tp.ScaleSearch(parser)._detections(photo, 150.0, -np.inf, 8)[0]
     parser.mirror_test = True
-    mirrored = tp.ScaleSearch(parser, mirror_detections=True)._detections(photo, 150.0, -np.inf, 8)[0]
+    mirrored = tp.ScaleSearch(parser, mirror_first_pass=True)._detections(photo, 150.0, -np.inf, 8)[0]
     own = tp.ScaleSearch(parser)._detections(photo, 150.0, -np.inf, 8)[0]
     assert not np.allclose(np.sort(plain), np.sort(mirrored))  # the two passes differ on this photo
     np.testing.assert_allclose(own, plain, rtol=1e-5)  # and by default they are the photo's own responses

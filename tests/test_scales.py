@@ -165,9 +165,10 @@ def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():
     photo = np.random.default_rng(0).integers(0, 256, (240, 160, 3), dtype=np.uint8)
     parser = tp.pretrained("people")
     full = tp.ScaleSearch(parser, reparse_scales=None)(photo, iterations=1, num_samples=4)
-    edge = tp.ScaleSearch(parser)(photo, iterations=0)
+    edge = tp.ScaleSearch(parser, reparse_scales=None)(photo, iterations=0)
     generator = torch.Generator().manual_seed(0)
-    cascade = tp.ScaleSearch(parser, reparse_scales=2)(photo, iterations=1, num_samples=40, generator=generator)
+    search = tp.ScaleSearch(parser, reparse_scales=2, mirror_first_pass=True)  # the first pass: the edge model's own
+    cascade = search(photo, iterations=1, num_samples=40, generator=generator)
     assert len(full.person_heights) == 4 and full.reparsed.tolist() == [0, 1, 2, 3]
     assert full.edge_scale_posterior is None
     kept = cascade.reparsed
@@ -186,6 +187,39 @@ def test_the_cascade_reparses_the_scales_most_probable_under_the_edge_model():
     assert isinstance(cascade, tp.ParseResult) and isinstance(cascade.distribution, tp.ScaleMixture)
     with pytest.raises(ValueError, match="reparse_scales must be >= 1"):
         tp.ScaleSearch(parser, reparse_scales=0)
+
+
+def test_a_model_without_re_parses_is_a_cascade_too():
+    """At ``iterations=0`` the first pass's log Z at every scale picks the scales parsed whole
+    (the MAP, the samples, the entropy and the maps): with ``mirror_first_pass`` it is the model
+    itself, and over the scales kept the posterior is the full search's, renormalised; by default
+    it reads the photo's own responses (the scales kept are parsed with the mirror average)."""
+    photo = np.random.default_rng(1).integers(0, 256, (240, 160, 3), dtype=np.uint8)
+    parser = tp.pretrained("people")
+    assert parser.mirror_test
+    full = tp.ScaleSearch(parser, reparse_scales=None)(photo, iterations=0, entropy=True)
+    cascade = tp.ScaleSearch(parser, reparse_scales=2, mirror_first_pass=True)(photo, iterations=0, entropy=True)
+    kept = cascade.reparsed
+    assert full.reparsed.tolist() == [0, 1, 2, 3] and full.edge_scale_posterior is None
+    assert kept.tolist() == sorted(full.scale_posterior[0].topk(2).indices.tolist())
+    torch.testing.assert_close(cascade.edge_scale_posterior, full.scale_posterior.double(), rtol=1e-4, atol=1e-6)
+    full_kept = full.scale_posterior[0, kept]
+    torch.testing.assert_close(cascade.scale_posterior[0, kept], full_kept / full_kept.sum())
+    best = int(full.map_scale[0])
+    assert best in kept.tolist() and int(cascade.map_scale[0]) == best
+    np.testing.assert_allclose(cascade.joints, full.joints, atol=1e-4)
+
+    default = tp.ScaleSearch(parser, reparse_scales=2)(photo, iterations=0)
+    parser.mirror_test = False
+    try:
+        plain = tp.ScaleSearch(parser, reparse_scales=None)(photo, iterations=0)
+    finally:
+        parser.mirror_test = True
+    torch.testing.assert_close(default.edge_scale_posterior, plain.scale_posterior.double(), rtol=1e-4, atol=1e-6)
+    kept = default.reparsed  # the scales kept are parsed with the mirror average, as the full search's
+    assert kept.tolist() == sorted(plain.scale_posterior[0].topk(2).indices.tolist())
+    full_kept = full.scale_posterior[0, kept]
+    torch.testing.assert_close(default.scale_posterior[0, kept], full_kept / full_kept.sum())
 
 
 @pytest.mark.skipif(not PARSE_DIR.is_dir(), reason=f"PARSE not found at {PARSE_DIR}")

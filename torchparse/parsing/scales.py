@@ -467,23 +467,28 @@ class ScaleSearch(nn.Module):
         scale_bias: ``beta`` of a prior ``f_s ** beta`` over the resize factors, a calibration: a
             model's scores grow with the enlargement of an image beyond what its extra positions
             explain, so that without it the search prefers people smaller than they are
-            (``beta < 0`` corrects that; 0: none). The default, -6, was chosen on PARSE and LSP
+            (``beta < 0`` corrects that; 0: none). The default, -4, was chosen on PARSE and LSP
             validation images set into canvases 1, 2 and 3 times their size (people filling a
-            third of the photo to all of it); see the README.
-        reparse_scales: a cascade: the region model re-parses only the ``k`` scales most probable
-            under the edge model alone (its log Z at every scale, from its upward pass, with the
-            same weights ``w_s``); the other scales get weight 0, so that the mixture is exact
-            over the scales kept. ``None``: the whole pipeline at every scale. The default, 1,
-            was chosen on the validation canvases of ``scale_bias``: as accurate as the whole
-            pipeline at every scale there (see the README), and the posterior over scales that
-            chose it is :attr:`ScaleParse.edge_scale_posterior`.
-        mirror_detections: whether :meth:`people`'s detection pass over the pyramid reads the
-            responses averaged with the mirror image's when the parser's ``mirror_test`` is on
-            (twice the CNN's cost at every scale); each person's own parse reads them either way.
-            The default, off, was chosen on the validation canvases of ``bench/crowds.py``
-            (``--limit 3``, 60 people): recall 85.0 % either way, average precision 81.5 against
-            79.6 %, strict PCP of the people found 41.2 against 41.0 %, in 6.6 s a canvas against 20.5
-            (medians, one thread, beside other work).
+            third of the photo to all of it; ``bench/scale_canvases.py --sweep``, see
+            docs/usage.md).
+        reparse_scales: a cascade: the whole pipeline parses only the ``k`` scales most probable
+            under a first pass (the edge model's log Z at every scale, from its upward pass, with
+            the same weights ``w_s``); the other scales get weight 0, so that the mixture is
+            exact over the scales kept. With no re-parse (``iterations=0``, the people model's)
+            only the kept scales compute the rest of a parse (the MAP, the samples, the entropy
+            and the maps). ``None``: the whole pipeline at every scale. The default, 1, was
+            chosen on the validation canvases of ``scale_bias``, and the posterior over scales
+            that chose it is :attr:`ScaleParse.edge_scale_posterior`.
+        mirror_first_pass: whether the passes over the whole pyramid (the cascade's first pass,
+            :meth:`people`'s detection pass) read the responses averaged with the mirror image's
+            when the parser's ``mirror_test`` is on (twice the CNN's cost at every scale); the
+            scales and people parsed whole read them either way. The default, off, was chosen on
+            validation canvases: the cascade's choice of scale as accurate (strict PCP 57.4 %
+            against 57.2 % with the mirror, at their best scale biases, on the canvases of
+            ``scale_bias``), and the people found as well (``bench/crowds.py --limit 3``, 60
+            people: recall 85.0 % either way, average precision 81.5 against 79.6 %, strict PCP of
+            the people found 41.2 against 41.0 %, in 6.6 s a canvas against 20.5; one thread,
+            beside other work).
 
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
@@ -511,9 +516,9 @@ class ScaleSearch(nn.Module):
         reference_height: float | None = None,
         maps_side: int = 1024,
         confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
-        scale_bias: float = -6.0,
+        scale_bias: float = -4.0,
         reparse_scales: int | None = 1,
-        mirror_detections: bool = False,
+        mirror_first_pass: bool = False,
     ) -> None:
         super().__init__()
         low, high = heights
@@ -536,7 +541,7 @@ class ScaleSearch(nn.Module):
         self.confidence_window = confidence_window
         self.scale_bias = float(scale_bias)
         self.reparse_scales = reparse_scales
-        self.mirror_detections = bool(mirror_detections)
+        self.mirror_first_pass = bool(mirror_first_pass)
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
         """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
@@ -775,7 +780,7 @@ class ScaleSearch(nn.Module):
         scores, boxes, people = [], [], []
         for h in heights:
             resized, features, _, sizes = self._inputs(image, h)
-            responses = self.parser.edge_responses(features) if self.mirror_detections else edge.responses(features)
+            responses, _ = self._first_pass_responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             # log w_s + log(S H W): the scale's prior and location normalisation per photo pixel
             offset = self.detection_score(0.0, edge, size, sizes[0])
@@ -800,23 +805,30 @@ class ScaleSearch(nn.Module):
         probable scales, each with its prepared inputs and edge responses for the whole pipeline
         (only those are kept: at most ``reparse_scales`` scales' responses in memory), and the
         edge model's posterior ``(1, S)`` over the scales."""
-        if iterations == 0 or self.reparse_scales is None or self.reparse_scales >= len(heights):
+        if self.reparse_scales is None or self.reparse_scales >= len(heights):
             return None, None
         edge = self.parser.edge_model
         log_partitions, log_weights, kept = [], [], {}
         for k, h in enumerate(heights):
             resized, features, rgb, sizes = self._inputs(image, h)
-            responses = self.parser.edge_responses(features)
+            responses, the_parses = self._first_pass_responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             log_partitions.append(float(edge.crf.distribution(support).log_partition[0]))
             log_weights.append(self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
-            kept[k] = (resized, features, rgb, sizes, responses)
+            kept[k] = (resized, features, rgb, sizes, responses if the_parses else None)
             if len(kept) > self.reparse_scales:
                 del kept[min(kept, key=lambda j: log_partitions[j] + log_weights[j])]
         posterior = MixtureDistribution.posterior_of(
             torch.tensor([log_partitions], dtype=torch.float64), torch.tensor([log_weights], dtype=torch.float64)
         )
         return kept, posterior
+
+    def _first_pass_responses(self, features: Tensor) -> tuple[Tensor, bool]:
+        """The edge responses a pass over the whole pyramid reads (see ``mirror_first_pass``), and
+        whether they are those the parse itself reads."""
+        if self.mirror_first_pass or not self.parser.mirror_test:
+            return self.parser.edge_responses(features), True
+        return self.parser.edge_model.responses(features), False
 
     def _inputs(self, image: np.ndarray, height: float) -> tuple[np.ndarray, Tensor, Tensor, list]:
         """The photo resized for people ``height`` pixels tall, and the parser's inputs of it on the
