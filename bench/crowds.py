@@ -26,6 +26,7 @@ The predictions scored are one of:
     python bench/crowds.py --predictor people --limit 3 --sweep 60,65,70
     python bench/crowds.py --write-canvases /tmp/crowds --predictor truth
     python bench/crowds.py --predictions found.json --json table.json
+    python bench/crowds.py --predictor people --test --limit 10   # PARSE test canvases: once, at the end
 
 Every canvas (20 + 10 + 7 + 5 of PARSE, 100 + 50 + 34 + 25 of LSP: each validation image once per
 count) takes 5 to 7 s with ``scale-search`` on one thread of a shared two-core machine (a full run
@@ -59,13 +60,19 @@ BOX_MARGIN = 0.1  # the people's boxes: their joints' box widened by a tenth of 
 COLUMNS = ("images", "people", "detections", "recall", "precision", "ap", "pcp", "pcp_found")
 
 
-def validation_canvases(data: Path, limit: int | None = None, size=SIZE, seed: int = 0) -> list[tuple[str, int, list]]:
+def validation_canvases(
+    data: Path, limit: int | None = None, size=SIZE, seed: int = 0, test: bool = False
+) -> list[tuple[str, int, list]]:
     """``(set, n, [(name, crowd), ...])`` for PARSE and LSP and n = 1..4: ``ceil(images / n)``
-    canvases of n people each (every validation image once per n), at most ``limit``."""
-    sources = {
-        "PARSE": ImageRange(ParseDataset(data / "PARSE", split="train"), 80, 100),
-        "LSP": ImageRange(LSPDataset(data / "lsp-train", split="train"), 900, 1000),
-    }
+    canvases of n people each (every validation image once per n), at most ``limit``; with
+    ``test``, of the PARSE test images (101..305) alone, made the same way."""
+    if test:
+        sources = {"PARSE-test": ParseDataset(data / "PARSE", split="test")}
+    else:
+        sources = {
+            "PARSE": ImageRange(ParseDataset(data / "PARSE", split="train"), 80, 100),
+            "LSP": ImageRange(LSPDataset(data / "lsp-train", split="train"), 900, 1000),
+        }
     out = []
     for s, (name, source) in enumerate(sources.items()):
         for n in COUNTS:
@@ -170,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         help="people: the detection pass reads the mirror-averaged responses (default: ScaleSearch's own)",
     )
     p.add_argument("--limit", type=int, default=None, help="canvases per data set and count (default: all)")
+    p.add_argument(
+        "--test", action="store_true", help="canvases of the PARSE test images instead (report once, at the end)"
+    )
     p.add_argument("--seed", type=int, default=0, help="canvases' seed (default: %(default)s)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     p.add_argument("--write-canvases", type=Path, default=None, help="write the canvases' images here")
@@ -187,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"--limit must be >= 1, got {args.limit}", file=sys.stderr)
         return 1
     logging.basicConfig(level=logging.WARNING)
-    sets = validation_canvases(args.data, args.limit, seed=args.seed)
+    sets = validation_canvases(args.data, args.limit, seed=args.seed, test=args.test)
     if args.write_canvases:
         args.write_canvases.mkdir(parents=True, exist_ok=True)
         for _, _, canvases in sets:
