@@ -166,7 +166,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--containment", type=float, default=None, help="people: the suppression's containment limit")
     p.add_argument("--max-people", type=int, default=None, help="people: at most this many per canvas")
     p.add_argument("--region-margin", type=float, default=None, help="people: the widening of each person's region")
-    p.add_argument("--refine-heights", type=int, default=None, help="people: heights each re-parse searches")
     p.add_argument("--predictions", type=Path, default=None, help="score this predictions file instead")
     p.add_argument("--pretrained", default="people", help="shipped model of scale-search (default: %(default)s)")
     p.add_argument("--checkpoint", default=None, help="a train.py checkpoint instead of --pretrained")
@@ -219,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         search = tp.ScaleSearch(parser, **options)
         settings = {
             key: value
-            for key in ("threshold", "overlap", "containment", "max_people", "region_margin", "refine_heights")
+            for key in ("threshold", "overlap", "containment", "max_people", "region_margin")
             if (value := getattr(args, key)) is not None
         }
         found = {}

@@ -182,16 +182,3 @@ def test_one_person_is_the_single_person_record(toy_checkpoint, tmp_path, scale_
     else:  # the photo is taller than 2.5 figures: searched by default
         joints = tp.ScaleSearch(parser)(two_bars(), 10.0 if scale_search else None).joints[0]
     assert np.allclose([record["joints"][k] for k in ("a", "b", "c")], joints)
-
-
-def test_a_refined_reparse_searches_heights_about_the_detections_and_reports_its_own(search):
-    photo = two_bars()
-    plain = search.people(photo, person_height=10.0, threshold=10.0, iterations=0)
-    refined = search.people(photo, person_height=10.0, threshold=10.0, iterations=0, refine_heights=3)
-    assert len(refined) == len(plain) == 2
-    for p in refined:
-        np.testing.assert_allclose(p.parse.person_heights.tolist(), [10 * 2**0.25, 10.0, 10 * 2**-0.25], rtol=1e-5)
-        assert p.person_height == pytest.approx(float(p.parse.person_heights[int(p.parse.map_scale[0])]))
-    assert [p.person_height for p in plain] == [10.0, 10.0]
-    with pytest.raises(ValueError, match="refine_heights must be an odd number"):
-        search.people(photo, person_height=10.0, refine_heights=2)

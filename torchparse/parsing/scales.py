@@ -642,7 +642,6 @@ class ScaleSearch(nn.Module):
         entropy: bool = False,
         region_margin: float = REGION_MARGIN,
         candidates: int = 64,
-        refine_heights: int = 1,
     ) -> list[PersonParse]:
         """Every person of one photo ``(H, W, 3)``, each parsed in its own region at its own
         scale, best first.
@@ -672,10 +671,6 @@ class ScaleSearch(nn.Module):
             iterations, num_samples, generator, entropy: as :meth:`forward`, for each person.
             region_margin: the widening of a person's region, ``>= 0``.
             candidates: the root peaks considered at each scale, best first.
-            refine_heights: the person heights each re-parse searches about its detection's
-                (an odd number ``>= 1``, a quarter octave apart, searched over as :meth:`forward`
-                does; 1: the detection's height alone). The pyramid's scales lie half an octave
-                apart, so a detection's height may be off by a fifth.
 
         Returns:
             The :class:`PersonParse` of each person, by decreasing score.
@@ -701,8 +696,6 @@ class ScaleSearch(nn.Module):
             raise ValueError(f"the photo must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
         if not region_margin >= 0:
             raise ValueError(f"region_margin must be >= 0, got {region_margin}")
-        if refine_heights < 1 or refine_heights % 2 == 0:
-            raise ValueError(f"refine_heights must be an odd number >= 1, got {refine_heights}")
         suppress(np.zeros((0, 4)), np.zeros(0), overlap, containment, max_people)  # checks the settings
         size = image.shape[:2]
         options = {"iterations": iterations, "num_samples": num_samples, "generator": generator, "entropy": entropy}
@@ -717,36 +710,16 @@ class ScaleSearch(nn.Module):
             region = _region(boxes[i], region_margin, size)
             crop = image[region[1] : region[3], region[0] : region[2]]
             try:
-                parse = self._reparse(crop, float(heights[i]), refine_heights, options)
+                parse = self(crop, float(heights[i]), **options)
             except ValueError as err:  # a region at the photo's edge smaller than the model's parts
                 logger.info("a person at %s was not re-parsed: %s", boxes[i].round(1).tolist(), err)
                 continue
-            height = float(parse.person_heights[int(parse.map_scale[0])])  # the detection's, or refined
-            person = self._person(parse, float(scores[i]), height, region, size)
+            person = self._person(parse, float(scores[i]), float(heights[i]), region, size)
             if not clashes(person.box, [p.box for p in kept], overlap, containment):
                 kept.append(person)
             if max_people is not None and len(kept) == max_people:
                 break
         return kept
-
-    def _reparse(self, crop: np.ndarray, height: float, count: int, options: dict) -> ScaleParse:
-        """One person's parse in its region ``crop``: at ``height`` alone, or searched over
-        ``count`` heights a quarter octave apart about it."""
-        if count == 1:
-            return self(crop, height, **options)
-        reach = 2 ** ((count // 2) / 4)
-        local = ScaleSearch(
-            self.parser,
-            (height / reach / crop.shape[0], height * reach / crop.shape[0]),
-            scales_per_octave=4,
-            max_upsampling=self.max_upsampling,
-            reference_height=self.reference_height,
-            maps_side=self.maps_side,
-            confidence_window=self.confidence_window,
-            scale_bias=self.scale_bias,
-            reparse_scales=self.reparse_scales,
-        )
-        return local(crop, **options)
 
     @staticmethod
     def figure_score(found: ScaleParse, size: tuple[int, int]) -> float:
