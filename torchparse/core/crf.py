@@ -31,9 +31,10 @@ class TreeCRF(nn.Module):
         num_orientations: ``T``.
         stride: state-grid step in feature pixels; the grid is ``H' = ceil(H / stride)`` by
             ``W' = ceil(W / stride)``, state ``(y, x)`` sitting on pixel ``(stride*y, stride*x)``.
-        num_bins, bin_size: the pairwise bin grid (see :class:`Part`): an int, a pair ``(y, x)``,
+        num_bins: the pairwise bin grid (see :class:`Part`): an int, a pair ``(y, x)``,
             or a list with one of those per part (the root's entry is ignored; on a two-part tree a
             list of two ints is read as one pair, so give per-part values as pairs there).
+        bin_size: the size of a pairwise bin in state cells, given as ``num_bins`` is.
         angle_bin_size: orientation steps per angular bin.
         part_channels: optionally, for each part the feature channels it reads (a part's filter
             then has ``len(part_channels[i])`` channels); by default every part reads all ``C``.

@@ -27,8 +27,9 @@ class BinnedPairwise:
 
     Args:
         parents: ``K`` parent indices, ``-1`` for the root (exactly one).
-        alpha_y, alpha_x: per part the weights of its ``n_y`` / ``n_x`` spatial bins (odd
-            counts), ``(n,)`` or ``(B, n)``; ``None`` for the root.
+        alpha_y: per part the weights of its ``n_y`` vertical spatial bins (an odd count),
+            ``(n_y,)`` or ``(B, n_y)``; ``None`` for the root.
+        alpha_x: the same for its ``n_x`` horizontal bins.
         alpha_theta: per part the weights of its ``T / b_theta`` angular bins, ``(T / b_theta,)``
             or ``(B, T / b_theta)``; ``None`` for the root.
         offsets: per part the expected anchor offset from the parent for each parent orientation,

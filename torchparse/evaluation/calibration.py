@@ -347,8 +347,9 @@ def calibration_report(
 
     Args:
         confidence: the probabilities to check (raw, or already calibrated).
-        correct, valid: ``(B, S)`` bool, :func:`~torchparse.evaluation.metrics.strict_pcp` of the
-            parses against the truth.
+        correct: ``(B, S)`` bool, the sticks right by
+            :func:`~torchparse.evaluation.metrics.strict_pcp` of the parses against the truth.
+        valid: ``(B, S)`` bool, the sticks it scored (both ends labelled).
         calibration: its flag threshold and person fraction are read (its maps are not applied).
         names: the ``S`` stick names.
         bins: bins of :func:`expected_calibration_error`.

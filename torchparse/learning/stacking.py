@@ -82,7 +82,8 @@ def out_of_fold_region_data(
     Args:
         data: training examples with their images.
         fold_of: ``(N,)`` fold of every example (see :func:`assign_folds`).
-        train_edge, train_region: the trainers (checkpointing is theirs).
+        train_edge: the edge models' trainer (checkpointing is its own).
+        train_region: the region models' trainer (checkpointing is its own).
         make_parser: the pipeline around an edge model (a fresh region model, the run's features).
         iterations: re-parses the final region model will run.
 

@@ -259,7 +259,8 @@ class IterativeParser(nn.Module):
             images: ``B`` RGB uint8 images ``(H, W, 3)``.
             iterations: region re-parses (default: ``self.iterations``).
             num_samples: poses to draw from each iteration's P(L | I).
-            joints, labelled: optional ground truth ``(B, J, 2)`` / ``(B, J)`` for ``log_prob``.
+            joints: optional ground-truth joints ``(B, J, 2)``, for ``log_prob``.
+            labelled: with ``joints``, which of them are labelled ``(B, J)``.
             generator: random source for the samples (on the models' device).
 
         Examples:

@@ -666,9 +666,13 @@ class ScaleSearch(nn.Module):
             image: the photo, RGB uint8 ``(H, W, 3)``.
             max_people: at most this many people (``None``: every one above ``threshold``).
             threshold: the least detection score (nats).
-            overlap, containment: the suppression's limits, in ``[0, 1]``.
+            overlap: the suppression's limit on two people's boxes' intersection over union, in ``[0, 1]``.
+            containment: the suppression's limit on the intersection over the smaller box, in ``[0, 1]``.
             person_height: the people's height in photo pixels, when known (one scale).
-            iterations, num_samples, generator, entropy: as :meth:`forward`, for each person.
+            iterations: as :meth:`forward`, for each person.
+            num_samples: as :meth:`forward`, for each person.
+            generator: as :meth:`forward`.
+            entropy: as :meth:`forward`, for each person.
             region_margin: the widening of a person's region, ``>= 0``.
             candidates: the root peaks considered at each scale, best first.
 

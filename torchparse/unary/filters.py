@@ -339,7 +339,10 @@ def oriented_filter_responses(
     Args:
         features: ``(B, C, H, W)``.
         filters: ``K`` tensors ``(C_i, h_i, w_i)`` (differentiable).
-        num_orientations, stride, part_channels, method: as for :class:`OrientedFilterBank`.
+        num_orientations: as for :class:`OrientedFilterBank`.
+        stride: as for :class:`OrientedFilterBank`.
+        part_channels: as for :class:`OrientedFilterBank`.
+        method: as for :class:`OrientedFilterBank`.
 
     Returns:
         ``(B, K, T, H', W')``.
