@@ -408,8 +408,9 @@ class PoseModel(nn.Module):
         """
         return self.crf.unaries(self.feature_maps(inputs))
 
-    def mirror_averaged_responses(self, inputs: Tensor) -> Tensor:
-        """:meth:`responses` averaged with those of the mirror image: ``(B, K, T, H', W')``.
+    def mirror_averaged_responses(self, inputs: Tensor, own: Tensor | None = None) -> Tensor:
+        """:meth:`responses` averaged with those of the mirror image: ``(B, K, T, H', W')``;
+        ``own``: the input's own :meth:`responses`, when already computed.
 
         The input is flipped left to right, its responses are flipped back with each part read
         off its mirror part (left and right swapped, the tree's ``symmetric_pairs``) and each
@@ -440,7 +441,7 @@ class PoseModel(nn.Module):
             )
         width = inputs.shape[-1]
         widened = F.pad(inputs, (0, (1 - width) % self.stride, 0, 0), mode="replicate")
-        own = self.responses(inputs)
+        own = self.responses(inputs) if own is None else own
         mirrored = self.responses(widened.flip(-1)).flip(-1)[..., : own.shape[-1]]
         partner = list(range(len(self.tree.names)))
         for a, b in self.tree.symmetric_pairs:

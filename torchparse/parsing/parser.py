@@ -191,12 +191,13 @@ class IterativeParser(nn.Module):
                     figure,
                 )
 
-    def edge_responses(self, edge_features: Tensor) -> Tensor:
+    def edge_responses(self, edge_features: Tensor, own: Tensor | None = None) -> Tensor:
         """The edge model's filter responses ``(B, K, T, H', W')`` to prepared edge features, as
-        every iteration reads them (mirror-averaged with ``mirror_test``)."""
+        every iteration reads them (mirror-averaged with ``mirror_test``); ``own``: the edge
+        model's plain :meth:`~PoseModel.responses` to them, when already computed."""
         if self.mirror_test:
-            return self.edge_model.mirror_averaged_responses(edge_features)
-        return self.edge_model.responses(edge_features)
+            return self.edge_model.mirror_averaged_responses(edge_features, own)
+        return self.edge_model.responses(edge_features) if own is None else own
 
     def region_features(
         self,

@@ -792,13 +792,17 @@ class ScaleSearch(nn.Module):
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
             log_partitions.append(float(edge.crf.distribution(support).log_partition[0]))
             log_weights.append(self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
-            kept[k] = (resized, features, rgb, sizes, responses if the_parses else None)
+            kept[k] = (resized, features, rgb, sizes, responses, the_parses)
             if len(kept) > self.reparse_scales:
                 del kept[min(kept, key=lambda j: log_partitions[j] + log_weights[j])]
         posterior = MixtureDistribution.posterior_of(
             torch.tensor([log_partitions], dtype=torch.float64), torch.tensor([log_weights], dtype=torch.float64)
         )
-        return kept, posterior
+        # a plain first pass's responses are the own half of the kept scales' mirror average
+        return {
+            k: (*inputs, responses if the_parses else self.parser.edge_responses(inputs[1], own=responses))
+            for k, (*inputs, responses, the_parses) in kept.items()
+        }, posterior
 
     def _first_pass_responses(self, features: Tensor) -> tuple[Tensor, bool]:
         """The edge responses a pass over the whole pyramid reads (see ``mirror_first_pass``), and
