@@ -10,11 +10,12 @@ canvas's pixels and the seconds per canvas. This is how ``ScaleSearch``'s defaul
 
 Prints a table (strict PCP %, one row per canvas and data set) and, with ``--json``, writes it.
 
-``--sweep BETA ...`` (Iter 0) parses each canvas once at every height of the pyramid (with the
-test-time mirror and without) and scores every ``scale_bias`` of the list from those parses, for
-each way of choosing the scale (``RULES``: the best MAP score, the cascade's best log Z, the
-cascade's log Z without the mirror), beside the search given the true height (the ceiling of any
-scale prior).
+``--sweep BETA ...`` (Iter 0) runs the cascade's first pass (the edge model's log Z without the
+test-time mirror) once per canvas at every height of a pyramid of twice the default resolution,
+scores every ``scale_bias`` of the list for each way of choosing the scale from it (``RULES``: the
+best of the pyramid, the pyramid refined half a step either side of its best as
+``ScaleSearch(refine=True)``, the best of the finer pyramid) and parses each height picked whole,
+beside the search given the true height.
 """
 
 from __future__ import annotations
@@ -59,55 +60,65 @@ def examples(data: Path, limit: int | None):
             yield name, i, data[i]
 
 
-def scale_records(search: tp.ScaleSearch, image: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
-    """Each height of the pyramid parsed on its own (Iter 0): ``(scores, log_factors, joints)``,
-    the per-scale scores of each rule of :data:`RULES` plus ``log w_s`` without the scale bias
-    (each ``(S,)``), the resize factors' logs ``(S,)`` and the MAP joints in the photo's pixels
-    ``(S, J, 2)`` (all with the parser's own mirror setting; ``plain``: without the mirror)."""
-    parser = search.parser
-    mirror = parser.mirror_test
-    scores: dict[str, list] = {rule: [] for rule in RULES}
-    factors, joints = [], []
-    for height in search.person_heights(image.shape[:2]):
-        found = search(image, person_height=height, iterations=0)
-        scores["MAP"].append(float(found.distribution.max_score[0]))
-        scores["cascade"].append(float(found.distribution.log_partition[0]))
-        parser.mirror_test = False
-        try:
-            plain = search(image, person_height=height, iterations=0)
-        finally:
-            parser.mirror_test = mirror
-        scores["cascade, plain first pass"].append(float(plain.distribution.log_partition[0]))
-        factors.append(math.log(float(found.factors[0])))
-        joints.append(found.joints[0])
-    return {rule: np.array(v) for rule, v in scores.items()}, np.array(factors), np.stack(joints)
+def first_pass_scores(search: tp.ScaleSearch, image: np.ndarray, heights: list[float]) -> dict:
+    """The cascade's first pass at each of ``heights``: ``{height: (log Z_s + log w_s without the
+    scale bias, log f_s)}``, the edge model's plain log Z (the photo's own responses, as
+    ``mirror_first_pass=False``) with the location normalisation, and the resize factor's log."""
+    edge = search.parser.edge_model
+    scores = {}
+    for height in heights:
+        resized, features, _, sizes = search._inputs(image, height)
+        support = edge.with_support(edge.responses(features), sizes, tuple(features.shape[-2:]))
+        log_partition = float(edge.crf.distribution(support).log_partition[0])
+        log_weight = search._log_weight(1, edge, image.shape[:2], sizes[0])
+        scores[height] = (log_partition + log_weight, math.log(resized.shape[0] / image.shape[0]))
+    return scores
 
 
-# how the scale is chosen: the best MAP score over scales (the whole pipeline at every scale), the
-# best log Z (the cascade's first pass), the best log Z without the test-time mirror
-RULES = ("MAP", "cascade", "cascade, plain first pass")
+def chosen_heights(pyramid: list[float], fine: list[float], scores: dict, beta: float, step: float) -> dict[str, float]:
+    """The height each rule of :data:`RULES` picks under ``scale_bias`` ``beta`` (``step``: the
+    pyramid's spacing in octaves)."""
+
+    def value(h: float) -> float:
+        return scores[h][0] + beta * scores[h][1]
+
+    best = max(pyramid, key=value)
+    near = [h for h in fine if abs(math.log2(h / best)) <= step / 2 + 1e-9] if len(pyramid) > 1 else [best]
+    return {"pyramid": best, "refined": max(near, key=value), "twice the resolution": max(fine, key=value)}
+
+
+# how the scale is chosen, each by the cascade's first pass (log Z without the test-time mirror):
+# the best scale of the pyramid; the best of it and the scales half a step either side of it
+# (ScaleSearch(refine=True)); the best of a pyramid of twice the resolution
+RULES = ("pyramid", "refined", "twice the resolution")
 
 
 def sweep(args: argparse.Namespace) -> int:
-    """Score every ``scale_bias`` of ``args.sweep`` and every rule of :data:`RULES` from one parse
-    of each canvas at every height."""
-    search = tp.ScaleSearch(tp.pretrained(args.pretrained), scale_bias=0.0)
+    """Score every ``scale_bias`` of ``args.sweep`` and every rule of :data:`RULES` from one first
+    pass of each canvas at every height of a pyramid of twice the resolution, each picked height
+    then parsed whole (Iter 0, as the search parses the scale it keeps)."""
+    parser = tp.pretrained(args.pretrained)
+    search = tp.ScaleSearch(parser, scale_bias=0.0)
+    fine_search = tp.ScaleSearch(parser, scales_per_octave=2 * search.scales_per_octave)
     correct: dict[tuple[str, int, str], list] = {}
     for name, index, example in examples(args.data, args.limit):
         rng = np.random.default_rng(index)
         for times in args.canvases:
             image, joints = canvas(example.image, example.joints, times, rng)
-            scores, log_factors, poses = scale_records(search, image)
-            candidates = {
-                f"{rule}, {beta:g}": poses[int(np.argmax(scores[rule] + beta * log_factors))]
-                for rule in RULES
+            pyramid = search.person_heights(image.shape[:2])
+            fine = sorted({*pyramid, *fine_search.person_heights(image.shape[:2])}, reverse=True)
+            scores = first_pass_scores(search, image, fine)
+            picks = {
+                f"{rule}, {beta:g}": height
                 for beta in args.sweep
+                for rule, height in chosen_heights(pyramid, fine, scores, beta, 1 / search.scales_per_octave).items()
             }
-            true_height = float(np.ptp(joints[:, 1])) / 0.9  # labelled joints span about 0.9 of the figure
-            candidates["true height"] = search(image, person_height=true_height, iterations=0).joints[0]
-            for key, pose in candidates.items():
-                right, valid = strict_pcp(pose[None], joints[None], labelled=example.labelled[None])
+            picks["true height"] = float(np.ptp(joints[:, 1])) / 0.9  # labelled joints span about 0.9 of the figure
+            poses = {h: search(image, person_height=h, iterations=0).joints[0] for h in set(picks.values())}
+            for key, height in picks.items():
+                right, valid = strict_pcp(poses[height][None], joints[None], labelled=example.labelled[None])
                 correct.setdefault((name, times, key), []).append((int(right.sum()), int(valid.sum())))
+        print(f"{name} {index + 1}", file=sys.stderr, flush=True)
 
     def pcp(counts: list) -> float:
         return 100.0 * sum(r for r, _ in counts) / max(1, sum(n for _, n in counts))

@@ -467,7 +467,7 @@ class ScaleSearch(nn.Module):
         scale_bias: ``beta`` of a prior ``f_s ** beta`` over the resize factors, a calibration: a
             model's scores grow with the enlargement of an image beyond what its extra positions
             explain, so that without it the search prefers people smaller than they are
-            (``beta < 0`` corrects that; 0: none). The default, -4, was chosen on PARSE and LSP
+            (``beta < 0`` corrects that; 0: none). The default, -2, was chosen on PARSE and LSP
             validation images set into canvases 1, 2 and 3 times their size (people filling a
             third of the photo to all of it; ``bench/scale_canvases.py --sweep``, see
             docs/usage.md).
@@ -490,6 +490,13 @@ class ScaleSearch(nn.Module):
             the people found 41.2 against 41.0 %, in 6.6 s a canvas against 20.5; one thread,
             beside other work).
 
+        refine: whether the cascade's first pass also scores the two scales half a step of the
+            pyramid either side of its best one (within the searched range), so that the person's
+            height is searched at twice the pyramid's resolution for two more first-pass scales;
+            they join the mixture as scales of their own. Without a cascade (or with a one-scale
+            pyramid) nothing is refined. The default, on, was chosen on validation images (see
+            docs/usage.md).
+
     Convention:
         Photos are RGB uint8 ``(H, W, 3)``; keypoints ``(x, y)`` in the photo's pixels, 0-based,
         pixel centres at integers (a resize maps ``x`` to ``(x + 0.5) f - 0.5``).
@@ -499,7 +506,7 @@ class ScaleSearch(nn.Module):
         >>> import torchparse as tp
         >>> search = tp.ScaleSearch(tp.pretrained("people"))
         >>> [round(h) for h in search.person_heights((600, 400))]  # a 600 x 400 photo: 60 .. 600 px people
-        [600, 424, 300, 212, 150, 106, 75]
+        [544, 385, 272, 192, 136, 96, 68]
         >>> found = search(np.zeros((300, 200, 3), np.uint8), iterations=0)  # a batch of one photo
         >>> found.joints.shape, round(float(found.scale_posterior.sum()), 4), found.parse_maps.shape
         ((1, 14, 2), 1.0, torch.Size([1, 10, 300, 200]))
@@ -516,9 +523,10 @@ class ScaleSearch(nn.Module):
         reference_height: float | None = None,
         maps_side: int = 1024,
         confidence_window: tuple[int, int | None] = CONFIDENCE_WINDOW,
-        scale_bias: float = -4.0,
+        scale_bias: float = -2.0,
         reparse_scales: int | None = 1,
         mirror_first_pass: bool = False,
+        refine: bool = True,
     ) -> None:
         super().__init__()
         low, high = heights
@@ -542,14 +550,28 @@ class ScaleSearch(nn.Module):
         self.scale_bias = float(scale_bias)
         self.reparse_scales = reparse_scales
         self.mirror_first_pass = bool(mirror_first_pass)
+        self.refine = bool(refine)
 
     def person_heights(self, size: tuple[int, int], person_height: float | None = None) -> list[float]:
-        """The person heights (photo pixels) searched in a photo of ``size`` ``(H, W)``, tallest
-        first: ``person_height`` alone when it is known."""
+        """The person heights (photo pixels) of the pyramid of a photo of ``size`` ``(H, W)``,
+        tallest first: the model's own height ``reference_height`` times every power of the
+        spacing ``2 ** (-1 / scales_per_octave)`` within the searched range (the top of the range
+        alone when none is), so that the pyramid holds the photo's own scale whenever a person
+        of the model's own size is in range; ``person_height`` alone when it is known. The
+        cascade's refinement (``refine``) adds scales between these."""
         if person_height is not None:
             if not person_height > 0:
                 raise ValueError(f"person_height must be positive (pixels), got {person_height}")
             return [float(person_height)]
+        low, high = self._height_range(size)
+        octaves = self.scales_per_octave
+        top = math.floor(octaves * math.log2(high / self.reference_height) + 1e-9)
+        bottom = math.ceil(octaves * math.log2(low / self.reference_height) - 1e-9)
+        heights = [self.reference_height * 2 ** (k / octaves) for k in range(top, bottom - 1, -1)]
+        return heights or [high]
+
+    def _height_range(self, size: tuple[int, int]) -> tuple[float, float]:
+        """``(low, high)``: the person heights searched in a photo of ``size``, in its pixels."""
         low = max(self.heights[0] * size[0], self.reference_height / self.max_upsampling)
         high = self.heights[1] * size[0]
         if high < low:
@@ -557,9 +579,14 @@ class ScaleSearch(nn.Module):
                 f"the photo is {size[0]} pixels tall: people up to {high:.0f} px are smaller than the "
                 f"{low:.0f} px this model can parse (max_upsampling={self.max_upsampling})"
             )
-        step = 2 ** (-1 / self.scales_per_octave)
-        count = 1 + math.floor(math.log(low / high) / math.log(step) + 1e-9)
-        return [high * step**k for k in range(count)]
+        return low, high
+
+    def _refinements(self, height: float, size: tuple[int, int]) -> list[float]:
+        """The heights half a step of the pyramid above and below ``height`` that lie in the
+        searched range of a photo of ``size``."""
+        low, high = self._height_range(size)
+        half_step = 2 ** (1 / (2 * self.scales_per_octave))
+        return [h for h in (height * half_step, height / half_step) if low <= h <= high]
 
     @torch.inference_mode()
     def forward(
@@ -583,7 +610,7 @@ class ScaleSearch(nn.Module):
         size = image.shape[:2]
         heights = self.person_heights(size, person_height)
         iterations = self.parser.iterations if iterations is None else iterations
-        first_pass, edge_posterior = self._scales_to_reparse(image, heights, iterations)
+        first_pass, edge_posterior, heights = self._scales_to_reparse(image, heights, iterations)
         reparsed = sorted(first_pass) if first_pass is not None else list(range(len(heights)))
         maps_scale = min(1.0, self.maps_side / max(size))
         maps_size = (max(1, round(size[0] * maps_scale)), max(1, round(size[1] * maps_scale)))
@@ -776,33 +803,47 @@ class ScaleSearch(nn.Module):
                 people.append(h)
         return np.array(scores), np.array(boxes).reshape(-1, 4), np.array(people)
 
-    def _scales_to_reparse(self, image, heights, iterations) -> tuple[dict | None, Tensor | None]:
-        """A cascade's first pass (``None, None`` without one): the edge model alone at every
-        scale, its log Z from the upward pass, with the same weights; the ``reparse_scales`` most
+    def _scales_to_reparse(self, image, heights, iterations) -> tuple[dict | None, Tensor | None, list[float]]:
+        """A cascade's first pass (``None, None, heights`` without one): the edge model alone at
+        every scale, its log Z from the upward pass, with the same weights, and with ``refine``
+        at the two scales half a step either side of the best; the ``reparse_scales`` most
         probable scales, each with its prepared inputs and edge responses for the whole pipeline
-        (only those are kept: at most ``reparse_scales`` scales' responses in memory), and the
-        edge model's posterior ``(1, S)`` over the scales."""
-        if self.reparse_scales is None or self.reparse_scales >= len(heights):
-            return None, None
+        (only those are kept: at most ``reparse_scales`` scales' responses in memory), keyed by
+        their place among the heights scored; the edge model's posterior ``(1, S)`` over those;
+        and the heights scored, tallest first."""
+        refining = self.refine and len(heights) > 1
+        if self.reparse_scales is None or (self.reparse_scales >= len(heights) and not refining):
+            return None, None, heights
         edge = self.parser.edge_model
-        log_partitions, log_weights, kept = [], [], {}
-        for k, h in enumerate(heights):
+        size = image.shape[:2]
+        scores, kept = {}, {}
+
+        def first_pass(h: float) -> None:
             resized, features, rgb, sizes = self._inputs(image, h)
             responses, the_parses = self._first_pass_responses(features)
             support = edge.with_support(responses, sizes, tuple(features.shape[-2:]))
-            log_partitions.append(float(edge.crf.distribution(support).log_partition[0]))
-            log_weights.append(self._log_weight(len(heights), edge, image.shape[:2], sizes[0]))
-            kept[k] = (resized, features, rgb, sizes, responses, the_parses)
+            log_partition = float(edge.crf.distribution(support).log_partition[0])
+            scores[h] = (log_partition, self._log_weight(1, edge, size, sizes[0]))
+            kept[h] = (resized, features, rgb, sizes, responses, the_parses)
             if len(kept) > self.reparse_scales:
-                del kept[min(kept, key=lambda j: log_partitions[j] + log_weights[j])]
+                del kept[min(kept, key=lambda j: sum(scores[j]))]
+
+        for h in heights:
+            first_pass(h)
+        if refining:
+            for h in self._refinements(max(scores, key=lambda j: sum(scores[j])), size):
+                first_pass(h)
+        heights = sorted(scores, reverse=True)
         posterior = MixtureDistribution.posterior_of(
-            torch.tensor([log_partitions], dtype=torch.float64), torch.tensor([log_weights], dtype=torch.float64)
+            torch.tensor([[scores[h][0] for h in heights]], dtype=torch.float64),
+            torch.tensor([[scores[h][1] for h in heights]], dtype=torch.float64),
         )
         # a plain first pass's responses are the own half of the kept scales' mirror average
-        return {
-            k: (*inputs, responses if the_parses else self.parser.edge_responses(inputs[1], own=responses))
-            for k, (*inputs, responses, the_parses) in kept.items()
-        }, posterior
+        first = {
+            heights.index(h): (*inputs, responses if parses else self.parser.edge_responses(inputs[1], own=responses))
+            for h, (*inputs, responses, parses) in kept.items()
+        }
+        return first, posterior, heights
 
     def _first_pass_responses(self, features: Tensor) -> tuple[Tensor, bool]:
         """The edge responses a pass over the whole pyramid reads (see ``mirror_first_pass``), and
