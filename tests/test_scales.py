@@ -258,7 +258,7 @@ def test_the_refinement_scores_the_scales_half_a_step_either_side_of_the_best():
 
 
 @pytest.mark.skipif(not PARSE_DIR.is_dir(), reason=f"PARSE not found at {PARSE_DIR}")
-def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
+def test_a_parse_photo_enlarged_two_to_eight_times_gives_the_same_pose():
     import cv2
 
     example = tp.data.ParseDataset(PARSE_DIR, "test")[1]  # im0102
@@ -266,17 +266,17 @@ def test_a_parse_photo_resized_by_half_to_eight_times_gives_the_same_pose():
     height = float(np.ptp(example.joints[:, 1]))
     search = tp.ScaleSearch(tp.pretrained("people"))
     original = search(photo, iterations=0)
-    for factor in (0.5, 2, 4, 8):
+    # not smaller: at half size the heights the original's search prefers (114 px) lie below the 68 px of the
+    # model's limit (max_upsampling), so that the two searches cannot pick the same scale
+    for factor in (2, 4, 8):
         size = (round(photo.shape[1] * factor), round(photo.shape[0] * factor))
         resized = cv2.resize(photo, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
         found = search(resized, iterations=0)
         assert math.isclose(float(found.scale_posterior.sum()), 1.0, rel_tol=1e-5)
         back = (found.joints[0] + 0.5) / np.array([size[0] / photo.shape[1], size[1] / photo.shape[0]]) - 0.5
-        # the median joint: resampling may flip one ambiguous limb (im0102's right arm at x2), not the pose;
-        # at half size the person (80 px) is near the model's limit and its height is found a quarter octave off
+        # the median joint: resampling may flip one ambiguous limb (im0102's right arm at x2), not the pose
         error = np.median(np.linalg.norm(back - original.joints[0], axis=1))
-        limit = 0.075 if factor < 1 else 0.05
-        assert error < limit * height, f"x{factor}: joints {error:.1f} px from the original's ({height:.0f} px person)"
+        assert error < 0.05 * height, f"x{factor}: joints {error:.1f} px from the original's ({height:.0f} px person)"
         picked = float(found.person_heights[found.map_scale[0]]) / factor
         assert math.isclose(picked, float(original.person_heights[original.map_scale[0]]), rel_tol=0.2)
 
