@@ -816,7 +816,10 @@ class ScaleSearch(nn.Module):
             return None, None, heights
         edge = self.parser.edge_model
         size = image.shape[:2]
-        scores, kept = {}, {}
+        scores, kept = {}, {}  # scores: height -> (log Z_s, log w_s)
+
+        def log_mass(h: float) -> float:
+            return sum(scores[h])
 
         def first_pass(h: float) -> None:
             resized, features, rgb, sizes = self._inputs(image, h)
@@ -826,12 +829,12 @@ class ScaleSearch(nn.Module):
             scores[h] = (log_partition, self._log_weight(1, edge, size, sizes[0]))
             kept[h] = (resized, features, rgb, sizes, responses, the_parses)
             if len(kept) > self.reparse_scales:
-                del kept[min(kept, key=lambda j: sum(scores[j]))]
+                del kept[min(kept, key=log_mass)]
 
         for h in heights:
             first_pass(h)
         if refining:
-            for h in self._refinements(max(scores, key=lambda j: sum(scores[j])), size):
+            for h in self._refinements(max(scores, key=log_mass), size):
                 first_pass(h)
         heights = sorted(scores, reverse=True)
         posterior = MixtureDistribution.posterior_of(
