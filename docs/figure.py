@@ -36,8 +36,9 @@ def main() -> None:
         best = part_axes(final.map_poses[0].numpy(), lengths, t, s)
         samples = part_axes(final.samples[:, 0].numpy(), lengths, t, s)
         blank = np.full_like(image, 255)
-        figure = parse_figure(blank, final.parse_maps[0], best, samples, ("", "parse map", "best pose", "samples"))
-        rows.append(figure[:, image.shape[1] + 4 :])  # without the (blank) input panel
+        titles = ("(photo left out)", "parse map", "best pose", "samples")
+        # the blank photo panel stays: the legend under the panels starts beneath it
+        rows.append(parse_figure(blank, final.parse_maps[0], best, samples, titles, names=model.tree.names))
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
     save_rgb(np.concatenate(rows, 0), args.out, "the README figure")
