@@ -266,8 +266,9 @@ def test_a_parse_photo_enlarged_two_to_eight_times_gives_the_same_pose():
     height = float(np.ptp(example.joints[:, 1]))
     search = tp.ScaleSearch(tp.pretrained("people"))
     original = search(photo, iterations=0)
-    # not smaller: at half size the height the original's search prefers (114 px of the photo, 57 px at half
-    # size) lies below the model's limit of 68 px (max_upsampling), so the two searches cannot pick one scale
+    # not smaller: at half size the height the original's search prefers (136 px of the photo with the shipped
+    # weights, 114 px with the previous ones) is at or below the model's limit of 68 px (max_upsampling), where
+    # the half-size search has no scale below or at most one, so the two searches cannot be compared
     for factor in (2, 4, 8):
         size = (round(photo.shape[1] * factor), round(photo.shape[0] * factor))
         resized = cv2.resize(photo, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
